@@ -1,0 +1,71 @@
+"""The ``ppsr`` command line.
+
+Each subcommand lives in its own module of this package and exposes
+``add_arguments(parser)`` and ``run(args) -> int``. Deliberate errors (:class:`PPSRError`,
+unreadable files, bad JSON) print one line on stderr and exit with code 2; never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from ppsr_core.errors import PPSRError
+
+#: subcommand -> (module, one-line help)
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "register": ("ppsr_core.cli.register", "CT-marker registration of fiducial balls"),
+    "plan": ("ppsr_core.cli.plan", "two-scan puncture planning"),
+    "simulate": ("ppsr_core.cli.simulate", "dual-channel ILC learning + synchronized puncture"),
+    "bench": ("ppsr_core.cli.bench", "speed benchmark of the learning loop"),
+    "serve": ("ppsr_core.cli.serve", "start the REST API and the supervision dashboard"),
+}
+
+EXIT_USAGE = 2
+
+
+class CLIError(Exception):
+    """A user-facing CLI failure: printed as one line, exit code 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ppsr", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name, (module_name, help_text) in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:  # a subcommand whose module is not built yet
+            if exc.name != module_name:
+                raise
+            p.set_defaults(_module=None)
+            continue
+        module.add_arguments(p)
+        p.set_defaults(_module=module)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``ppsr`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    module = args._module
+    if module is None:
+        print(f"ppsr: error: '{args.command}' is not available in this build", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        return int(module.run(args) or 0)
+    except (PPSRError, CLIError) as exc:
+        msg = exc.message if isinstance(exc, PPSRError) else str(exc)
+        print(f"ppsr {args.command}: error: {msg}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"ppsr {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,141 @@
+"""One exception tree for the domain.
+
+Every error raised on purpose by ``ppsr_core`` derives from :class:`PPSRError` and carries the
+data needed to inspect what went wrong (``.details``, a JSON-serialisable dict). ``server/``
+alone turns them into HTTP responses (4xx), the CLI into a one-line message and exit code 2.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+
+class PPSRError(Exception):
+    """Base of every deliberate ppsr error.
+
+    Args:
+        message: One line saying what is wrong, in terms the user can act on.
+        **details: JSON-serialisable data about the failure (values, limits, indices).
+    """
+
+    #: Short machine-readable code, overridden by subclasses.
+    code: str = "ppsr_error"
+
+    def __init__(self, message: str, **details: Any) -> None:
+        super().__init__(message)
+        self.message = message
+        self.details: dict[str, Any] = details
+
+    def to_dict(self) -> dict[str, Any]:
+        """The error as a JSON-ready dict: ``{"code", "message", "details"}``."""
+        return {"code": self.code, "message": self.message, "details": self.details}
+
+
+class InvalidInputError(PPSRError, ValueError):
+    """Input of the wrong shape, a non-finite number, an unknown unit or an out-of-range value."""
+
+    code = "invalid_input"
+
+
+# --- registration -------------------------------------------------------------------------
+
+
+class RegistrationError(PPSRError):
+    """CT-marker registration could not produce a trustworthy transform."""
+
+    code = "registration_error"
+
+
+class DegenerateFiducialsError(RegistrationError, InvalidInputError):
+    """Too few, coincident or collinear fiducials, or point counts that differ."""
+
+    code = "degenerate_fiducials"
+
+
+class FiducialMatchError(RegistrationError):
+    """The CT balls could not be matched to the marker model by their inter-ball distances."""
+
+    code = "fiducial_match_failed"
+
+
+class FREThresholdError(RegistrationError):
+    """The fiducial registration error exceeds the threshold: wrong or moved marker.
+
+    ``details`` holds ``fre_mm``, ``threshold_mm`` and ``residuals_mm``.
+    """
+
+    code = "fre_above_threshold"
+
+
+# --- kinematics / planning ----------------------------------------------------------------
+
+
+class KinematicsError(PPSRError):
+    """A kinematic request that the robot cannot satisfy."""
+
+    code = "kinematics_error"
+
+
+class UnreachableError(KinematicsError):
+    """An inverse-kinematics target that cannot be reached.
+
+    ``details["reason"]`` is one of ``"distance"`` (outside the workspace), ``"joint_limit"``
+    (only reachable past a joint limit), ``"singularity"`` (the Jacobian is rank deficient there)
+    or ``"no_convergence"``; further keys give the residual and the offending joint.
+    """
+
+    code = "unreachable"
+
+
+class PlanningError(PPSRError):
+    """A puncture plan that cannot be built or is not feasible."""
+
+    code = "planning_error"
+
+
+class DepthBeyondStrokeError(PlanningError):
+    """The needle would have to travel further than the actuator's stroke."""
+
+    code = "depth_beyond_stroke"
+
+
+# --- control / learning -------------------------------------------------------------------
+
+
+class ControlError(PPSRError):
+    """The closed loop or the learning failed."""
+
+    code = "control_error"
+
+
+class DivergenceError(ControlError):
+    """The ILC diverged (errors growing, or a non-finite value).
+
+    ``details["history"]`` holds the per-iteration records computed so far.
+    """
+
+    code = "ilc_diverged"
+
+
+class JointLimitError(ControlError):
+    """A joint left its limits during simulation."""
+
+    code = "joint_limit_exceeded"
+
+
+class CancelledError(PPSRError):
+    """A learning or supervision run was cancelled on request."""
+
+    code = "cancelled"
+
+
+class SensorFaultError(PPSRError):
+    """The laser sensor lost the signal (dropout too long, or signal quality check failed)."""
+
+    code = "sensor_fault"
+
+
+class InterlockError(PPSRError):
+    """A safety interlock refused a command (e.g. insertion before trigger + delay)."""
+
+    code = "interlock"

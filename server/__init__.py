@@ -1,0 +1,1 @@
+"""server: FastAPI app, SQLite store, supervision session and the Viser dashboard."""
