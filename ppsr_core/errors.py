@@ -99,6 +99,15 @@ class DepthBeyondStrokeError(PlanningError):
     code = "depth_beyond_stroke"
 
 
+class InvalidPlanError(PlanningError, InvalidInputError):
+    """Plan parameters out of range: odd or too few cycles, period <= 0, standoff <= 0, ...
+
+    ``details`` names the offending field and its value.
+    """
+
+    code = "invalid_plan"
+
+
 # --- control / learning -------------------------------------------------------------------
 
 
@@ -139,3 +148,12 @@ class InterlockError(PPSRError):
     """A safety interlock refused a command (e.g. insertion before trigger + delay)."""
 
     code = "interlock"
+
+
+# --- viewer -------------------------------------------------------------------------------
+
+
+class ViewerStateError(PPSRError):
+    """The 3D viewer runtime was used in the wrong state (not started, or already stopped)."""
+
+    code = "viewer_state"

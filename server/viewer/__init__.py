@@ -1,0 +1,34 @@
+"""Viser supervision dashboard: the loopback Viser runtime, its safe proxy and the 3D scene.
+
+Public names:
+
+* :class:`ViewerRuntime` -- starts ``viser.ViserServer`` on loopback, hardened (share off,
+  upstream key required).
+* :func:`mount_viewer` / :class:`ViewerProxy` -- the ``/viewer/`` routes on the FastAPI app
+  (token cookie, Origin check, websocket relay without share requests).
+* :func:`fixed_token_check` -- a constant-time :data:`TokenCheck` for one token.
+"""
+
+from .proxy import (
+    BLOCKED_CLIENT_MESSAGES,
+    DEFAULT_COOKIE_NAME,
+    ProxyStats,
+    TokenCheck,
+    ViewerProxy,
+    fixed_token_check,
+    mount_viewer,
+)
+from .runtime import UPSTREAM_KEY_HEADER, ViewerRuntime, ViewerStateError
+
+__all__ = [
+    "BLOCKED_CLIENT_MESSAGES",
+    "DEFAULT_COOKIE_NAME",
+    "UPSTREAM_KEY_HEADER",
+    "ProxyStats",
+    "TokenCheck",
+    "ViewerProxy",
+    "ViewerRuntime",
+    "ViewerStateError",
+    "fixed_token_check",
+    "mount_viewer",
+]
