@@ -1,0 +1,377 @@
+"""Breathing, heartbeat and the motion of M2 and the focus (ppsr_core.physiology)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from ppsr_core.errors import InvalidInputError
+from ppsr_core.physiology import BreathingModel, HeartbeatModel, MotionPoints, Physiology
+
+# The paper scenario's points (robot frame, metres).
+PAPER_POINTS = MotionPoints(
+    skin_marker_expiration=(0.25, 0.26, 0.30),
+    skin_marker_inhalation=(0.26, 0.27, 0.185),
+    focus_expiration=(0.30, 0.305, 0.20),
+    focus_inhalation=(0.20, 0.20, 0.10),
+)
+
+
+def central_difference(f, t: np.ndarray, h: float) -> np.ndarray:
+    return (np.asarray(f(t + h)) - np.asarray(f(t - h))) / (2.0 * h)
+
+
+def assert_derivative(f, df, t: np.ndarray, h: float = 1e-5, rtol: float = 1e-6) -> None:
+    """df matches the central difference of f to rtol relative to df's overall scale."""
+    numeric = central_difference(f, t, h)
+    analytic = np.asarray(df(t))
+    scale = max(float(np.max(np.abs(analytic))), 1e-12)
+    np.testing.assert_allclose(analytic, numeric, rtol=0, atol=rtol * scale)
+
+
+# --- breathing --------------------------------------------------------------------------------
+
+
+class TestBreathingModel:
+    def test_defaults_follow_the_brief(self) -> None:
+        b = BreathingModel()
+        assert (b.period_s, b.exponent_n, b.phase_rad) == (4.0, 2, 0.0)
+
+    @pytest.mark.parametrize("n", [1, 2, 3, 4])
+    @pytest.mark.parametrize("period_s", [2.5, 4.0, 6.0])
+    def test_extremes_at_end_of_expiration_and_inhalation(self, n: int, period_s: float) -> None:
+        b = BreathingModel(period_s=period_s, exponent_n=n)
+        k = np.arange(-3, 4)
+        np.testing.assert_allclose(b.fraction(k * period_s), 0.0, atol=1e-15)
+        np.testing.assert_allclose(b.fraction((k + 0.5) * period_s), 1.0, rtol=0, atol=1e-15)
+        # Turning points: zero velocity there.
+        np.testing.assert_allclose(b.fraction_dot(k * period_s), 0.0, atol=1e-12)
+        np.testing.assert_allclose(b.fraction_dot((k + 0.5) * period_s), 0.0, atol=1e-12)
+        t = np.linspace(0.0, 3 * period_s, 3001)
+        s = b.fraction(t)
+        assert s.min() >= 0.0 and s.max() <= 1.0
+        assert s.max() == pytest.approx(1.0, abs=1e-6)
+
+    def test_periodic(self) -> None:
+        b = BreathingModel(period_s=3.7, exponent_n=3, phase_rad=0.4)
+        t = np.linspace(-5.0, 5.0, 1001)
+        for f in (b.fraction, b.fraction_dot, b.fraction_ddot, b.lateral, b.lateral_dot):
+            np.testing.assert_allclose(f(t + 3.7), f(t), atol=1e-9)
+            np.testing.assert_allclose(f(t + 5 * 3.7), f(t), atol=1e-8)
+
+    def test_is_lujan_curve(self) -> None:
+        """s = (z0 - z) / b for Lujan's z = z0 - b cos^{2n}(pi t/T - phi_L), phi_L = phi + pi/2."""
+        b = BreathingModel(period_s=4.0, exponent_n=2, phase_rad=0.3)
+        t = np.linspace(0, 8, 401)
+        z0, amp = 0.30, 0.115
+        z = z0 - amp * np.cos(math.pi * t / 4.0 - (0.3 + math.pi / 2)) ** 4
+        np.testing.assert_allclose(b.fraction(t), (z0 - z) / amp, atol=1e-12)
+
+    def test_dwells_at_end_of_expiration(self) -> None:
+        """Lujan's shape: more time near expiration than near inhalation."""
+        b = BreathingModel()
+        s = b.fraction(np.linspace(0, 4, 40001))
+        assert np.mean(s < 0.1) > 2.0 * np.mean(s > 0.9)
+
+    def test_phase_shifts_end_of_expiration(self) -> None:
+        b = BreathingModel(period_s=4.0, phase_rad=math.pi / 4)
+        assert b.fraction(1.0) == pytest.approx(0.0, abs=1e-15)
+        assert b.fraction(3.0) == pytest.approx(1.0)
+
+    @given(
+        period_s=st.floats(1.0, 10.0),
+        n=st.integers(1, 6),
+        phase=st.floats(-math.pi, math.pi),
+    )
+    def test_derivatives_match_finite_differences(
+        self, period_s: float, n: int, phase: float
+    ) -> None:
+        b = BreathingModel(period_s=period_s, exponent_n=n, phase_rad=phase)
+        t = np.linspace(-period_s, 2 * period_s, 97)
+        assert_derivative(b.fraction, b.fraction_dot, t)
+        assert_derivative(b.fraction_dot, b.fraction_ddot, t)
+        assert_derivative(b.lateral, b.lateral_dot, t)
+        assert_derivative(b.lateral_dot, b.lateral_ddot, t)
+
+    def test_vectorised_shapes_and_scalars(self) -> None:
+        b = BreathingModel()
+        assert isinstance(b.fraction(1.0), float)
+        assert b.fraction(np.zeros((2, 5))).shape == (2, 5)
+        assert b.fraction([0.0, 1.0, 2.0]).shape == (3,)
+        assert b.baseline(np.zeros(4)).tolist() == [0.0] * 4
+
+    def test_event_times(self) -> None:
+        b = BreathingModel(period_s=4.0)
+        np.testing.assert_allclose(b.cycle_starts(0.0, 12.0), [0.0, 4.0, 8.0, 12.0])
+        np.testing.assert_allclose(b.inhalation_peaks(0.0, 12.0), [2.0, 6.0, 10.0])
+        np.testing.assert_allclose(b.fraction(b.inhalation_peaks(-8, 8)), 1.0)
+
+    @pytest.mark.parametrize(
+        "kwargs",
+        [
+            {"period_s": -4.0},
+            {"period_s": 0.0},
+            {"period_s": float("nan")},
+            {"period_s": float("inf")},
+            {"period_s": 1e6},
+            {"period_s": "4"},
+            {"period_s": True},
+            {"exponent_n": 0},
+            {"exponent_n": 2.5},
+            {"exponent_n": -1},
+            {"phase_rad": float("nan")},
+        ],
+    )
+    def test_bad_parameters_raise(self, kwargs: dict) -> None:
+        with pytest.raises(InvalidInputError) as info:
+            BreathingModel(**kwargs)
+        assert info.value.details["name"] == next(iter(kwargs))
+
+    @pytest.mark.parametrize("t", [float("nan"), [0.0, float("inf")], "abc", [[1, 2], [3]]])
+    def test_bad_times_raise(self, t) -> None:
+        with pytest.raises(InvalidInputError):
+            BreathingModel().fraction(t)
+
+
+# --- heartbeat --------------------------------------------------------------------------------
+
+
+class TestHeartbeatModel:
+    def test_presets(self) -> None:
+        human, pig = HeartbeatModel.human(), HeartbeatModel.pig()
+        assert human.rate_bpm == 70.0 and human.period_s == pytest.approx(60 / 70)
+        assert pig.rate_bpm == 96.0 and pig.period_s == pytest.approx(0.625)
+        assert HeartbeatModel() == human
+
+    def test_waveform_spans_unit_range_with_zero_mean(self) -> None:
+        hb = HeartbeatModel.pig(amplitude_mm=2.0)
+        t = np.linspace(0.0, hb.period_s, 20001)[:-1]
+        w = hb.waveform(t)
+        assert np.max(np.abs(w)) == pytest.approx(1.0, abs=1e-6)
+        assert np.all(np.abs(w) <= 1.0 + 1e-12)
+        assert abs(np.mean(w)) < 1e-12
+        # Signal in metres: amplitude 2 mm.
+        assert np.max(np.abs(hb.signal(t))) == pytest.approx(2e-3, rel=1e-6)
+        # Not a plain sinusoid: asymmetric beat.
+        assert w.max() - abs(w.min()) > 0.2
+
+    def test_periodic(self) -> None:
+        hb = HeartbeatModel(rate_bpm=80.0, phase_rad=0.7)
+        t = np.linspace(0, 3, 301)
+        np.testing.assert_allclose(hb.signal(t + hb.period_s), hb.signal(t), atol=1e-15)
+        np.testing.assert_allclose(
+            hb.signal_ddot(t + 7 * hb.period_s), hb.signal_ddot(t), atol=1e-9
+        )
+
+    @given(rate=st.floats(40.0, 180.0), amplitude=st.floats(0.1, 5.0))
+    def test_derivatives_match_finite_differences(self, rate: float, amplitude: float) -> None:
+        hb = HeartbeatModel(rate_bpm=rate, amplitude_mm=amplitude)
+        t = np.linspace(0.0, 2.0, 83)
+        assert_derivative(hb.signal, hb.signal_dot, t, h=1e-6)
+        assert_derivative(hb.signal_dot, hb.signal_ddot, t, h=1e-6)
+
+    def test_custom_harmonics(self) -> None:
+        hb = HeartbeatModel(rate_bpm=60.0, amplitude_mm=1.0, harmonics=((1.0, 0.0),))
+        np.testing.assert_allclose(hb.waveform([0.25, 0.5]), [1.0, 0.0], atol=1e-12)
+
+    @pytest.mark.parametrize(
+        "kwargs",
+        [
+            {"rate_bpm": 0.0},
+            {"rate_bpm": -70.0},
+            {"rate_bpm": float("nan")},
+            {"amplitude_mm": -1.0},
+            {"amplitude_mm": float("inf")},
+            {"harmonics": ()},
+            {"harmonics": ((0.0, 0.0),)},
+            {"harmonics": ((1.0,),)},
+            {"harmonics": ((-1.0, 0.0),)},
+        ],
+    )
+    def test_bad_parameters_raise(self, kwargs: dict) -> None:
+        with pytest.raises(InvalidInputError):
+            HeartbeatModel(**kwargs)
+
+    def test_bad_order_raises(self) -> None:
+        with pytest.raises(InvalidInputError):
+            HeartbeatModel().waveform(0.0, order=3)
+
+
+# --- motion points and physiology -------------------------------------------------------------
+
+
+class TestMotionPoints:
+    def test_arrays_are_read_only_copies(self) -> None:
+        p = np.array([0.1, 0.2, 0.3])
+        pts = MotionPoints(p, p + 0.01, p + 0.1, p + 0.12)
+        p[0] = 99.0
+        assert pts.skin_marker_expiration[0] == 0.1
+        with pytest.raises(ValueError):
+            pts.focus_inhalation[0] = 1.0
+
+    def test_transformed(self) -> None:
+        c, s = math.cos(0.3), math.sin(0.3)
+        T = np.array([[c, -s, 0, 0.1], [s, c, 0, -0.2], [0, 0, 1, 0.05], [0, 0, 0, 1]])
+        moved = PAPER_POINTS.transformed(T)
+        np.testing.assert_allclose(
+            moved.focus_inhalation, T[:3, :3] @ PAPER_POINTS.focus_inhalation + T[:3, 3]
+        )
+        assert np.linalg.norm(moved.skin_marker_displacement) == pytest.approx(
+            np.linalg.norm(PAPER_POINTS.skin_marker_displacement)
+        )
+
+    def test_to_dict(self) -> None:
+        d = PAPER_POINTS.to_dict()
+        assert d["skin_marker"]["inhalation"] == [0.26, 0.27, 0.185]
+        assert d["focus"]["expiration"] == [0.30, 0.305, 0.20]
+
+    @pytest.mark.parametrize(
+        "bad", [(0.1, 0.2), (0.1, 0.2, float("nan")), "abc", ((1, 2, 3), (4, 5, 6))]
+    )
+    def test_bad_points_raise(self, bad) -> None:
+        with pytest.raises(InvalidInputError):
+            MotionPoints(bad, (0, 0, 0), (0, 0, 0), (0, 0, 0))
+
+
+class TestPhysiology:
+    def test_points_exactly_at_ct_positions(self) -> None:
+        for hysteresis_mm in (0.0, 3.0):
+            ph = Physiology(PAPER_POINTS, BreathingModel(period_s=4.0), hysteresis_mm=hysteresis_mm)
+            t = np.array([0.0, 2.0, 4.0, 6.0])
+            skin, focus = ph.skin_marker(t), ph.focus(t)
+            for i, key in enumerate(["expiration", "inhalation"] * 2):
+                np.testing.assert_allclose(
+                    skin[i], getattr(PAPER_POINTS, f"skin_marker_{key}"), atol=1e-15
+                )
+                np.testing.assert_allclose(
+                    focus[i], getattr(PAPER_POINTS, f"focus_{key}"), atol=1e-15
+                )
+
+    def test_moves_on_the_segment_without_hysteresis(self) -> None:
+        ph = Physiology(PAPER_POINTS)
+        t = np.linspace(0, 4, 101)
+        s = ph.breathing.fraction(t)
+        expected = PAPER_POINTS.focus_expiration + s[:, None] * PAPER_POINTS.focus_displacement
+        np.testing.assert_allclose(ph.focus(t), expected, atol=1e-15)
+
+    def test_output_shapes(self) -> None:
+        ph = Physiology(PAPER_POINTS, heartbeat=HeartbeatModel.pig())
+        assert ph.skin_marker(0.5).shape == (3,)
+        assert ph.focus(np.zeros(7)).shape == (7, 3)
+        assert ph.focus_acc(np.zeros((2, 4))).shape == (2, 4, 3)
+        assert isinstance(ph.skin_height(0.5), float)
+        assert ph.skin_height(np.zeros(3)).shape == (3,)
+
+    def test_hysteresis_zero_at_turns_and_right_magnitude(self) -> None:
+        h_mm = 3.0
+        ph = Physiology(PAPER_POINTS, hysteresis_mm=h_mm)
+        plain = Physiology(PAPER_POINTS)
+        T = ph.period_s
+        e_lat = ph.hysteresis_direction
+        assert abs(float(e_lat @ ph.skin_marker_direction)) < 1e-12
+        offset = lambda t: (ph.skin_marker(t) - plain.skin_marker(t)) @ e_lat  # noqa: E731
+        # Zero (with zero slope) at end of expiration and end of inhalation.
+        np.testing.assert_allclose(offset(np.array([0.0, T / 2, T])), 0.0, atol=1e-15)
+        np.testing.assert_allclose(ph.skin_marker_vel(0.0), plain.skin_marker_vel(0.0), atol=1e-15)
+        # +H/2 mid-inhalation, -H/2 mid-expiration: the two paths are H apart at the same s.
+        assert offset(T / 4) == pytest.approx(h_mm * 0.5e-3, rel=1e-12)
+        assert offset(3 * T / 4) == pytest.approx(-h_mm * 0.5e-3, rel=1e-12)
+        assert ph.breathing.fraction(T / 4) == pytest.approx(ph.breathing.fraction(3 * T / 4))
+        gap = np.linalg.norm(ph.skin_marker(T / 4) - ph.skin_marker(3 * T / 4))
+        assert gap == pytest.approx(h_mm * 1e-3, rel=1e-9)
+        # Never more than H/2 off the straight path, and the offset is purely lateral.
+        t = np.linspace(0, 2 * T, 2001)
+        dev = ph.skin_marker(t) - plain.skin_marker(t)
+        assert np.max(np.abs(dev @ e_lat)) <= h_mm * 0.5e-3 * (1 + 1e-12)
+        np.testing.assert_allclose(dev @ ph.skin_marker_direction, 0.0, atol=1e-15)
+        np.testing.assert_allclose(ph.skin_height(t), plain.skin_height(t), atol=1e-15)
+
+    def test_hysteresis_direction_is_projected(self) -> None:
+        ph = Physiology(PAPER_POINTS, hysteresis_mm=2.0, hysteresis_direction=(1.0, 0.0, 0.0))
+        assert abs(float(ph.hysteresis_direction @ ph.skin_marker_direction)) < 1e-12
+        assert ph.hysteresis_direction[0] > 0.9
+        with pytest.raises(InvalidInputError):
+            Physiology(
+                PAPER_POINTS,
+                hysteresis_mm=2.0,
+                hysteresis_direction=PAPER_POINTS.skin_marker_displacement,
+            )
+
+    def test_heartbeat_amplitudes_per_point(self) -> None:
+        hb = HeartbeatModel.human(amplitude_mm=1.0)
+        ph = Physiology(PAPER_POINTS, heartbeat=hb, skin_heartbeat_fraction=0.2)
+        plain = Physiology(PAPER_POINTS)
+        t = np.linspace(0, 4, 4001)
+        focus_dev = ph.focus(t) - plain.focus(t)
+        skin_dev = ph.skin_marker(t) - plain.skin_marker(t)
+        assert np.max(np.linalg.norm(focus_dev, axis=1)) == pytest.approx(1e-3, rel=1e-4)
+        assert np.max(np.linalg.norm(skin_dev, axis=1)) == pytest.approx(0.2e-3, rel=1e-4)
+        np.testing.assert_allclose(np.cross(focus_dev, [0.0, 0.0, 1.0]), 0.0, atol=1e-18)
+
+    def test_skin_height_is_laser_view(self) -> None:
+        ph = Physiology(PAPER_POINTS)
+        travel = np.linalg.norm(PAPER_POINTS.skin_marker_displacement)
+        assert ph.skin_height(0.0) == pytest.approx(0.0, abs=1e-15)
+        assert ph.skin_height(2.0) == pytest.approx(travel)
+        t = np.linspace(0, 8, 801)
+        assert int(np.argmax(ph.skin_height(t))) in (200, 600)
+        np.testing.assert_allclose(
+            ph.skin_height(t),
+            (ph.skin_marker(t) - PAPER_POINTS.skin_marker_expiration) @ ph.skin_marker_direction,
+            atol=1e-15,
+        )
+
+    @given(
+        period_s=st.floats(2.0, 8.0),
+        n=st.integers(1, 5),
+        hysteresis_mm=st.floats(0.0, 5.0),
+        rate=st.floats(50.0, 120.0),
+    )
+    def test_analytic_velocity_and_acceleration(
+        self, period_s: float, n: int, hysteresis_mm: float, rate: float
+    ) -> None:
+        ph = Physiology(
+            PAPER_POINTS,
+            BreathingModel(period_s=period_s, exponent_n=n),
+            heartbeat=HeartbeatModel(rate_bpm=rate, amplitude_mm=1.0),
+            heartbeat_direction=(0.2, -0.3, 1.0),
+            hysteresis_mm=hysteresis_mm,
+        )
+        t = np.linspace(0, period_s, 61)
+        assert_derivative(ph.skin_marker, ph.skin_marker_vel, t)
+        assert_derivative(ph.skin_marker_vel, ph.skin_marker_acc, t)
+        assert_derivative(ph.focus, ph.focus_vel, t)
+        assert_derivative(ph.focus_vel, ph.focus_acc, t)
+        assert_derivative(ph.skin_height, ph.skin_height_dot, t)
+        assert_derivative(ph.skin_height_dot, ph.skin_height_ddot, t)
+
+    @pytest.mark.parametrize(
+        "kwargs",
+        [
+            {"hysteresis_mm": -1.0},
+            {"hysteresis_mm": float("nan")},
+            {"skin_heartbeat_fraction": 1.5},
+            {"heartbeat_direction": (0.0, 0.0, 0.0)},
+            {"drift_direction": (1.0, float("inf"), 0.0)},
+            {"breathing": "regular"},
+            {"heartbeat": 70.0},
+        ],
+    )
+    def test_bad_parameters_raise(self, kwargs: dict) -> None:
+        with pytest.raises(InvalidInputError):
+            Physiology(PAPER_POINTS, **kwargs)
+
+    def test_static_skin_marker_raises(self) -> None:
+        p = (0.2, 0.2, 0.2)
+        with pytest.raises(InvalidInputError):
+            Physiology(MotionPoints(p, p, (0.3, 0.3, 0.2), (0.3, 0.3, 0.1)))
+
+    def test_no_nan_over_long_times(self) -> None:
+        ph = Physiology(PAPER_POINTS, heartbeat=HeartbeatModel.pig(), hysteresis_mm=4.0)
+        t = np.linspace(-1e4, 1e4, 100001)
+        for f in (ph.skin_marker, ph.skin_marker_acc, ph.focus, ph.focus_vel, ph.skin_height):
+            assert np.all(np.isfinite(f(t)))
