@@ -10,7 +10,13 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from ppsr_core.errors import InvalidInputError
-from ppsr_core.physiology import BreathingModel, HeartbeatModel, MotionPoints, Physiology
+from ppsr_core.physiology import (
+    BreathingModel,
+    HeartbeatModel,
+    IrregularBreathing,
+    MotionPoints,
+    Physiology,
+)
 
 # The paper scenario's points (robot frame, metres).
 PAPER_POINTS = MotionPoints(
@@ -375,3 +381,137 @@ class TestPhysiology:
         t = np.linspace(-1e4, 1e4, 100001)
         for f in (ph.skin_marker, ph.skin_marker_acc, ph.focus, ph.focus_vel, ph.skin_height):
             assert np.all(np.isfinite(f(t)))
+
+
+# --- irregular breathing ----------------------------------------------------------------------
+
+
+class TestIrregularBreathing:
+    def test_same_seed_same_trace_different_seed_different_trace(self) -> None:
+        t = np.linspace(-3.0, 130.0, 5001)
+        a = IrregularBreathing(seed=7, duration_s=120.0)
+        b = IrregularBreathing(seed=7, duration_s=120.0)
+        c = IrregularBreathing(seed=8, duration_s=120.0)
+        np.testing.assert_array_equal(a.fraction(t), b.fraction(t))
+        np.testing.assert_array_equal(a.cycle_starts_s, b.cycle_starts_s)
+        assert np.max(np.abs(a.fraction(t) - c.fraction(t))) > 0.1
+        assert not np.allclose(a.cycle_periods_s[:10], c.cycle_periods_s[:10])
+
+    def test_longer_duration_extends_the_same_trace(self) -> None:
+        short = IrregularBreathing(seed=3, duration_s=60.0)
+        long = IrregularBreathing(seed=3, duration_s=600.0)
+        k = short.cycle_starts_s.size
+        np.testing.assert_array_equal(long.cycle_periods_s[:k], short.cycle_periods_s)
+        t = np.linspace(0.0, 60.0, 3001)
+        np.testing.assert_array_equal(long.fraction(t), short.fraction(t))
+
+    @pytest.mark.parametrize("seed", [0, 1, 2])
+    def test_cycle_statistics(self, seed: int) -> None:
+        ib = IrregularBreathing(seed=seed, period_s=4.0, duration_s=4000.0)
+        periods, depths = ib.cycle_periods_s, ib.cycle_amplitudes
+        assert periods.size > 900
+        assert np.mean(periods) == pytest.approx(4.0, rel=0.03)
+        assert np.std(periods) / np.mean(periods) == pytest.approx(0.15, abs=0.015)
+        assert np.mean(depths) == pytest.approx(1.0, abs=0.03)
+        assert np.std(depths) / np.mean(depths) == pytest.approx(0.20, abs=0.02)
+        # Ground truth: cycles tile time from 0, peaks mid-cycle, covering the duration.
+        np.testing.assert_allclose(np.diff(ib.cycle_starts_s), periods[:-1], rtol=1e-12)
+        np.testing.assert_allclose(ib.inhalation_peaks_s, ib.cycle_starts_s + periods / 2)
+        assert ib.cycle_starts_s[0] == 0.0 and ib.end_s >= 4000.0
+
+    def test_period_is_clipped(self) -> None:
+        ib = IrregularBreathing(seed=5, period_cv=1.0, amplitude_cv=1.0, duration_s=2000.0)
+        assert ib.cycle_periods_s.min() >= 0.4 * 4.0 - 1e-12
+        assert ib.cycle_periods_s.max() <= 2.5 * 4.0 + 1e-12
+        assert np.any(np.isclose(ib.cycle_periods_s, 1.6))  # the clip is active at cv 1
+        assert ib.cycle_amplitudes.min() >= 0.2
+
+    def test_zero_cv_is_regular_breathing(self) -> None:
+        ib = IrregularBreathing(seed=1, period_cv=0.0, amplitude_cv=0.0, drift_mm_per_min=0.0)
+        reg = BreathingModel(period_s=4.0)
+        t = np.linspace(-10.0, 700.0, 7001)
+        np.testing.assert_allclose(ib.fraction(t), reg.fraction(t), atol=1e-9)
+        np.testing.assert_allclose(ib.fraction_ddot(t), reg.fraction_ddot(t), atol=1e-7)
+
+    def test_ground_truth_extremes(self) -> None:
+        ib = IrregularBreathing(seed=11, duration_s=200.0)
+        np.testing.assert_allclose(ib.fraction(ib.cycle_starts_s), 0.0, atol=1e-12)
+        np.testing.assert_allclose(ib.fraction(ib.inhalation_peaks_s), ib.cycle_amplitudes)
+        np.testing.assert_allclose(ib.fraction_dot(ib.inhalation_peaks_s), 0.0, atol=1e-12)
+        # Each inhalation peak is the maximum of its cycle.
+        for t0, period, depth in zip(
+            ib.cycle_starts_s, ib.cycle_periods_s, ib.cycle_amplitudes, strict=True
+        ):
+            t = np.linspace(t0, t0 + period, 201, endpoint=False)
+            assert ib.fraction(t).max() <= depth + 1e-12
+        assert np.any(ib.cycle_amplitudes > 1.0)  # deep breaths exceed s = 1
+
+    def test_continuous_and_differentiable_at_cycle_joins(self) -> None:
+        ib = IrregularBreathing(seed=2, exponent_n=2, duration_s=100.0)
+        joins = ib.cycle_starts_s[1:]
+        eps = 1e-9
+        for f in (ib.fraction, ib.fraction_dot, ib.fraction_ddot, ib.lateral, ib.lateral_dot):
+            np.testing.assert_allclose(f(joins - eps), f(joins + eps), atol=1e-6)
+        t = np.linspace(-5.0, 110.0, 4001)
+        assert_derivative(ib.fraction, ib.fraction_dot, t, h=1e-6)
+        assert_derivative(ib.fraction_dot, ib.fraction_ddot, t, h=1e-6)
+        assert_derivative(ib.lateral, ib.lateral_dot, t, h=1e-6)
+        assert_derivative(ib.baseline, ib.baseline_dot, t)
+
+    def test_nominal_cycles_outside_the_random_span(self) -> None:
+        ib = IrregularBreathing(seed=4, duration_s=50.0)
+        assert ib.fraction(-2.0) == pytest.approx(1.0)  # nominal peak at -T/2
+        assert ib.fraction(ib.end_s + 2.0) == pytest.approx(1.0)
+        np.testing.assert_allclose(ib.cycle_starts(-8.0, 0.0), [-8.0, -4.0, 0.0])
+        peaks = ib.inhalation_peaks(-10.0, ib.end_s + 10.0)
+        np.testing.assert_allclose(ib.fraction(peaks)[[0, 1, -1]], 1.0)
+        assert np.all(np.diff(peaks) > 0)
+
+    def test_baseline_drift(self) -> None:
+        ib = IrregularBreathing(seed=0, drift_mm_per_min=1.2)
+        assert ib.baseline(60.0) == pytest.approx(1.2e-3)
+        assert ib.baseline_dot(10.0) == pytest.approx(1.2e-3 / 60)
+        ph = Physiology(PAPER_POINTS, ib)
+        s = ib.fraction(30.0)
+        travel = np.linalg.norm(PAPER_POINTS.skin_marker_displacement)
+        assert ph.skin_height(30.0) == pytest.approx(s * travel + 0.6e-3)
+        np.testing.assert_allclose(
+            ph.skin_marker(0.0) - PAPER_POINTS.skin_marker_expiration, 0.0, atol=1e-15
+        )
+
+    def test_physiology_with_irregular_breathing(self) -> None:
+        ib = IrregularBreathing(seed=9, duration_s=60.0)
+        ph = Physiology(PAPER_POINTS, ib, heartbeat=HeartbeatModel.human(), hysteresis_mm=3.0)
+        t = np.linspace(0.0, 60.0, 601)
+        assert_derivative(ph.focus, ph.focus_vel, t, h=1e-6)
+        assert_derivative(ph.focus_vel, ph.focus_acc, t, h=1e-6)
+        assert_derivative(ph.skin_height, ph.skin_height_dot, t, h=1e-6)
+        assert np.all(np.isfinite(ph.skin_marker_acc(t)))
+
+    def test_vectorised(self) -> None:
+        ib = IrregularBreathing(seed=0)
+        t = np.random.default_rng(0).uniform(-20, 700, size=(3, 50))
+        assert ib.fraction(t).shape == (3, 50)
+        flat = np.array([ib.fraction(float(x)) for x in t.ravel()])
+        np.testing.assert_array_equal(ib.fraction(t).ravel(), flat)
+
+    @pytest.mark.parametrize(
+        "kwargs",
+        [
+            {"seed": -1},
+            {"seed": 1.5},
+            {"period_s": -4.0},
+            {"period_cv": -0.1},
+            {"amplitude_cv": -0.2},
+            {"period_cv": float("nan")},
+            {"amplitude_cv": 2.0},
+            {"drift_mm_per_min": float("inf")},
+            {"duration_s": 0.0},
+            {"duration_s": -5.0},
+            {"exponent_n": 0},
+        ],
+    )
+    def test_bad_parameters_raise(self, kwargs: dict) -> None:
+        args = {"seed": 0, **kwargs}
+        with pytest.raises(InvalidInputError):
+            IrregularBreathing(**args)
