@@ -1,0 +1,138 @@
+"""``ppsr serve``: run the REST API (uvicorn, one worker) on the SQLite store of a data dir.
+
+Prints the docs URL and, when it was generated, the access token, once. The listening socket is
+bound here, before uvicorn starts, so a port in use is a one-line error (exit 2) and ``--port 0``
+picks a free port (the printed URL says which).
+"""
+
+from __future__ import annotations
+
+import argparse
+import errno
+import socket
+import sys
+from typing import Any
+
+from ppsr_core.cli import CLIError
+
+DEMO_SCENARIO = "paper"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
+    parser.add_argument("--port", type=int, default=None, help="TCP port (default 8000; 0: any)")
+    parser.add_argument("--data-dir", default=None, help="store directory (default ./.ppsr)")
+    parser.add_argument(
+        "--demo",
+        action="store_true",
+        help=f"preload the built-in demo scenario ({DEMO_SCENARIO!r})",
+    )
+    parser.add_argument(
+        "--log-level",
+        default="info",
+        choices=["critical", "error", "warning", "info", "debug"],
+        help="uvicorn log level (default info)",
+    )
+
+
+def _settings_error(exc: Any) -> str:
+    """One line from a pydantic ValidationError, without echoing inputs (they may be secrets)."""
+    parts = []
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err.get("loc", ())) or "settings"
+        msg = str(err.get("msg", "invalid")).removeprefix("Value error, ")
+        parts.append(f"{loc}: {msg}" if loc != "settings" else msg)
+    return "invalid settings: " + "; ".join(parts)
+
+
+def bind_socket(host: str, port: int) -> socket.socket:
+    """A listening TCP socket on ``host:port``.
+
+    Raises:
+        CLIError: The port is in use, or the address cannot be bound.
+    """
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except socket.gaierror as exc:
+        raise CLIError(f"cannot resolve host {host!r}: {exc.strerror}") from None
+    family, socktype, proto, _, address = infos[0]
+    sock = socket.socket(family, socktype, proto)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(address)
+        sock.listen(2048)
+    except OSError as exc:
+        sock.close()
+        if exc.errno == errno.EADDRINUSE:
+            raise CLIError(f"port {port} on {host} is already in use") from None
+        raise CLIError(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
+    sock.set_inheritable(True)
+    return sock
+
+
+def _url_host(host: str) -> str:
+    if host in ("0.0.0.0", "::", ""):
+        return "127.0.0.1"
+    return f"[{host}]" if ":" in host else host
+
+
+def run(args: argparse.Namespace) -> int:
+    import uvicorn
+    from pydantic import ValidationError
+
+    from server.config import Settings
+    from server.main import create_app
+    from server.store import Store, StoreError
+
+    overrides = {
+        key: value
+        for key, value in (("host", args.host), ("port", args.port), ("data_dir", args.data_dir))
+        if value is not None
+    }
+    try:
+        settings = Settings(**overrides)
+    except ValidationError as exc:
+        raise CLIError(_settings_error(exc)) from None
+    sock = bind_socket(settings.host, settings.port)
+    try:
+        store = Store.open(settings.data_dir)
+    except StoreError as exc:
+        sock.close()
+        raise CLIError(str(exc)) from None
+    port = sock.getsockname()[1]
+    app = create_app(settings, store=store, demo_scenario=DEMO_SCENARIO if args.demo else None)
+
+    url = f"http://{_url_host(settings.host)}:{port}"
+    out = sys.stdout
+    print(f"ppsr serve: API docs at {url}/docs (listening on {settings.host}:{port})", file=out)
+    print(f"ppsr serve: data dir {settings.data_dir.resolve()}", file=out)
+    if settings.token_generated:
+        print(f"ppsr serve: access token (operator): {settings.token.get_secret_value()}", file=out)
+        print("ppsr serve: (generated for this run; set PPSR_TOKEN to choose one)", file=out)
+    else:
+        names = ", ".join(settings.named_tokens())
+        print(f"ppsr serve: access tokens from PPSR_TOKEN/PPSR_TOKENS ({names})", file=out)
+    if store.recovered_simulation_ids:
+        n = len(store.recovered_simulation_ids)
+        print(f"ppsr serve: {n} run(s) in flight at the last stop marked failed", file=out)
+    if args.demo:
+        print(f"ppsr serve: demo scenario {DEMO_SCENARIO!r} will be preloaded", file=out)
+    out.flush()
+
+    config = uvicorn.Config(
+        app,
+        workers=1,
+        log_level=args.log_level,
+        lifespan="on",
+        proxy_headers=False,
+        server_header=False,
+    )
+    server = uvicorn.Server(config)
+    try:
+        server.run(sockets=[sock])
+    finally:
+        sock.close()
+        store.close()
+    if not server.started:
+        raise CLIError("the server did not start (see the log above)")
+    return 0

@@ -1,0 +1,1 @@
+"""HTTP API: dependency aliases (``deps``) and one router module per resource (``routes``)."""

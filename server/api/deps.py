@@ -1,0 +1,53 @@
+"""Dependency aliases for routes: ``StoreDep``, ``SettingsDep``, ``ActorDep``.
+
+The objects live on ``app.state`` (set by :func:`server.main.create_app` and its lifespan), so
+tests build an app on a temporary data dir instead of patching module globals.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends, Request
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from server.auth import TokenRegistry, authenticate
+from server.config import Settings
+from server.store import Store
+
+#: Declares the bearer scheme in the OpenAPI document; the check itself is :func:`get_actor`.
+bearer_scheme = HTTPBearer(auto_error=False, description="Authorization: Bearer <token>")
+
+
+def get_store(request: Request) -> Store:
+    """The app's open :class:`Store` (opened by the lifespan or handed to ``create_app``)."""
+    store = getattr(request.app.state, "store", None)
+    if store is None:
+        raise RuntimeError("the store is not open: run the app with its lifespan")
+    return store
+
+
+def get_settings(request: Request) -> Settings:
+    """The app's :class:`Settings`."""
+    return request.app.state.settings
+
+
+def get_tokens(request: Request) -> TokenRegistry:
+    """The app's :class:`TokenRegistry`."""
+    return request.app.state.tokens
+
+
+def get_actor(
+    request: Request,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)],
+) -> str:
+    """Name of the token in ``Authorization: Bearer``; 401 (``WWW-Authenticate: Bearer``)
+    when it is missing or unknown."""
+    header = None if credentials is None else f"Bearer {credentials.credentials}"
+    return authenticate(get_tokens(request), header)
+
+
+StoreDep = Annotated[Store, Depends(get_store)]
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+TokensDep = Annotated[TokenRegistry, Depends(get_tokens)]
+ActorDep = Annotated[str, Depends(get_actor)]

@@ -1,0 +1,1 @@
+"""Route modules, one per resource; ``server.main`` includes them under ``/api/v1``."""

@@ -1,0 +1,62 @@
+"""Fixtures of the server tests: an app on a temporary data dir, a client, auth headers.
+
+Every ``client`` test also checks afterwards that no request reached the catch-all 500 handler
+(``app.state.internal_errors == 0``); the client re-raises server exceptions as well.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import pytest
+from fastapi.testclient import TestClient
+
+from server.config import Settings
+from server.main import create_app
+
+TOKEN = "test-operator-token-0123456789"
+ALICE_TOKEN = "alice-secret-token-abcdef"
+
+
+@pytest.fixture(autouse=True)
+def _clean_ppsr_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Settings read PPSR_* variables: drop the ones a developer shell may have set."""
+    for name in Settings.model_fields:
+        monkeypatch.delenv(f"PPSR_{name.upper()}", raising=False)
+
+
+@pytest.fixture
+def settings(tmp_path) -> Settings:
+    return Settings(data_dir=tmp_path / "data", token=TOKEN, tokens={"alice": ALICE_TOKEN})
+
+
+@pytest.fixture
+def app(settings: Settings):
+    return create_app(settings)
+
+
+@pytest.fixture
+def client(app) -> Iterator[TestClient]:
+    with TestClient(app) as c:
+        yield c
+    assert app.state.internal_errors == 0, "a request reached the catch-all 500 handler"
+
+
+@pytest.fixture
+def token() -> str:
+    return TOKEN
+
+
+@pytest.fixture
+def alice_token() -> str:
+    return ALICE_TOKEN
+
+
+@pytest.fixture
+def auth() -> dict[str, str]:
+    return {"Authorization": f"Bearer {TOKEN}"}
+
+
+@pytest.fixture
+def alice() -> dict[str, str]:
+    return {"Authorization": f"Bearer {ALICE_TOKEN}"}
