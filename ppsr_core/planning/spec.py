@@ -1,0 +1,406 @@
+"""PlanSpec: everything a two-scan puncture plan is built from, validated on construction.
+
+Timing (see ``/work/briefs/timing.md`` and the README): the plan covers the planning clock
+``t_plan`` in [0, n T], n = ``cycles`` even and >= ``min_cycles`` (default 2: the paper's text
+says n > 2, but its 8 s learning horizon needs n = 2). ``t_plan = 0`` is the trigger, the
+laser's wave peak = END OF INHALATION, so physiology is sampled at
+``t_phys = t_plan + t_phys_offset_s`` (T/2 for a breathing phase of 0). The needle waits for the
+delay ``T' = trigger_delay_s`` (default T/2: end of expiration), then advances evenly until
+``T' + insertion_cycles * T`` (default n T), where the tip reaches the focus.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ppsr_core.errors import InvalidInputError, InvalidPlanError
+from ppsr_core.physiology import BreathingModel, HeartbeatModel, MotionPoints, Physiology
+
+if TYPE_CHECKING:  # pragma: no cover
+    from ppsr_core.registration import Registration
+
+#: Names of the four MotionPoints fields, in the order the summary lists them.
+POINT_FIELDS: tuple[str, ...] = (
+    "skin_marker_expiration",
+    "skin_marker_inhalation",
+    "focus_expiration",
+    "focus_inhalation",
+)
+
+
+def _finite_float(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise InvalidPlanError(f"{name} must be a number, got {type(value).__name__}", field=name)
+    f = float(value)
+    if not math.isfinite(f):
+        raise InvalidPlanError(f"{name} must be finite, got {f}", field=name, value=str(f))
+    return f
+
+
+def _positive(name: str, value: Any) -> float:
+    f = _finite_float(name, value)
+    if f <= 0.0:
+        raise InvalidPlanError(f"{name} must be > 0, got {f:g}", field=name, value=f)
+    return f
+
+
+def _vec3(name: str, value: Any) -> np.ndarray:
+    try:
+        a = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"{name} must be 3 numbers", field=name) from None
+    if a.shape != (3,):
+        raise InvalidInputError(f"{name} must have shape (3,), got {a.shape}", field=name)
+    if not np.all(np.isfinite(a)):
+        raise InvalidInputError(f"{name} must be finite", field=name)
+    return a
+
+
+def check_points(points: Any, *, what: str = "points") -> MotionPoints:
+    """Validate a MotionPoints (each field a finite (3,) array)."""
+    if not isinstance(points, MotionPoints):
+        raise InvalidInputError(f"{what} must be a MotionPoints, got {type(points).__name__}")
+    for f in POINT_FIELDS:
+        _vec3(f"{what}.{f}", getattr(points, f))
+    return points
+
+
+def transform_points(T_a_b: np.ndarray, points: MotionPoints) -> MotionPoints:
+    """Map the four points from frame b into frame a: ``p_a = T_a_b @ p_b``.
+
+    Args:
+        T_a_b: Homogeneous transform, shape (4, 4).
+        points: Points in frame b [m].
+    """
+    T = check_transform("T", T_a_b)
+    R, t = T[:3, :3], T[:3, 3]
+    return MotionPoints(
+        **{f: R @ np.asarray(getattr(points, f), dtype=float) + t for f in POINT_FIELDS}
+    )
+
+
+def check_transform(name: str, T: Any) -> np.ndarray:
+    """A finite rigid (4, 4) transform (orthonormal rotation, det +1, last row 0 0 0 1)."""
+    try:
+        a = np.array(T, dtype=float)
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"{name} must be a 4x4 matrix of numbers", field=name) from None
+    if a.shape != (4, 4):
+        raise InvalidInputError(f"{name} must have shape (4, 4), got {a.shape}", field=name)
+    if not np.all(np.isfinite(a)):
+        raise InvalidInputError(f"{name} must be finite", field=name)
+    R = a[:3, :3]
+    if (
+        not np.allclose(a[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9)
+        or not np.allclose(R.T @ R, np.eye(3), atol=1e-6)
+        or np.linalg.det(R) < 0.0
+    ):
+        raise InvalidInputError(
+            f"{name} is not a rigid transform (rotation must be orthonormal with det +1, "
+            "last row 0 0 0 1)",
+            field=name,
+        )
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True)
+class PlanSpec:
+    """The inputs of a two-scan puncture plan, in the ROBOT frame O_R, validated.
+
+    Attributes:
+        points: M2 and focus at end of expiration / end of inhalation, robot frame [m].
+        breathing: The Lujan breathing model; its ``period_s`` is T = t_robot.
+        heartbeat: Cardiac component, or None (off).
+        cycles: n: the plan lasts n T; even and >= ``min_cycles``.
+        standoff_m: Distance from the guide exit to the skin point along the needle [m], > 0.
+        control_rate_hz: Rate of the desired trajectories (1 kHz default); n T rate must be
+            an integer number of samples.
+        trigger_delay_s: T', the delay module z^-k after the trigger [s]; None -> T/2 (end
+            of expiration). Stored resolved.
+        insertion_cycles: Number of periods the insertion is spread over, from T'; None ->
+            (n T - T') / T so the tip reaches the focus exactly at n T. Stored resolved.
+        name: Scenario name reported in the summary.
+        registration: Optional CT-marker registration (for the TRE at the focus).
+        points_ct: The same points in CT coordinates when the plan came from CT [m].
+        T_robot_ct: The CT -> robot transform used, when the plan came from CT, (4, 4).
+        hysteresis_mm: Inhale/exhale path separation of the physiology model [mm].
+        skin_heartbeat_fraction: Cardiac amplitude at the skin marker relative to the focus.
+        min_cycles: Smallest allowed n (>= 2, even).
+        blend_s: Duration of each smooth blend of the insertion ramp [s].
+        ik_rate_hz: Rate of the coarse grid on which the IK is solved before spline
+            interpolation to the control rate [Hz].
+        q_seed: Initial guess (7,) for the first IK solve (None -> the robot's q_home).
+        joint_acceleration_limit_rad_s2: Peak arm joint acceleration deemed feasible.
+        carriage_acceleration_limit_m_s2: Peak carriage acceleration deemed feasible.
+        description: Free text (scenarios document themselves here).
+    """
+
+    points: MotionPoints
+    breathing: BreathingModel = field(default_factory=BreathingModel)
+    heartbeat: HeartbeatModel | None = None
+    cycles: int = 2
+    standoff_m: float = 0.03
+    control_rate_hz: float = 1000.0
+    trigger_delay_s: float | None = None
+    insertion_cycles: float | None = None
+    name: str = "custom"
+    registration: Registration | None = None
+    points_ct: MotionPoints | None = None
+    T_robot_ct: np.ndarray | None = None
+    hysteresis_mm: float = 0.0
+    skin_heartbeat_fraction: float = 0.2
+    min_cycles: int = 2
+    blend_s: float = 0.25
+    ik_rate_hz: float = 100.0
+    q_seed: np.ndarray | None = None
+    joint_acceleration_limit_rad_s2: float = 15.0
+    carriage_acceleration_limit_m_s2: float = 1.0
+    description: str = ""
+    _delay_is_default: bool = field(default=False, init=False, repr=False, compare=False)
+    _insertion_is_default: bool = field(default=False, init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        set_(self, "_delay_is_default", self.trigger_delay_s is None)
+        set_(self, "_insertion_is_default", self.insertion_cycles is None)
+        check_points(self.points)
+        if not isinstance(self.breathing, BreathingModel):
+            raise InvalidPlanError("breathing must be a BreathingModel", field="breathing")
+        if self.heartbeat is not None and not isinstance(self.heartbeat, HeartbeatModel):
+            raise InvalidPlanError("heartbeat must be a HeartbeatModel or None", field="heartbeat")
+        period = _positive("period_s", self.breathing.period_s)
+        for name in ("min_cycles", "cycles"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | np.integer):
+                raise InvalidPlanError(f"{name} must be an integer, got {v!r}", field=name)
+            set_(self, name, int(v))
+        if self.min_cycles < 2 or self.min_cycles % 2:
+            raise InvalidPlanError(
+                f"min_cycles must be even and >= 2, got {self.min_cycles}", field="min_cycles"
+            )
+        if self.cycles % 2 or self.cycles < self.min_cycles:
+            raise InvalidPlanError(
+                f"cycles must be even and >= {self.min_cycles}, got {self.cycles}",
+                field="cycles",
+                value=self.cycles,
+                min_cycles=self.min_cycles,
+            )
+        set_(self, "standoff_m", _positive("standoff_m", self.standoff_m))
+        rate = _positive("control_rate_hz", self.control_rate_hz)
+        set_(self, "control_rate_hz", rate)
+        samples = self.cycles * period * rate
+        if abs(samples - round(samples)) > 1e-6 * max(1.0, samples):
+            raise InvalidPlanError(
+                f"cycles * period_s * control_rate_hz must be a whole number of samples, got "
+                f"{samples:g}",
+                field="control_rate_hz",
+                samples=samples,
+            )
+        duration = self.cycles * period
+        delay = period / 2.0 if self.trigger_delay_s is None else self.trigger_delay_s
+        delay = _finite_float("trigger_delay_s", delay)
+        if not 0.0 <= delay < duration:
+            raise InvalidPlanError(
+                f"trigger_delay_s must be in [0, {duration:g}) s, got {delay:g}",
+                field="trigger_delay_s",
+                value=delay,
+            )
+        set_(self, "trigger_delay_s", delay)
+        start = self.insertion_start_s
+        default_ins = (duration - start) / period
+        ins = default_ins if self.insertion_cycles is None else self.insertion_cycles
+        ins = _positive("insertion_cycles", ins)
+        if start + ins * period > duration * (1.0 + 1e-12):
+            raise InvalidPlanError(
+                f"insertion_cycles={ins:g} would end after the plan ({duration:g} s); at most "
+                f"{default_ins:g}",
+                field="insertion_cycles",
+                value=ins,
+            )
+        set_(self, "insertion_cycles", ins)
+        blend = _finite_float("blend_s", self.blend_s)
+        if blend < 0.0 or 2.0 * blend > self.insertion_end_s - start:
+            raise InvalidPlanError(
+                "blend_s must be >= 0 and at most half the insertion time", field="blend_s"
+            )
+        set_(self, "blend_s", blend)
+        hyst = _finite_float("hysteresis_mm", self.hysteresis_mm)
+        if hyst < 0.0:
+            raise InvalidPlanError("hysteresis_mm must be >= 0", field="hysteresis_mm")
+        set_(self, "hysteresis_mm", hyst)
+        ratio = _finite_float("skin_heartbeat_fraction", self.skin_heartbeat_fraction)
+        if not 0.0 <= ratio <= 1.0:
+            raise InvalidPlanError(
+                "skin_heartbeat_fraction must be in [0, 1]", field="skin_heartbeat_fraction"
+            )
+        set_(self, "skin_heartbeat_fraction", ratio)
+        ik_rate = _positive("ik_rate_hz", self.ik_rate_hz)
+        if ik_rate > rate:
+            raise InvalidPlanError("ik_rate_hz must not exceed control_rate_hz", field="ik_rate_hz")
+        set_(self, "ik_rate_hz", ik_rate)
+        for name in ("joint_acceleration_limit_rad_s2", "carriage_acceleration_limit_m_s2"):
+            set_(self, name, _positive(name, getattr(self, name)))
+        if self.q_seed is not None:
+            q = np.array(self.q_seed, dtype=float)
+            if q.shape != (7,) or not np.all(np.isfinite(q)):
+                raise InvalidPlanError("q_seed must be 7 finite numbers", field="q_seed")
+            q.setflags(write=False)
+            set_(self, "q_seed", q)
+        if self.T_robot_ct is not None:
+            set_(self, "T_robot_ct", check_transform("T_robot_ct", self.T_robot_ct))
+        if self.points_ct is not None:
+            check_points(self.points_ct, what="points_ct")
+        if not isinstance(self.name, str) or not self.name:
+            raise InvalidPlanError("name must be a non-empty string", field="name")
+
+    # --- derived timing -------------------------------------------------------------------
+
+    @property
+    def period_s(self) -> float:
+        """T = t_robot, the breathing period [s]."""
+        return float(self.breathing.period_s)
+
+    @property
+    def duration_s(self) -> float:
+        """n T, the length of the plan [s]."""
+        return self.cycles * self.period_s
+
+    @property
+    def n_samples(self) -> int:
+        """Number of control samples, both ends included: n T rate + 1."""
+        return int(round(self.duration_s * self.control_rate_hz)) + 1
+
+    @property
+    def delay_samples(self) -> int:
+        """k of the delay module z^-k: round(T' * rate)."""
+        return int(round(self.trigger_delay_s * self.control_rate_hz))
+
+    @property
+    def insertion_start_s(self) -> float:
+        """The instant the needle starts: k / rate (T' on the sample grid) [s]."""
+        return self.delay_samples / self.control_rate_hz
+
+    @property
+    def insertion_end_s(self) -> float:
+        """The instant the tip reaches the focus [s] (n T by default)."""
+        return min(self.insertion_start_s + self.insertion_cycles * self.period_s, self.duration_s)
+
+    @property
+    def t_phys_offset_s(self) -> float:
+        """Physiology time of t_plan = 0: the end of inhalation (T/2 for phase 0) [s].
+
+        The Lujan fraction peaks where pi t / T - phi = pi / 2, i.e. t = T (1/2 + phi / pi);
+        the offset is reduced into [0, T).
+        """
+        phase = float(getattr(self.breathing, "phase_rad", 0.0))
+        return float(np.mod(self.period_s * (0.5 + phase / np.pi), self.period_s))
+
+    # --- helpers --------------------------------------------------------------------------
+
+    def physiology(self) -> Physiology:
+        """The motion model of M2 and the focus (robot frame, physiology time)."""
+        kwargs: dict[str, Any] = {
+            "breathing": self.breathing,
+            "heartbeat": self.heartbeat,
+            "hysteresis_mm": self.hysteresis_mm,
+            "skin_heartbeat_fraction": self.skin_heartbeat_fraction,
+        }
+        return Physiology(self.points, **kwargs)
+
+    def replace(self, **changes: Any) -> PlanSpec:
+        """A copy with some fields changed, validated again.
+
+        A ``trigger_delay_s`` / ``insertion_cycles`` left at its default (None on
+        construction) follows the new breathing period / cycles / rate; an explicit value is
+        kept unless changed too.
+        """
+        if self._delay_is_default and "trigger_delay_s" not in changes:
+            changes["trigger_delay_s"] = None
+        if self._insertion_is_default and "insertion_cycles" not in changes:
+            changes["insertion_cycles"] = None
+        return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def scenario(cls, name: str, /, **overrides: Any) -> PlanSpec:
+        """A built-in scenario: ``"paper"`` or ``"clinical"`` (see ``planning.scenarios``)."""
+        from ppsr_core.planning.scenarios import scenario
+
+        return scenario(name, **overrides)
+
+
+_UNIT_SCALE = {"m": 1.0, "mm": 1e-3}
+
+
+def plan_spec_from_ct(
+    points_ct: MotionPoints,
+    *,
+    T_robot_ct: np.ndarray | None = None,
+    registration: Registration | None = None,
+    joint_positions_rad: np.ndarray | None = None,
+    units: str = "m",
+    robot: Any = None,
+    **spec_kwargs: Any,
+) -> PlanSpec:
+    """A PlanSpec from the two CT scans: points in CT coordinates mapped into the robot frame.
+
+    Give exactly one of ``T_robot_ct`` or ``registration``. With a registration the transform
+    is ``registration.T_robot_ct(robot.T_robot_marker(q))`` at the encoder reading
+    ``joint_positions_rad`` (6 arm joints, or 7 with the carriage last; default the robot's
+    ``q_home``), and the plan reports the predicted TRE at the focus.
+
+    Args:
+        points_ct: M2 and focus at end of expiration / inhalation in CT coordinates.
+        T_robot_ct: CT -> robot transform, shape (4, 4), translation in metres.
+        registration: A CT-marker registration (``ppsr_core.registration.Registration``).
+        joint_positions_rad: Joint reading at the time of the scan, shape (6,) or (7,).
+        units: Unit of ``points_ct``: ``"m"`` or ``"mm"`` (output always metres).
+        robot: The PPSRRobot for T_robot_marker (default robot if None).
+        **spec_kwargs: Further PlanSpec fields (breathing, cycles, standoff_m, ...).
+
+    Raises:
+        InvalidInputError: Unknown unit, both or neither transform source, bad shapes.
+    """
+    if units not in _UNIT_SCALE:
+        raise InvalidInputError(f"units must be 'm' or 'mm', got {units!r}", units=units)
+    check_points(points_ct, what="points_ct")
+    scale = _UNIT_SCALE[units]
+    pts_ct_m = MotionPoints(
+        **{f: np.asarray(getattr(points_ct, f), dtype=float) * scale for f in POINT_FIELDS}
+    )
+    if (T_robot_ct is None) == (registration is None):
+        raise InvalidInputError("give exactly one of T_robot_ct or registration")
+    if registration is not None:
+        if robot is None:
+            from ppsr_core.robot import default_robot
+
+            robot = default_robot()
+        if joint_positions_rad is None:
+            q = np.array(robot.q_home, dtype=float)
+        else:
+            try:
+                q = np.array(joint_positions_rad, dtype=float).reshape(-1)
+            except (TypeError, ValueError):
+                raise InvalidInputError("joint_positions_rad must be numbers") from None
+            if q.shape == (6,):
+                q = np.append(q, 0.0)
+            if q.shape != (7,) or not np.all(np.isfinite(q)):
+                raise InvalidInputError("joint_positions_rad must be 6 or 7 finite numbers")
+        T = registration.T_robot_ct(robot.T_robot_marker(q))
+    else:
+        if joint_positions_rad is not None:
+            raise InvalidInputError("joint_positions_rad only applies with a registration")
+        T = T_robot_ct
+    T = check_transform("T_robot_ct", T)
+    return PlanSpec(
+        points=transform_points(T, pts_ct_m),
+        points_ct=pts_ct_m,
+        T_robot_ct=T,
+        registration=registration,
+        **spec_kwargs,
+    )
