@@ -182,7 +182,15 @@ class ViewerRuntime:
     # --- hardening ---------------------------------------------------------------------------
 
     def _harden(self, server: viser.ViserServer) -> None:
-        server.gui.configure_theme(show_share_button=False, show_logo=False)
+        # Later theme calls (the dashboard's own) keep the share button hidden.
+        configure_theme = server.gui.configure_theme
+
+        def configure_theme_without_share(**kwargs: Any) -> None:
+            kwargs["show_share_button"] = False
+            configure_theme(**kwargs)
+
+        server.gui.configure_theme = configure_theme_without_share  # type: ignore[method-assign]
+        server.gui.configure_theme(show_logo=False)
 
         def refuse_share_url(verbose: bool = True) -> None:
             with self._counter_lock:

@@ -259,6 +259,27 @@ def test_share_request_reaching_viser_never_opens_a_tunnel(runtime):
     assert runtime.server._share_tunnel is None
 
 
+def test_later_theme_calls_keep_the_share_button_hidden():
+    with ViewerRuntime() as rt:
+        rt.server.gui.configure_theme(dark_mode=True, show_share_button=True)
+        with connect(
+            rt.ws_url,
+            subprotocols=[PROTOCOL],
+            additional_headers={UPSTREAM_KEY_HEADER: rt.upstream_key},
+            proxy=None,
+            open_timeout=5,
+        ) as ws:
+            themes = []
+            while not any(m.get("dark_mode") for m in themes):
+                themes += [
+                    m
+                    for m in decode_server_frame(ws.recv(timeout=5))
+                    if m["type"] == "ThemeConfigurationMessage"
+                ]
+    assert themes[-1]["dark_mode"] is True
+    assert all(m["show_share_button"] is False for m in themes)
+
+
 def test_runtime_port_is_the_bound_one_and_loopback_only():
     with pytest.raises(InvalidInputError):
         ViewerRuntime(host="0.0.0.0")
