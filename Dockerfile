@@ -1,0 +1,44 @@
+# ppsr API server image. Multi-stage: the builder installs the project into a venv the same way
+# the Makefile does (`python -m pip install --upgrade pip`, then `pip install .`, without the
+# editable flag and the test extra); the runtime stage copies that venv and ui_assets only.
+#
+#   docker build -t ppsr .
+#   docker run -p 8000:8000 -e PPSR_TOKEN=<a long secret> -v ppsr-data:/data ppsr
+#
+# Binding 0.0.0.0 inside the container needs an explicit PPSR_TOKEN: the server refuses to
+# listen on a non-loopback address with a generated token. (No Docker engine runs on the
+# development machines: this file is kept in step with the Makefile's install steps by hand.)
+
+ARG PYTHON_IMAGE=python:3.11-slim
+
+FROM ${PYTHON_IMAGE} AS builder
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PYTHONDONTWRITEBYTECODE=1
+RUN python -m venv /opt/venv
+ENV PATH=/opt/venv/bin:$PATH
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY ppsr_core ./ppsr_core
+COPY server ./server
+RUN python -m pip install --quiet --upgrade pip \
+    && python -m pip install --quiet .
+
+FROM ${PYTHON_IMAGE} AS runtime
+ENV PATH=/opt/venv/bin:$PATH \
+    PYTHONUNBUFFERED=1 \
+    PYTHONDONTWRITEBYTECODE=1 \
+    PPSR_ASSETS_DIR=/opt/ppsr/ui_assets \
+    PPSR_DATA_DIR=/data \
+    PPSR_PORT=8000
+RUN groupadd --system --gid 10001 ppsr \
+    && useradd --system --uid 10001 --gid ppsr --home-dir /home/ppsr --create-home ppsr \
+    && mkdir -p /data \
+    && chown ppsr:ppsr /data
+COPY --from=builder /opt/venv /opt/venv
+COPY ui_assets /opt/ppsr/ui_assets
+USER ppsr
+WORKDIR /home/ppsr
+VOLUME ["/data"]
+EXPOSE 8000
+HEALTHCHECK --interval=30s --timeout=5s --start-period=20s --retries=3 \
+    CMD ["python", "-c", "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/api/v1/health' % os.environ.get('PPSR_PORT', '8000'), timeout=4)"]
+CMD ["ppsr", "serve", "--host", "0.0.0.0"]
