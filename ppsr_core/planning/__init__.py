@@ -13,6 +13,7 @@ timing, build the desired trajectories of both channels at the control rate:
 
 from ppsr_core.planning.plan import MAX_INTERPOLATION_ERROR_RAD, Plan, build_plan
 from ppsr_core.planning.profile import InsertionRamp, carriage_profile
+from ppsr_core.planning.request import spec_from_request
 from ppsr_core.planning.scenarios import SCENARIOS, clinical_points, paper_points, scenario
 from ppsr_core.planning.spec import PlanSpec, check_transform, plan_spec_from_ct, transform_points
 
@@ -29,5 +30,6 @@ __all__ = [
     "paper_points",
     "plan_spec_from_ct",
     "scenario",
+    "spec_from_request",
     "transform_points",
 ]
