@@ -1,0 +1,198 @@
+"""``ppsr serve``: one-line refusals (port in use, unsafe settings), and the real process:
+start, register, SIGKILL, restart on the same data dir, find the registration again."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from ppsr_core.cli import main
+from ppsr_core.marker import MARKER_BALLS_M
+from server.config import Settings
+
+REPO = Path(__file__).resolve().parents[2]
+_SCRIPT = Path(sys.executable).parent / "ppsr"
+#: The installed console script (what users run), else the same entry point through -c.
+PPSR = (
+    [str(_SCRIPT)]
+    if _SCRIPT.is_file()
+    else [sys.executable, "-c", "import sys; from ppsr_core.cli import main; sys.exit(main())"]
+)
+
+
+def _one_line_error(capsys, argv: list[str]) -> str:
+    code = main(argv)
+    out, err = capsys.readouterr()
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("ppsr serve: error: ") and "Traceback" not in err
+    return lines[0]
+
+
+def test_port_in_use_is_a_one_line_error(capsys, tmp_path: Path) -> None:
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen(1)
+        port = busy.getsockname()[1]
+        line = _one_line_error(
+            capsys, ["serve", "--port", str(port), "--data-dir", str(tmp_path / "d")]
+        )
+    assert f"port {port} on 127.0.0.1 is already in use" in line
+    assert not (tmp_path / "d").exists()  # nothing created when it cannot serve
+
+
+def test_unsafe_or_invalid_settings_are_one_line_errors(
+    capsys, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    for name in Settings.model_fields:
+        monkeypatch.delenv(f"PPSR_{name.upper()}", raising=False)
+    line = _one_line_error(capsys, ["serve", "--host", "0.0.0.0", "--data-dir", str(tmp_path)])
+    assert "non-loopback host '0.0.0.0' needs PPSR_TOKEN" in line
+    line = _one_line_error(capsys, ["serve", "--port", "70000", "--data-dir", str(tmp_path)])
+    assert "port" in line
+    monkeypatch.setenv("PPSR_TOKENS", "alice:tiny")
+    line = _one_line_error(capsys, ["serve", "--data-dir", str(tmp_path)])
+    assert "shorter than 8" in line and "tiny" not in line  # secrets are not echoed
+
+
+def test_unusable_data_dir_is_a_one_line_error(capsys, tmp_path: Path) -> None:
+    bad = tmp_path / "d"
+    bad.mkdir()
+    (bad / "ppsr.sqlite3").write_bytes(b"not sqlite at all" * 64)
+    line = _one_line_error(capsys, ["serve", "--port", "0", "--data-dir", str(bad)])
+    assert "not a usable ppsr store" in line
+
+
+# --- the real process -----------------------------------------------------------------------
+
+
+class Served:
+    """A ``ppsr serve --port 0`` subprocess; ``url`` and ``token`` parsed from its stdout."""
+
+    def __init__(self, data_dir: Path, token: str | None) -> None:
+        env = {k: v for k, v in os.environ.items() if not k.startswith("PPSR_")}
+        if "PPSR_ASSETS_DIR" in os.environ:
+            env["PPSR_ASSETS_DIR"] = os.environ["PPSR_ASSETS_DIR"]
+        if token is not None:
+            env["PPSR_TOKEN"] = token
+        env["PYTHONUNBUFFERED"] = "1"
+        self.proc = subprocess.Popen(
+            [*PPSR, "serve", "--port", "0", "--data-dir", str(data_dir), "--log-level", "warning"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+            cwd=REPO,
+        )
+        self.token = token
+        self.url = ""
+        assert self.proc.stdout is not None
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not (self.url and self.token):
+            line = self.proc.stdout.readline()
+            if not line:
+                raise AssertionError(f"ppsr serve exited: {self.proc.stderr.read()}")
+            if m := re.search(r"API docs at (http://127\.0\.0\.1:\d+)/docs", line):
+                self.url = m.group(1)
+            if m := re.search(r"access token \(operator\): (\S+)", line):
+                self.token = m.group(1)
+        self._wait_healthy(deadline)
+
+    def _wait_healthy(self, deadline: float) -> None:
+        while time.monotonic() < deadline:
+            try:
+                status, body = self.request("GET", "/api/v1/health", auth=False)
+                if status == 200 and body["store_ok"]:
+                    return
+            except (urllib.error.URLError, ConnectionError):
+                time.sleep(0.05)
+        raise AssertionError("the server never became healthy")
+
+    def request(self, method: str, path: str, doc=None, auth: bool = True):
+        data = None if doc is None else json.dumps(doc).encode()
+        req = urllib.request.Request(self.url + path, data=data, method=method)
+        req.add_header("Content-Type", "application/json")
+        if auth:
+            req.add_header("Authorization", f"Bearer {self.token}")
+        try:
+            with urllib.request.urlopen(req, timeout=30) as resp:
+                return resp.status, json.loads(resp.read())
+        except urllib.error.HTTPError as exc:
+            return exc.code, json.loads(exc.read())
+
+    def kill(self) -> None:
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(timeout=10)
+        for stream in (self.proc.stdout, self.proc.stderr):
+            if stream is not None:
+                stream.close()
+
+
+def test_serve_register_kill_restart_keeps_the_registration(tmp_path: Path) -> None:
+    data_dir = tmp_path / "data"
+    balls_ct = MARKER_BALLS_M @ Rotation.from_rotvec([0.3, -0.2, 0.9]).as_matrix().T + [0.1, 0, 0.2]
+    first = Served(data_dir, token="e2e-operator-token-123456")
+    try:
+        status, _ = first.request("GET", "/api/v1/audit", auth=False)
+        assert status == 401
+        status, reg = first.request(
+            "POST", "/api/v1/registrations", {"fiducials_ct": balls_ct.tolist()}
+        )
+        assert status == 201, reg
+        assert reg["fre_mm"] < 1e-6
+    finally:
+        first.kill()  # no graceful shutdown: SIGKILL
+    assert first.proc.returncode == -signal.SIGKILL
+
+    second = Served(data_dir, token=None)  # this time the token is generated and printed
+    try:
+        assert second.token and second.token != "e2e-operator-token-123456"
+        status, again = second.request("GET", f"/api/v1/registrations/{reg['id']}")
+        assert status == 200 and again == reg
+        status, audit = second.request("GET", "/api/v1/audit")
+        actions = [e["action"] for e in audit["items"]]
+        assert actions == ["server.start", "registration.create", "server.start"]
+        assert audit["items"][1]["actor"] == "operator"
+        np.testing.assert_allclose(again["T_robot_ct"], reg["T_robot_ct"], atol=0)
+    finally:
+        second.kill()
+
+
+# --- the container recipe (no Docker engine here: check what it promises) -------------------
+
+
+def test_dockerfile_installs_like_the_makefile_and_runs_safely() -> None:
+    dockerfile = (REPO / "Dockerfile").read_text()
+    makefile = (REPO / "Makefile").read_text()
+    # same two pip steps as the Makefile (which adds -e and the test extra for development)
+    assert "$(BIN)/python -m pip install --quiet --upgrade pip" in makefile
+    assert "python -m pip install --quiet --upgrade pip" in dockerfile
+    assert re.search(r"\$\(BIN\)/python -m pip install --quiet -e '\.\[test\]'", makefile)
+    assert re.search(r"python -m pip install --quiet \.\s*$", dockerfile, re.M)
+    stages = re.findall(r"^FROM .+$", dockerfile, re.M)
+    assert len(stages) == 2 and " AS builder" in stages[0]
+    assert "COPY --from=builder /opt/venv /opt/venv" in dockerfile
+    assert "PPSR_ASSETS_DIR=/opt/ppsr/ui_assets" in dockerfile
+    assert "COPY ui_assets /opt/ppsr/ui_assets" in dockerfile
+    users = re.findall(r"^USER (\S+)", dockerfile, re.M)
+    assert users and users[-1] not in ("root", "0")
+    assert re.findall(r"^EXPOSE (.+)$", dockerfile, re.M) == ["8000"]
+    assert re.search(r'^VOLUME \["/data"\]', dockerfile, re.M)
+    assert "/api/v1/health" in dockerfile and "urllib.request" in dockerfile
+    assert dockerfile.rstrip().endswith('CMD ["ppsr", "serve", "--host", "0.0.0.0"]')
+    ignored = (REPO / ".dockerignore").read_text().split()
+    assert {".git", ".venv", ".ppsr", "tests"} <= set(ignored)
