@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from ppsr_core.cli import main
 from ppsr_core.marker import MARKER_BALLS_M
+from ppsr_core.registration import predict_tre_mm
 
 ROTATION = Rotation.from_euler("zyx", [40.0, -25.0, 70.0], degrees=True).as_matrix()
 TRANSLATION_M = np.array([0.012, -0.087, 0.341])
@@ -86,3 +89,143 @@ def test_fre_threshold_option_refuses_a_poor_fit(tmp_path, capsys):
     assert_one_line_error(code, out, err, "threshold 0.050 mm")
     code, out, err = run_cli(capsys, path, "--json", "--fre-threshold-mm", "nan")
     assert_one_line_error(code, out, err, "fre_threshold_mm")
+
+
+# --- successful runs (need the robot model) ---------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def robot():
+    from ppsr_core.robot import default_robot
+
+    return default_robot()
+
+
+def q_encoders(robot) -> np.ndarray:
+    """A reading near home, different from it, within the limits. Shape: (7,)."""
+    q = np.array(robot.q_home, dtype=float)
+    q[:6] += [0.1, -0.05, 0.08, 0.2, -0.15, 0.3]
+    q[6] = 0.5 * robot.stroke_m
+    return np.clip(q, robot.lower, robot.upper)
+
+
+def test_json_output_places_the_ct_in_the_robot_frame(tmp_path, capsys, robot):
+    q = q_encoders(robot)
+    targets_ct_m = np.array([[0.03, -0.05, 0.45], [0.0, 0.0, 0.3]])
+    doc = {
+        "fiducials_ct": (balls_ct_m() * 1e3).tolist(),
+        "units": "mm",
+        "joint_positions_rad": q.tolist(),
+        "targets_ct": (targets_ct_m * 1e3).tolist(),
+    }
+    code, out, err = run_cli(capsys, write(tmp_path, doc), "--json", "--fle-mm", "0.3")
+
+    assert (code, err) == (0, "")
+    res = json.loads(out)
+    T_marker_ct = np.array(res["T_marker_ct"])
+    T_robot_ct = np.array(res["T_robot_ct"])
+    T_ct_marker = np.eye(4)
+    T_ct_marker[:3, :3], T_ct_marker[:3, 3] = ROTATION, TRANSLATION_M
+    np.testing.assert_allclose(T_marker_ct, np.linalg.inv(T_ct_marker), atol=1e-9)
+    np.testing.assert_allclose(T_robot_ct, robot.T_robot_marker(q) @ T_marker_ct, atol=1e-12)
+    # Independent check through the URDF's ball frames: CT balls land on the robot's balls.
+    order = res["matched_order"]
+    assert order == np.argsort(PERM).tolist()
+    balls_robot = balls_ct_m()[order] @ T_robot_ct[:3, :3].T + T_robot_ct[:3, 3]
+    np.testing.assert_allclose(balls_robot, robot.marker_balls_robot(q), atol=1e-9)
+    assert res["fre_mm"] < 1e-6 and len(res["residuals_mm"]) == 4
+    assert res["fle_mm"] == 0.3 and res["fre_threshold_mm"] == 1.0
+    np.testing.assert_allclose(res["joint_positions_rad"], q)
+    assert res["joint_positions_source"] == "input"
+    np.testing.assert_allclose(res["targets_ct"], targets_ct_m, atol=1e-15)
+    np.testing.assert_allclose(
+        res["targets_robot"], targets_ct_m @ T_robot_ct[:3, :3].T + T_robot_ct[:3, 3], atol=1e-12
+    )
+    expected_tre = predict_tre_mm(
+        MARKER_BALLS_M, targets_ct_m @ T_marker_ct[:3, :3].T + T_marker_ct[:3, 3], 0.3
+    )
+    np.testing.assert_allclose(res["tre_mm"], expected_tre, rtol=1e-9)
+    assert min(res["tre_mm"]) > 0.3 / 2  # never below FLE / sqrt(N)
+
+
+def test_defaults_to_home_position_and_says_so(tmp_path, capsys, robot):
+    code, out, err = run_cli(capsys, write(tmp_path, {"fiducials_ct": balls_ct_m().tolist()}),
+                             "--json")  # fmt: skip
+    assert (code, err) == (0, "")
+    res = json.loads(out)
+    np.testing.assert_allclose(res["joint_positions_rad"], robot.q_home)
+    assert res["joint_positions_source"] == "q_home"
+    np.testing.assert_allclose(
+        res["T_robot_ct"], robot.T_robot_marker(robot.q_home) @ np.array(res["T_marker_ct"])
+    )
+    assert "tre_mm" not in res
+
+
+def test_six_arm_joints_are_accepted_and_the_carriage_does_not_move_the_marker(
+    tmp_path, capsys, robot
+):
+    q = q_encoders(robot)
+    results = []
+    for joints in (q[:6].tolist(), [*q[:6], 0.0], [*q[:6], robot.stroke_m]):
+        doc = {"fiducials_ct": balls_ct_m().tolist(), "joint_positions_rad": list(joints)}
+        code, out, _ = run_cli(capsys, write(tmp_path, doc), "--json")
+        assert code == 0
+        results.append(json.loads(out))
+    assert results[0]["joint_positions_rad"] == [*q[:6], 0.0]
+    for res in results[1:]:
+        np.testing.assert_allclose(res["T_robot_ct"], results[0]["T_robot_ct"], atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("joints", "fragment"),
+    [
+        ([0.0] * 5, "6 arm joint angles"),
+        ([[0.0] * 6], "6 arm joint angles"),
+        ([0, 0, 0, 0, 0, True], "numbers"),
+        ("home", "must be a list"),
+        ([0, 0, 0, 0, 0, 0, -0.01], "outside its limits"),
+        ([10.0, 0, 0, 0, 0, 0], "shoulder_pan_joint"),
+    ],
+)
+def test_bad_joint_positions_exit_2(tmp_path, capsys, robot, joints, fragment):
+    doc = {"fiducials_ct": balls_ct_m().tolist(), "joint_positions_rad": joints}
+    assert_one_line_error(*run_cli(capsys, write(tmp_path, doc), "--json"), fragment)
+
+
+@pytest.mark.parametrize("targets", [[], [[0, 0]], [[0, 0, "x"]], {"x": 1}])
+def test_bad_targets_exit_2(tmp_path, capsys, robot, targets):
+    doc = {"fiducials_ct": balls_ct_m().tolist(), "targets_ct": targets}
+    assert_one_line_error(*run_cli(capsys, write(tmp_path, doc), "--json"), "targets_ct")
+
+
+def test_readable_summary(tmp_path, capsys, robot):
+    doc = {"fiducials_ct": balls_ct_m().tolist(), "targets_ct": [0.0, 0.0, 0.3]}
+    code, out, err = run_cli(capsys, write(tmp_path, doc))
+    assert (code, err) == (0, "")
+    assert "FRE 0.000 mm (threshold 1.000 mm)" in out
+    assert "matched order" in out and str(np.argsort(PERM).tolist()) in out
+    assert "T_robot_ct [m]" in out and "home position" in out
+    assert "TRE" in out
+    with pytest.raises(json.JSONDecodeError):
+        json.loads(out)
+
+
+def test_subprocess_exit_codes_and_streams(tmp_path, robot):
+    good = write(tmp_path, {"fiducials_ct": balls_ct_m().tolist()}, "good.json")
+    bad = write(tmp_path, {"fiducials_ct": balls_ct_m().tolist(), "extra": 1}, "bad.json")
+    # The installed console script (pyproject [project.scripts]), next to the interpreter.
+    script = Path(sys.executable).parent / "ppsr"
+    assert script.exists(), "the project is not installed (pip install -e .)"
+    cmd = [str(script), "register"]
+
+    ok = subprocess.run([*cmd, good, "--json"], capture_output=True, text=True, timeout=120)
+    assert ok.returncode == 0, ok.stderr
+    assert ok.stderr == ""
+    res = json.loads(ok.stdout)
+    assert np.array(res["T_robot_ct"]).shape == (4, 4)
+    assert ok.stdout.count("\n") == 1  # one JSON object on one line
+
+    ko = subprocess.run([*cmd, bad, "--json"], capture_output=True, text=True, timeout=120)
+    assert ko.returncode == 2
+    assert ko.stdout == ""
+    assert ko.stderr.count("\n") == 1 and "unknown key(s) 'extra'" in ko.stderr
