@@ -6,6 +6,10 @@ Re-exports the public names of the submodules:
 - :mod:`.irregular`: :class:`IrregularBreathing` (seeded cycle-to-cycle variation, drift).
 - :mod:`.heartbeat`: :class:`HeartbeatModel` (human 70 bpm / pig 96 bpm presets).
 - :mod:`.motion`: :class:`MotionPoints`, :class:`Physiology`.
+- :mod:`.sensor`: :class:`LaserSensor`, :class:`SensorTrace`.
+- :mod:`.quality`: :class:`SignalQualityMonitor`, :class:`SignalQuality`,
+  :class:`QualityStatus` (figures a safety interlock checks).
+- :mod:`.peaks`: :func:`detect_peaks` (offline), :class:`PeakDetector` (online), :class:`PeakEvent`.
 
 Times in seconds, positions in metres; every function is vectorised over ``t``.
 """
@@ -14,12 +18,23 @@ from ppsr_core.physiology.breathing import Breathing, BreathingModel
 from ppsr_core.physiology.heartbeat import HeartbeatModel
 from ppsr_core.physiology.irregular import IrregularBreathing
 from ppsr_core.physiology.motion import MotionPoints, Physiology
+from ppsr_core.physiology.peaks import PeakDetector, PeakEvent, detect_peaks
+from ppsr_core.physiology.quality import QualityStatus, SignalQuality, SignalQualityMonitor
+from ppsr_core.physiology.sensor import LaserSensor, SensorTrace
 
 __all__ = [
     "Breathing",
     "BreathingModel",
     "HeartbeatModel",
     "IrregularBreathing",
+    "LaserSensor",
     "MotionPoints",
+    "PeakDetector",
+    "PeakEvent",
     "Physiology",
+    "QualityStatus",
+    "SensorTrace",
+    "SignalQuality",
+    "SignalQualityMonitor",
+    "detect_peaks",
 ]
