@@ -7,6 +7,8 @@ Public names:
 * :func:`mount_viewer` / :class:`ViewerProxy` -- the ``/viewer/`` routes on the FastAPI app
   (token cookie, Origin check, websocket relay without share requests).
 * :func:`fixed_token_check` -- a constant-time :data:`TokenCheck` for one token.
+* :class:`SupervisionScene` / :class:`SceneFrame` -- the named 3D nodes and their per-frame
+  update (node names documented in :mod:`server.viewer.scene`).
 """
 
 from .proxy import (
@@ -19,12 +21,15 @@ from .proxy import (
     mount_viewer,
 )
 from .runtime import UPSTREAM_KEY_HEADER, ViewerRuntime, ViewerStateError
+from .scene import SceneFrame, SupervisionScene
 
 __all__ = [
     "BLOCKED_CLIENT_MESSAGES",
     "DEFAULT_COOKIE_NAME",
     "UPSTREAM_KEY_HEADER",
     "ProxyStats",
+    "SceneFrame",
+    "SupervisionScene",
     "TokenCheck",
     "ViewerProxy",
     "ViewerRuntime",

@@ -1,0 +1,705 @@
+"""The 3D supervision scene: robot, needle, marker M, patient motion, CT points and paths.
+
+All coordinates are in the robot frame O_R (URDF root ``world``, Viser's world, +z up), in
+metres; labels show millimetres. Node names are stable (tests and the GUI look them up in
+:attr:`SupervisionScene.nodes`):
+
+==================================  =========================================================
+``/ppsr/robot/<link>``              frame per URDF link with a visual, posed by pinocchio FK
+                                    (``base_link`` ... ``wrist_3_link``, ``actuator_housing``,
+                                    ``needle_carriage``, ``marker``); its meshes are children
+                                    ``/ppsr/robot/<link>/visual_<i>`` at the URDF visual origin
+``/ppsr/robot/marker/label``        "marker M"
+``/ppsr/robot/marker/ball_<k>``     k = 1..4, spheres at the marker balls (children of the
+                                    marker link, local offsets from FK: rigidly attached)
+``/ppsr/needle/shaft``              exposed needle: guide exit -> tip (colour by workphase)
+``/ppsr/needle/aim``                faint line along the needle axis over the full stroke
+``/ppsr/needle/tip``                tip sphere (the frame's actual tip); label ``.../label``
+                                    "tip · d mm to focus"
+``/ppsr/patient/skin_marker``       M2 (moving); label ``.../label``
+``/ppsr/patient/focus``             the focus (moving); label ``.../label``
+``/ppsr/patient/skin_marker/skin``  translucent skin patch through M2 (child of M2: it rises
+                                    and falls with breathing; oriented by :meth:`set_plan`)
+``/ppsr/ct/<point>``                static CT positions: ``skin_marker_expiration``,
+                                    ``skin_marker_inhalation``, ``focus_expiration``,
+                                    ``focus_inhalation`` (after :meth:`set_plan`); labels
+                                    ``/ppsr/ct/<point>/label``
+``/ppsr/paths/planned``             planned tip path (:meth:`set_plan`)
+``/ppsr/paths/learned``             learned tip path (:meth:`set_learned_path`)
+``/ppsr/paths/trail``               actual tip trail, at most ``trail_max_points`` points
+``/ppsr/floor``                     floor grid at z = 0 (0.1 m cells)
+==================================  =========================================================
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import xml.etree.ElementTree as ET
+from collections import deque
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+from typing import TYPE_CHECKING, Any, Protocol
+
+import numpy as np
+import pinocchio as pin
+import trimesh
+
+from ppsr_core.errors import InvalidInputError
+from ppsr_core.marker import BALL_FRAME_NAMES, BALL_RADIUS_M
+
+if TYPE_CHECKING:
+    import viser
+
+__all__ = [
+    "CT_POINT_NAMES",
+    "SceneFrame",
+    "SupervisionScene",
+    "ball_node_name",
+    "link_node_name",
+]
+
+ROOT = "/ppsr"
+SKIN_NODE = f"{ROOT}/patient/skin_marker/skin"
+#: Names of the four CT points (attributes of ``MotionPoints``), also their node suffixes.
+CT_POINT_NAMES: tuple[str, ...] = (
+    "skin_marker_expiration",
+    "skin_marker_inhalation",
+    "focus_expiration",
+    "focus_inhalation",
+)
+_CT_LABELS = {
+    "skin_marker_expiration": "M2 CT end-exp",
+    "skin_marker_inhalation": "M2 CT end-insp",
+    "focus_expiration": "focus CT end-exp",
+    "focus_inhalation": "focus CT end-insp",
+}
+_TIP_FRAME = "needle_tip"
+_GUIDE_FRAME = "needle_guide"
+_MARKER_LINK = "marker"
+_MAX_PATH_POINTS = 2000
+
+# Colours (RGB 0-255).
+_C_TIP = (230, 30, 30)
+_C_SKIN_MARKER = (255, 150, 20)
+_C_FOCUS = (170, 20, 90)
+_C_SKIN = (235, 185, 160)
+_C_CT = (120, 120, 120)
+_C_BALL = (235, 235, 240)
+_C_PLANNED = (30, 170, 60)
+_C_LEARNED = (40, 110, 230)
+_C_TRAIL = (250, 200, 0)
+_C_AIM = (200, 200, 200)
+_NEEDLE_COLOURS = {
+    "inserting": (230, 30, 30),
+    "insertion": (230, 30, 30),
+    "puncture": (230, 30, 30),
+    "retracting": (240, 140, 20),
+    "aborted": (240, 140, 20),
+    "fault": (240, 140, 20),
+}
+_C_NEEDLE = (90, 90, 100)
+
+
+def link_node_name(link: str) -> str:
+    """Scene node name of a robot link frame, ``/ppsr/robot/<link>``."""
+    return f"{ROOT}/robot/{link}"
+
+
+def ball_node_name(k: int) -> str:
+    """Scene node name of marker ball ``k`` (1..4), ``/ppsr/robot/marker/ball_<k>``."""
+    return f"{link_node_name(_MARKER_LINK)}/ball_{k}"
+
+
+class _HasModel(Protocol):
+    model: pin.Model
+
+
+def _vec(name: str, value: Any, n: int) -> np.ndarray:
+    try:
+        arr = np.array(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"{name} must be {n} numbers", field=name) from None
+    if arr.shape != (n,):
+        raise InvalidInputError(
+            f"{name} must have shape ({n},), got {np.shape(value)}", field=name, shape=arr.shape
+        )
+    if not np.all(np.isfinite(arr)):
+        raise InvalidInputError(f"{name} must be finite", field=name)
+    arr.setflags(write=False)
+    return arr
+
+
+def _points(name: str, value: Any) -> np.ndarray:
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"{name} must be an (N, 3) array", field=name) from None
+    if arr.ndim != 2 or arr.shape[1] != 3 or arr.shape[0] < 2:
+        raise InvalidInputError(
+            f"{name} must have shape (N, 3) with N >= 2, got {arr.shape}", field=name
+        )
+    if not np.all(np.isfinite(arr)):
+        raise InvalidInputError(f"{name} must be finite", field=name)
+    return arr
+
+
+@dataclass(frozen=True)
+class SceneFrame:
+    """One snapshot of the supervised system, as the scene draws it.
+
+    Args:
+        t_s: Time of the snapshot [s].
+        q: Joint positions, shape (7,): 6 arm joints [rad] + carriage [m].
+        tip: Actual needle tip, shape (3,) [m], robot frame.
+        skin_marker: Skin marker M2 now, shape (3,) [m], robot frame.
+        focus: Focus (lesion) now, shape (3,) [m], robot frame.
+        workphase: Name of the current workphase (``"idle"``, ``"learning"``, ``"inserting"``,
+            ...); colours the needle.
+        errors: Named errors to show, e.g. ``{"tip_error_mm": 0.4}`` (units in the names).
+
+    Arrays are stored as read-only copies; ``errors`` as a read-only mapping.
+
+    Raises:
+        InvalidInputError: Wrong shape or a non-finite value.
+    """
+
+    t_s: float
+    q: np.ndarray
+    tip: np.ndarray
+    skin_marker: np.ndarray
+    focus: np.ndarray
+    workphase: str = "idle"
+    errors: Mapping[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.t_s, int | float) or not math.isfinite(self.t_s):
+            raise InvalidInputError("t_s must be a finite number", field="t_s")
+        object.__setattr__(self, "t_s", float(self.t_s))
+        object.__setattr__(self, "q", _vec("q", self.q, 7))
+        object.__setattr__(self, "tip", _vec("tip", self.tip, 3))
+        object.__setattr__(self, "skin_marker", _vec("skin_marker", self.skin_marker, 3))
+        object.__setattr__(self, "focus", _vec("focus", self.focus, 3))
+        if not isinstance(self.workphase, str):
+            raise InvalidInputError("workphase must be a string", field="workphase")
+        errors: dict[str, float] = {}
+        for key, value in dict(self.errors).items():
+            if not isinstance(value, int | float) or not math.isfinite(value):
+                raise InvalidInputError(f"errors[{key!r}] must be a finite number", field=key)
+            errors[str(key)] = float(value)
+        object.__setattr__(self, "errors", MappingProxyType(errors))
+
+
+@dataclass(frozen=True)
+class _Visual:
+    link: str
+    T_link_visual: np.ndarray  # (4, 4)
+    kind: str  # "glb" | "mesh" | "box" | "cylinder" | "sphere"
+    path: Path | None
+    scale: tuple[float, float, float]
+    size: tuple[float, ...]
+
+
+def _origin(elem: ET.Element | None) -> np.ndarray:
+    T = np.eye(4)
+    if elem is None:
+        return T
+    xyz = [float(v) for v in elem.get("xyz", "0 0 0").split()]
+    rpy = [float(v) for v in elem.get("rpy", "0 0 0").split()]
+    T[:3, :3] = pin.rpy.rpyToMatrix(*rpy)
+    T[:3, 3] = xyz
+    return T
+
+
+def _read_visuals(urdf: Path) -> list[_Visual]:
+    try:
+        root = ET.parse(urdf).getroot()
+    except (OSError, ET.ParseError) as exc:
+        raise InvalidInputError(f"cannot read URDF {urdf}: {exc}", path=str(urdf)) from None
+    visuals: list[_Visual] = []
+    for link in root.findall("link"):
+        name = link.get("name", "")
+        for visual in link.findall("visual"):
+            geometry = visual.find("geometry")
+            if geometry is None or len(geometry) == 0:
+                continue
+            geom = geometry[0]
+            T = _origin(visual.find("origin"))
+            if geom.tag == "mesh":
+                filename = geom.get("filename", "")
+                if "://" in filename:
+                    raise InvalidInputError(
+                        f"URDF mesh {filename!r}: only relative/absolute file paths are supported",
+                        link=name,
+                    )
+                path = (urdf.parent / filename).resolve()
+                scale = tuple(float(v) for v in geom.get("scale", "1 1 1").split())
+                kind = "glb" if path.suffix.lower() == ".glb" else "mesh"
+                visuals.append(_Visual(name, T, kind, path, scale, ()))  # type: ignore[arg-type]
+            elif geom.tag == "box":
+                size = tuple(float(v) for v in geom.get("size", "0 0 0").split())
+                visuals.append(_Visual(name, T, "box", None, (1.0, 1.0, 1.0), size))
+            elif geom.tag == "cylinder":
+                size = (float(geom.get("radius", "0")), float(geom.get("length", "0")))
+                visuals.append(_Visual(name, T, "cylinder", None, (1.0, 1.0, 1.0), size))
+            elif geom.tag == "sphere":
+                size = (float(geom.get("radius", "0")),)
+                visuals.append(_Visual(name, T, "sphere", None, (1.0, 1.0, 1.0), size))
+            else:
+                raise InvalidInputError(f"unsupported URDF geometry <{geom.tag}>", link=name)
+    return visuals
+
+
+def _wxyz(R: np.ndarray) -> np.ndarray:
+    c = pin.Quaternion(R).coeffs()  # x, y, z, w
+    return np.array([c[3], c[0], c[1], c[2]])
+
+
+def _segments(points: np.ndarray) -> np.ndarray:
+    """(N, 3) polyline -> (N-1, 2, 3) segments, float32."""
+    p = np.asarray(points, dtype=np.float32)
+    return np.stack([p[:-1], p[1:]], axis=1)
+
+
+def _decimate(points: np.ndarray, max_points: int = _MAX_PATH_POINTS) -> np.ndarray:
+    if len(points) <= max_points:
+        return points
+    idx = np.unique(np.linspace(0, len(points) - 1, max_points).round().astype(int))
+    return points[idx]
+
+
+def _rotation_z_to(n: np.ndarray) -> np.ndarray:
+    """A rotation taking +z onto the unit vector ``n``."""
+    z = np.array([0.0, 0.0, 1.0])
+    v = np.cross(z, n)
+    s, c = np.linalg.norm(v), float(np.dot(z, n))
+    if s < 1e-12:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    return pin.exp3(v / s * math.atan2(s, c))
+
+
+def _skin_patch(half_size_m: float = 0.09, n: int = 31, curvature_per_m: float = 2.5):
+    """A gently curved skin patch: z = -k (x^2 + y^2) / 2, apex at the local origin."""
+    u = np.linspace(-half_size_m, half_size_m, n)
+    x, y = np.meshgrid(u, u, indexing="ij")
+    z = -0.5 * curvature_per_m * (x**2 + y**2)
+    vertices = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+    i, j = np.meshgrid(np.arange(n - 1), np.arange(n - 1), indexing="ij")
+    a = (i * n + j).ravel()
+    b, c, d = a + n, a + 1, a + n + 1
+    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([c, b, d], 1)])
+    return vertices, faces
+
+
+class SupervisionScene:
+    """Builds and animates the named scene nodes on a Viser server.
+
+    Args:
+        server: The ``viser.ViserServer`` (from :class:`~server.viewer.runtime.ViewerRuntime`).
+        robot: A ``PPSRRobot`` (only ``.model`` is used; the scene keeps its own ``pin.Data``,
+            so it never shares kinematic state with the simulation thread).
+        urdf_path: URDF whose visuals are drawn (default ``ppsr_core.assets.urdf_path()``).
+        trail_max_points: Bound on the actual tip trail length (points).
+        trail_min_step_m: A new trail point is kept only when the tip moved this far [m].
+
+    Raises:
+        InvalidInputError: The model lacks a required frame, or bad arguments.
+
+    Thread-safety: :meth:`update`, :meth:`set_plan`, :meth:`set_learned_path` and
+    :meth:`clear_trail` may be called from any thread; they are serialised by a lock.
+    """
+
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        robot: _HasModel,
+        *,
+        urdf_path: Path | str | None = None,
+        trail_max_points: int = 600,
+        trail_min_step_m: float = 0.0005,
+    ) -> None:
+        if isinstance(trail_max_points, bool) or not isinstance(trail_max_points, int):
+            raise InvalidInputError("trail_max_points must be an int")
+        if trail_max_points < 2:
+            raise InvalidInputError("trail_max_points must be >= 2", value=trail_max_points)
+        if not math.isfinite(trail_min_step_m) or trail_min_step_m < 0:
+            raise InvalidInputError("trail_min_step_m must be >= 0", value=trail_min_step_m)
+        if urdf_path is None:
+            from ppsr_core.assets import urdf_path as default_urdf_path
+
+            urdf_path = default_urdf_path()
+        self._server = server
+        self._model: pin.Model = robot.model
+        if self._model.nq != 7:
+            raise InvalidInputError(f"expected a 7-DOF model, got nq={self._model.nq}")
+        self._data = self._model.createData()
+        self._lock = threading.Lock()
+        self._nodes: dict[str, Any] = {}
+        self._visuals = _read_visuals(Path(urdf_path))
+        self._links = list(dict.fromkeys(v.link for v in self._visuals))
+        self._link_fids = {link: self._frame_id(link) for link in self._links}
+        # Links fixed to the universe (the base) never move: posed once, skipped in update().
+        self._moving_link_fids = {
+            link: fid
+            for link, fid in self._link_fids.items()
+            if self._model.frames[fid].parentJoint != 0
+        }
+        self._last_q: np.ndarray | None = None
+        self._tip_fid = self._frame_id(_TIP_FRAME)
+        self._guide_fid = self._frame_id(_GUIDE_FRAME)
+        self._ball_fids = [self._frame_id(n) for n in BALL_FRAME_NAMES]
+        self._stroke_m = float(self._model.upperPositionLimit[6])
+        self._trail: deque[np.ndarray] = deque(maxlen=trail_max_points)
+        self._trail_min_step_m = float(trail_min_step_m)
+        self._label_text: dict[str, str] = {}
+        self._needle_colour: tuple[int, int, int] = _C_NEEDLE
+        self._skin_rotation = np.eye(3)
+        self.last_frame: SceneFrame | None = None
+        self._build()
+        q0 = pin.neutral(self._model)
+        self._forward(q0)
+        self._pose_robot(self._link_fids)
+        self._aim_camera(self._data.oMf[self._tip_fid].translation.copy(), None)
+
+    # --- public ------------------------------------------------------------------------------
+
+    @property
+    def nodes(self) -> Mapping[str, Any]:
+        """Read-only mapping: node name -> Viser scene handle."""
+        return MappingProxyType(self._nodes)
+
+    @property
+    def links(self) -> tuple[str, ...]:
+        """Links with a visual, in URDF order (each has a node :func:`link_node_name`)."""
+        return tuple(self._links)
+
+    @property
+    def trail_points(self) -> np.ndarray:
+        """Copy of the actual tip trail, shape (M, 3) [m], M <= ``trail_max_points``."""
+        with self._lock:
+            return np.array(self._trail, dtype=np.float64).reshape(-1, 3)
+
+    def update(self, frame: SceneFrame) -> None:
+        """Pose everything that moves from ``frame``, in one ``server.atomic()`` batch.
+
+        Raises:
+            InvalidInputError: ``frame`` is not a :class:`SceneFrame`.
+        """
+        if not isinstance(frame, SceneFrame):
+            raise InvalidInputError("update() takes a SceneFrame")
+        with self._lock, self._server.atomic():
+            self._forward(frame.q)
+            if self._last_q is None or not np.array_equal(frame.q, self._last_q):
+                self._pose_robot(self._moving_link_fids)
+                self._last_q = frame.q
+            guide = self._data.oMf[self._guide_fid]
+            guide_origin = guide.translation
+            axis = guide.rotation[:, 2]
+            n = self._nodes
+            n[f"{ROOT}/needle/shaft"].points = _segments(np.stack([guide_origin, frame.tip]))
+            n[f"{ROOT}/needle/aim"].points = _segments(
+                np.stack([guide_origin, guide_origin + self._stroke_m * axis])
+            )
+            colour = _NEEDLE_COLOURS.get(frame.workphase.lower(), _C_NEEDLE)
+            if colour != self._needle_colour:
+                n[f"{ROOT}/needle/shaft"].colors = np.array(colour, dtype=np.uint8)
+                self._needle_colour = colour
+            n[f"{ROOT}/needle/tip"].position = frame.tip
+            n[f"{ROOT}/patient/skin_marker"].position = frame.skin_marker
+            n[f"{ROOT}/patient/focus"].position = frame.focus
+
+            distance_mm = 1e3 * float(np.linalg.norm(frame.focus - frame.tip))
+            text = f"tip · {distance_mm:.1f} mm to focus"
+            if "tip_error_mm" in frame.errors:
+                text += f" · error {frame.errors['tip_error_mm']:.2f} mm"
+            self._set_label(f"{ROOT}/needle/tip/label", text)
+
+            if not self._trail or (
+                np.linalg.norm(frame.tip - self._trail[-1]) >= self._trail_min_step_m
+            ):
+                self._trail.append(frame.tip.copy())
+                trail = n[f"{ROOT}/paths/trail"]
+                if len(self._trail) >= 2:
+                    trail.points = _segments(np.array(self._trail))
+                    trail.visible = True
+            self.last_frame = frame
+
+    def set_plan(self, tip_path: Any, points: Any) -> None:
+        """Draw the static parts of a plan: the planned tip path and the four CT positions.
+
+        Also orients the skin patch (its normal along the M2 breathing motion) and aims the
+        initial camera at the puncture site.
+
+        Args:
+            tip_path: Planned tip positions, shape (N, 3) [m] (e.g. ``Plan.tip_d``; decimated
+                to at most 2000 points for display).
+            points: The CT positions (a ``MotionPoints`` or anything with its four attributes
+                ``skin_marker_expiration``, ``skin_marker_inhalation``, ``focus_expiration``,
+                ``focus_inhalation``, each (3,) [m], robot frame).
+
+        Raises:
+            InvalidInputError: Bad shapes or non-finite values.
+        """
+        path = _decimate(_points("tip_path", tip_path))
+        ct = {}
+        for name in CT_POINT_NAMES:
+            if not hasattr(points, name):
+                raise InvalidInputError(f"points lacks {name!r}", field=name)
+            ct[name] = _vec(name, getattr(points, name), 3)
+        motion = ct["skin_marker_inhalation"] - ct["skin_marker_expiration"]
+        amplitude_mm = 1e3 * float(np.linalg.norm(motion))
+        focus_motion_mm = 1e3 * float(
+            np.linalg.norm(ct["focus_inhalation"] - ct["focus_expiration"])
+        )
+        normal = motion / np.linalg.norm(motion) if amplitude_mm > 1e-3 else np.array([0, 0, 1.0])
+        with self._lock, self._server.atomic():
+            n = self._nodes
+            planned = n[f"{ROOT}/paths/planned"]
+            planned.points = _segments(path)
+            planned.visible = True
+            for name, position in ct.items():
+                n[f"{ROOT}/ct/{name}"].position = position
+                n[f"{ROOT}/ct/{name}"].visible = True
+            self._set_label(
+                f"{ROOT}/ct/skin_marker_inhalation/label",
+                f"{_CT_LABELS['skin_marker_inhalation']} (+{amplitude_mm:.1f} mm)",
+            )
+            self._set_label(
+                f"{ROOT}/ct/focus_inhalation/label",
+                f"{_CT_LABELS['focus_inhalation']} (+{focus_motion_mm:.1f} mm)",
+            )
+            self._skin_rotation = _rotation_z_to(normal)
+            n[SKIN_NODE].wxyz = _wxyz(self._skin_rotation)
+            n[f"{ROOT}/patient/skin_marker"].position = ct["skin_marker_expiration"]
+            n[f"{ROOT}/patient/focus"].position = ct["focus_expiration"]
+            site = 0.5 * (ct["skin_marker_expiration"] + ct["focus_expiration"])
+            self._aim_camera(site, normal)
+
+    def set_learned_path(self, tip_path: Any) -> None:
+        """Draw the tip path the ILC has learned so far, shape (N, 3) [m].
+
+        Raises:
+            InvalidInputError: Bad shape or non-finite values.
+        """
+        path = _decimate(_points("tip_path", tip_path))
+        with self._lock, self._server.atomic():
+            learned = self._nodes[f"{ROOT}/paths/learned"]
+            learned.points = _segments(path)
+            learned.visible = True
+
+    def clear_trail(self) -> None:
+        """Forget the actual tip trail (e.g. at the start of a run)."""
+        with self._lock:
+            self._trail.clear()
+            self._nodes[f"{ROOT}/paths/trail"].visible = False
+
+    # --- building ----------------------------------------------------------------------------
+
+    def _frame_id(self, name: str) -> int:
+        # A link name maps to its BODY frame (as PPSRRobot does), else any frame of that name.
+        found = None
+        for i, frame in enumerate(self._model.frames):
+            if frame.name == name and (found is None or frame.type == pin.FrameType.BODY):
+                found = i
+        if found is None:
+            raise InvalidInputError(f"robot model has no frame {name!r}", frame=name)
+        return found
+
+    def _add(self, name: str, handle: Any) -> Any:
+        self._nodes[name] = handle
+        return handle
+
+    def _build(self) -> None:
+        scene = self._server.scene
+        for group in ("", "/robot", "/needle", "/patient", "/ct", "/paths"):
+            self._add(ROOT + group, scene.add_frame(ROOT + group, show_axes=False))
+        self._add(
+            f"{ROOT}/floor",
+            scene.add_grid(
+                f"{ROOT}/floor",
+                width=2.0,
+                height=2.0,
+                cell_size=0.1,
+                section_size=0.5,
+                shadow_opacity=0.1,
+            ),
+        )
+
+        counts: dict[str, int] = {}
+        for link in self._links:
+            self._add(link_node_name(link), scene.add_frame(link_node_name(link), show_axes=False))
+        for visual in self._visuals:
+            i = counts.get(visual.link, 0)
+            counts[visual.link] = i + 1
+            name = f"{link_node_name(visual.link)}/visual_{i}"
+            pose = {
+                "wxyz": _wxyz(visual.T_link_visual[:3, :3]),
+                "position": visual.T_link_visual[:3, 3],
+            }
+            self._add(name, self._add_visual(name, visual, pose))
+        self._add(
+            f"{link_node_name(_MARKER_LINK)}/label",
+            scene.add_label(
+                f"{link_node_name(_MARKER_LINK)}/label",
+                "marker M",
+                position=(0.03, 0.0, 0.06),
+                font_screen_scale=0.8,
+            ),
+        )
+
+        # Balls are rigidly fixed on the marker link: children with constant local offsets.
+        neutral = self._model.createData()
+        pin.framesForwardKinematics(self._model, neutral, pin.neutral(self._model))
+        oMmarker = neutral.oMf[self._frame_id(_MARKER_LINK)]
+        for k, fid in enumerate(self._ball_fids, start=1):
+            name = ball_node_name(k)
+            local = oMmarker.actInv(neutral.oMf[fid]).translation.copy()
+            self._add(
+                name,
+                scene.add_icosphere(
+                    name,
+                    radius=1.08 * BALL_RADIUS_M,
+                    color=_C_BALL,
+                    subdivisions=2,
+                    position=local,
+                ),
+            )
+
+        self._add(
+            f"{ROOT}/needle/shaft",
+            scene.add_line_segments(
+                f"{ROOT}/needle/shaft", np.zeros((1, 2, 3)), _C_NEEDLE, thickness=0.0016
+            ),
+        )
+        self._add(
+            f"{ROOT}/needle/aim",
+            scene.add_line_segments(
+                f"{ROOT}/needle/aim", np.zeros((1, 2, 3)), _C_AIM, thickness=0.0006
+            ),
+        )
+        self._add(
+            f"{ROOT}/needle/tip",
+            scene.add_icosphere(f"{ROOT}/needle/tip", radius=0.0025, color=_C_TIP, subdivisions=2),
+        )
+        self._add_label(f"{ROOT}/needle/tip/label", "tip", (0.004, 0.0, 0.004))
+
+        self._add(
+            f"{ROOT}/patient/skin_marker",
+            scene.add_icosphere(
+                f"{ROOT}/patient/skin_marker", radius=0.004, color=_C_SKIN_MARKER, subdivisions=2
+            ),
+        )
+        self._add_label(f"{ROOT}/patient/skin_marker/label", "skin marker M2", (0.006, 0, 0.006))
+        self._add(
+            f"{ROOT}/patient/focus",
+            scene.add_icosphere(
+                f"{ROOT}/patient/focus", radius=0.005, color=_C_FOCUS, opacity=0.85
+            ),
+        )
+        self._add_label(f"{ROOT}/patient/focus/label", "focus", (0.007, 0.0, -0.004))
+        vertices, faces = _skin_patch()
+        self._add(
+            SKIN_NODE,
+            scene.add_mesh_simple(
+                SKIN_NODE,
+                vertices,
+                faces,
+                color=_C_SKIN,
+                opacity=0.35,
+                side="double",
+                cast_shadow=False,
+                receive_shadow=False,
+            ),
+        )
+
+        for name in CT_POINT_NAMES:
+            node = f"{ROOT}/ct/{name}"
+            self._add(
+                node,
+                scene.add_icosphere(node, radius=0.002, color=_C_CT, subdivisions=1, visible=False),
+            )
+            offset = (-0.006, 0.0, 0.004) if "expiration" in name else (-0.006, 0.0, -0.004)
+            self._add_label(f"{node}/label", _CT_LABELS[name], offset, scale=0.7)
+
+        for name, colour, thickness in (
+            ("planned", _C_PLANNED, 0.0012),
+            ("learned", _C_LEARNED, 0.0012),
+            ("trail", _C_TRAIL, 0.0015),
+        ):
+            node = f"{ROOT}/paths/{name}"
+            self._add(
+                node,
+                scene.add_line_segments(
+                    node, np.zeros((1, 2, 3)), colour, thickness=thickness, visible=False
+                ),
+            )
+
+    def _add_visual(self, name: str, visual: _Visual, pose: dict[str, Any]) -> Any:
+        scene = self._server.scene
+        if visual.kind in ("glb", "mesh") and visual.path is None:
+            raise InvalidInputError(f"mesh visual of {visual.link!r} without a file")
+        if visual.kind == "glb":
+            try:
+                data = visual.path.read_bytes()
+            except OSError as exc:
+                raise InvalidInputError(f"cannot read mesh {visual.path}: {exc}") from None
+            return scene.add_glb(name, data, scale=visual.scale, **pose)
+        if visual.kind == "mesh":
+            try:
+                mesh = trimesh.load(visual.path, force="mesh")
+            except (OSError, ValueError) as exc:
+                raise InvalidInputError(f"cannot read mesh {visual.path}: {exc}") from None
+            return scene.add_mesh_trimesh(name, mesh, scale=visual.scale, **pose)
+        if visual.kind == "box":
+            mesh = trimesh.creation.box(extents=visual.size)
+        elif visual.kind == "cylinder":
+            mesh = trimesh.creation.cylinder(radius=visual.size[0], height=visual.size[1])
+        else:
+            mesh = trimesh.creation.icosphere(subdivisions=2, radius=visual.size[0])
+        return scene.add_mesh_simple(name, mesh.vertices, mesh.faces, color=(160, 160, 170), **pose)
+
+    def _add_label(
+        self, name: str, text: str, offset: tuple[float, float, float], scale: float = 0.85
+    ) -> None:
+        self._add(
+            name,
+            self._server.scene.add_label(
+                name, text, position=offset, font_screen_scale=scale, anchor="bottom-left"
+            ),
+        )
+        self._label_text[name] = text
+
+    def _set_label(self, name: str, text: str) -> None:
+        if self._label_text.get(name) != text:
+            self._nodes[name].text = text
+            self._label_text[name] = text
+
+    # --- kinematics / camera -----------------------------------------------------------------
+
+    def _forward(self, q: np.ndarray) -> None:
+        pin.framesForwardKinematics(self._model, self._data, q)
+
+    def _pose_robot(self, link_fids: Mapping[str, int]) -> None:
+        n = self._nodes
+        oMf = self._data.oMf
+        for link, fid in link_fids.items():
+            placement = oMf[fid]
+            node = n[link_node_name(link)]
+            node.wxyz = _wxyz(placement.rotation)
+            node.position = placement.translation
+
+    def _aim_camera(self, site: np.ndarray, normal: np.ndarray | None) -> None:
+        """Initial camera for new browsers: looking at ``site`` from the side and above."""
+        horizontal = np.array([site[0], site[1], 0.0])
+        if np.linalg.norm(horizontal) < 1e-6:
+            horizontal = np.array([1.0, 0.0, 0.0])
+        horizontal /= np.linalg.norm(horizontal)
+        side = np.cross([0.0, 0.0, 1.0], horizontal)
+        up = np.array([0.0, 0.0, 1.0]) if normal is None else np.asarray(normal, dtype=float)
+        offset = 0.55 * side + 0.35 * up + 0.25 * horizontal
+        camera = self._server.initial_camera
+        camera.look_at = tuple(float(v) for v in site)
+        camera.position = tuple(float(v) for v in site + offset)
+        camera.up = (0.0, 0.0, 1.0)
