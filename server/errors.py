@@ -8,7 +8,7 @@ Status mapping:
 - :class:`~server.store.NotFoundError` -> 404, :class:`~server.store.StateConflictError` -> 409;
 - request validation -> 422 in FastAPI's list format, the offending ``input`` left out (it may be
   huge, or a NaN that JSON cannot carry);
-- HTTP errors raised by routing or auth (401, 404, 405, 413) -> the house shape
+- HTTP errors raised by routing, body parsing or auth (400, 401, 404, 405, 413) -> the house shape
   ``{"detail": {"code", "message", "details"}}``;
 - anything else -> logged with its traceback, 500 ``internal_error`` with no traceback in the body.
   ``app.state.internal_errors`` counts them (tests assert bad input never gets there).

@@ -7,7 +7,7 @@ and overflowing ones such as ``1e400``; :data:`FiniteFloat` turns them into a 42
 
 Error bodies (see ``server/errors.py``):
 
-- domain, auth, 404, 409, 413, 500: ``{"detail": {"code", "message", "details"}}``
+- domain, 400, 401, 404, 405, 409, 413, 500: ``{"detail": {"code", "message", "details"}}``
   (:class:`ErrorBody`);
 - request validation (422): FastAPI's list format ``{"detail": [{"loc", "msg", "type",
   "ctx"?}, ...]}`` (:class:`ValidationErrorBody`), without the offending ``input`` echoed back.
@@ -260,6 +260,7 @@ class AuditPage(ResponseModel):
 # --- documented error responses (for the routes' ``responses=``) -------------------------
 
 AUTH_RESPONSES: dict[int | str, dict[str, Any]] = {
+    400: {"model": ErrorBody, "description": "A body that cannot be decoded (e.g. not UTF-8)."},
     401: {"model": ErrorBody, "description": "Missing or unknown bearer token."},
     413: {"model": ErrorBody, "description": "Request body over the size limit."},
 }

@@ -226,6 +226,11 @@ def test_malformed_json_and_empty_body_are_422(client: TestClient, auth) -> None
     assert r.status_code == 422 and r.json()["detail"][0]["type"] == "json_invalid"
     r = post_raw(client, auth, "")
     assert r.status_code == 422 and r.json()["detail"][0]["type"] == "missing"
+    r = client.post(
+        URL, content=b"\x06U\xff\xfe", headers={**auth, "Content-Type": "application/json"}
+    )
+    assert r.status_code == 400
+    assert r.json()["detail"]["code"] == "bad_request"
 
 
 # --- refused bodies: the domain's verdict ({code, message, details}) -----------------------
