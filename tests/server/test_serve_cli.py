@@ -83,7 +83,7 @@ def test_unusable_data_dir_is_a_one_line_error(capsys, tmp_path: Path) -> None:
 class Served:
     """A ``ppsr serve --port 0`` subprocess; ``url`` and ``token`` parsed from its stdout."""
 
-    def __init__(self, data_dir: Path, token: str | None) -> None:
+    def __init__(self, data_dir: Path, token: str | None, *extra: str) -> None:
         env = {k: v for k, v in os.environ.items() if not k.startswith("PPSR_")}
         if "PPSR_ASSETS_DIR" in os.environ:
             env["PPSR_ASSETS_DIR"] = os.environ["PPSR_ASSETS_DIR"]
@@ -91,7 +91,8 @@ class Served:
             env["PPSR_TOKEN"] = token
         env["PYTHONUNBUFFERED"] = "1"
         self.proc = subprocess.Popen(
-            [*PPSR, "serve", "--port", "0", "--data-dir", str(data_dir), "--log-level", "warning"],
+            [*PPSR, "serve", "--port", "0", "--data-dir", str(data_dir), "--log-level", "warning"]
+            + list(extra),
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
@@ -158,7 +159,7 @@ def test_serve_register_kill_restart_keeps_the_registration(tmp_path: Path) -> N
         first.kill()  # no graceful shutdown: SIGKILL
     assert first.proc.returncode == -signal.SIGKILL
 
-    second = Served(data_dir, token=None)  # this time the token is generated and printed
+    second = Served(data_dir, None, "--demo")  # this time the token is generated and printed
     try:
         assert second.token and second.token != "e2e-operator-token-123456"
         status, again = second.request("GET", f"/api/v1/registrations/{reg['id']}")
@@ -167,6 +168,8 @@ def test_serve_register_kill_restart_keeps_the_registration(tmp_path: Path) -> N
         actions = [e["action"] for e in audit["items"]]
         assert actions == ["server.start", "registration.create", "server.start"]
         assert audit["items"][1]["actor"] == "operator"
+        assert audit["items"][0]["details"]["demo_scenario"] == "paper"
+        assert audit["items"][2]["details"]["demo_scenario"] is None
         np.testing.assert_allclose(again["T_robot_ct"], reg["T_robot_ct"], atol=0)
     finally:
         second.kill()
