@@ -20,6 +20,7 @@ M2 + (p_d - standoff) * axis.
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -146,6 +147,29 @@ class Plan:
             raise PlanningError("this plan has no arm spline")
         return spline(t), spline(t, 1), spline(t, 2)
 
+    def with_hold(self, hold_cycles: int = 2, robot: Any = None) -> Plan:
+        """The same plan followed by ``hold_cycles`` periods of "hold" (timing.md).
+
+        The insertion keeps its timing (same T', same end), after which the carriage tracks
+        standoff + D(t) so the tip stays on the moving focus while the arm keeps tracking M2.
+        Over [0, n T] the result equals this plan (to the spline end conditions, < 1e-9 rad).
+
+        Args:
+            hold_cycles: Extra periods, even and >= 2 (the plan length stays an even n).
+            robot: As for :func:`build_plan`.
+        """
+        if isinstance(hold_cycles, bool) or not isinstance(hold_cycles, int | np.integer):
+            raise InvalidInputError(f"hold_cycles must be an integer, got {hold_cycles!r}")
+        if hold_cycles < 2 or hold_cycles % 2:
+            raise InvalidInputError(f"hold_cycles must be even and >= 2, got {hold_cycles}")
+        spec = self.spec.replace(
+            cycles=self.spec.cycles + int(hold_cycles),
+            trigger_delay_s=self.spec.trigger_delay_s,
+            insertion_cycles=self.spec.insertion_cycles,
+            name=f"{self.spec.name}+hold",
+        )
+        return build_plan(spec, robot)
+
     def summary(self) -> dict[str, Any]:
         """JSON-ready summary: exactly what ``ppsr plan --json`` prints."""
         spec = self.spec
@@ -167,7 +191,7 @@ class Plan:
                 float(self.skin_to_focus_m.max()),
             ],
             "feasible": self.feasible,
-            "feasibility": self.feasibility,
+            "feasibility": copy.deepcopy(self.feasibility),
             "duration_s": spec.duration_s,
             "cycles": spec.cycles,
             "period_s": spec.period_s,
@@ -323,9 +347,63 @@ def _arm_path(
     return spline, t_k, q_k
 
 
+class _FastFK:
+    """Forward kinematics of the guide and tip frames on a private ``pin.Data``.
+
+    ``PPSRRobot``'s validated per-call wrappers cost more than the kinematics itself; the
+    planner evaluates thousands of configurations it built itself, so it calls pinocchio
+    directly on the robot's model (its own Data: no state shared with the robot instance).
+    """
+
+    def __init__(self, robot: Any) -> None:
+        import pinocchio as pin
+
+        self._pin = pin
+        self._model = robot.model
+        self._data = self._model.createData()
+        self._guide = self._model.getFrameId("needle_guide")
+        self._tip = self._model.getFrameId("needle_tip")
+
+    def guide(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Guide origins (M, 3) and axes (M, 3) for configurations q (M, 7)."""
+        pin, model, data, fid = self._pin, self._model, self._data, self._guide
+        origin = np.empty((q.shape[0], 3))
+        axis = np.empty((q.shape[0], 3))
+        for i in range(q.shape[0]):
+            pin.forwardKinematics(model, data, q[i])
+            M = pin.updateFramePlacement(model, data, fid)
+            origin[i] = M.translation
+            axis[i] = M.rotation[:, 2]
+        return origin, axis
+
+    def tip(self, q: np.ndarray) -> np.ndarray:
+        """Needle-tip positions (M, 3) for configurations q (M, 7)."""
+        pin, model, data, fid = self._pin, self._model, self._data, self._tip
+        out = np.empty((q.shape[0], 3))
+        for i in range(q.shape[0]):
+            pin.forwardKinematics(model, data, q[i])
+            out[i] = pin.updateFramePlacement(model, data, fid).translation
+        return out
+
+
+def _guide_residual(
+    fk: _FastFK, q_arm: np.ndarray, m2: np.ndarray, foc: np.ndarray, standoff_m: float
+) -> float:
+    """Largest guide-task residual (position [m] or axis angle [rad]) over the samples."""
+    q = np.zeros((q_arm.shape[0], 7))
+    q[:, :6] = q_arm
+    origin, axis = fk.guide(q)
+    rel = foc - m2
+    u = rel / np.linalg.norm(rel, axis=1)[:, None]
+    pos = np.linalg.norm(origin - (m2 - standoff_m * u), axis=1)
+    ang = np.arctan2(np.linalg.norm(np.cross(axis, u), axis=1), np.einsum("ij,ij->i", axis, u))
+    return float(max(pos.max(), np.abs(ang).max()))
+
+
 def _interpolation_error(
     spec: PlanSpec,
     robot: Any,
+    fk: _FastFK,
     phys: Any,
     spline: CubicSpline,
     t_k: np.ndarray,
@@ -336,13 +414,7 @@ def _interpolation_error(
     rng = np.random.default_rng(12345)
     t_mid = 0.5 * (t_k[:-1] + t_k[1:])
     m2_mid, f_mid = _points_at(phys, t_mid + offset)
-    q_mid = spline(t_mid)
-    qv = np.zeros(7)
-    residual = 0.0
-    for i in range(t_mid.shape[0]):
-        qv[:6] = q_mid[i]
-        r = robot.guide_target_error(qv, m2_mid[i], f_mid[i], spec.standoff_m)
-        residual = max(residual, float(np.max(np.abs(r))))
+    residual = _guide_residual(fk, spline(t_mid), m2_mid, f_mid, spec.standoff_m)
     n_chk = min(N_DIRECT_CHECKS, t_k.shape[0] - 1)
     idx = rng.choice(t_k.shape[0] - 1, size=n_chk, replace=False)
     t_chk = t_k[idx] + rng.uniform(0.2, 0.8, size=n_chk) * (t_k[idx + 1] - t_k[idx])
@@ -478,10 +550,11 @@ def build_plan(spec: PlanSpec, robot: Any = None) -> Plan:
         )
 
     # Arm channel: coarse IK + spline, refined until the interpolation is accurate enough.
+    fk = _FastFK(robot)
     ik_rate = spec.ik_rate_hz
     while True:
         spline, t_k, q_k = _arm_path(spec, robot, phys, ik_rate)
-        interp_err, residual = _interpolation_error(spec, robot, phys, spline, t_k, q_k)
+        interp_err, residual = _interpolation_error(spec, robot, fk, phys, spline, t_k, q_k)
         if interp_err <= MAX_INTERPOLATION_ERROR_RAD or ik_rate * 2.0 > rate:
             break
         ik_rate *= 2.0
@@ -496,9 +569,7 @@ def build_plan(spec: PlanSpec, robot: Any = None) -> Plan:
     qd_d[:, 6] = p_dot
     qdd_d[:, 6] = p_ddot
 
-    tip = np.empty((n, 3))
-    for i in range(n):
-        tip[i] = robot.tip_position(q_d[i])
+    tip = fk.tip(q_d)
 
     feas = _feasibility(
         spec,
