@@ -361,8 +361,8 @@ class _FastFK:
         self._pin = pin
         self._model = robot.model
         self._data = self._model.createData()
-        self._guide = self._model.getFrameId("needle_guide")
-        self._tip = self._model.getFrameId("needle_tip")
+        self._guide = int(robot.frame_id("needle_guide"))
+        self._tip = int(robot.frame_id("needle_tip"))
 
     def guide(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Guide origins (M, 3) and axes (M, 3) for configurations q (M, 7)."""
@@ -492,8 +492,9 @@ def build_plan(spec: PlanSpec, robot: Any = None) -> Plan:
 
     Args:
         spec: The validated plan specification (robot frame).
-        robot: A ``PPSRRobot`` (default: ``ppsr_core.robot.default_robot()``). Not shared
-            across threads: pass ``robot.copy()`` from another thread.
+        robot: A ``PPSRRobot``; None -> a private copy of ``default_robot()``, so concurrent
+            calls (e.g. server threads) never share a ``pin.Data``. A robot passed in is used
+            as is: give each thread its own (``robot.copy()``).
 
     Returns:
         The Plan.
@@ -511,7 +512,7 @@ def build_plan(spec: PlanSpec, robot: Any = None) -> Plan:
     if robot is None:
         from ppsr_core.robot import default_robot
 
-        robot = default_robot()
+        robot = default_robot().copy()
     phys = spec.physiology()
     rate = spec.control_rate_hz
     n = spec.n_samples

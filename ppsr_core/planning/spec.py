@@ -379,7 +379,7 @@ def plan_spec_from_ct(
         if robot is None:
             from ppsr_core.robot import default_robot
 
-            robot = default_robot()
+            robot = default_robot().copy()
         if joint_positions_rad is None:
             q = np.array(robot.q_home, dtype=float)
         else:
