@@ -150,6 +150,16 @@ class InterlockError(PPSRError):
     code = "interlock"
 
 
+class WorkphaseConflictError(PPSRError):
+    """A supervision command the current workphase does not allow (e.g. start while learning).
+
+    ``details`` holds ``workphase`` (the current one) and ``allowed`` (the workphases in which
+    the command is accepted).
+    """
+
+    code = "workphase_conflict"
+
+
 # --- viewer -------------------------------------------------------------------------------
 
 

@@ -3,8 +3,9 @@
 Status mapping:
 
 - :class:`~ppsr_core.errors.PPSRError` -> 422 (bad or infeasible input: degenerate fiducials,
-  FRE above threshold, unreachable target, ...), except :class:`~ppsr_core.errors.InterlockError`
-  and :class:`~ppsr_core.errors.CancelledError` -> 409; body ``{"detail": err.to_dict()}``;
+  FRE above threshold, unreachable target, ...), except :class:`~ppsr_core.errors.InterlockError`,
+  :class:`~ppsr_core.errors.CancelledError` and :class:`~ppsr_core.errors.WorkphaseConflictError`
+  -> 409; body ``{"detail": err.to_dict()}``;
 - :class:`~server.store.NotFoundError` -> 404, :class:`~server.store.StateConflictError` -> 409;
 - request validation -> 422 in FastAPI's list format, the offending ``input`` left out (it may be
   huge, or a NaN that JSON cannot carry);
@@ -28,13 +29,22 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from ppsr_core.errors import CancelledError, InterlockError, PPSRError
+from ppsr_core.errors import (
+    CancelledError,
+    InterlockError,
+    PPSRError,
+    WorkphaseConflictError,
+)
 from server.store import NotFoundError, StateConflictError
 
 logger = logging.getLogger("ppsr.server")
 
 #: Domain errors that mean "not now" rather than "bad input".
-_CONFLICT_ERRORS: tuple[type[PPSRError], ...] = (InterlockError, CancelledError)
+_CONFLICT_ERRORS: tuple[type[PPSRError], ...] = (
+    InterlockError,
+    CancelledError,
+    WorkphaseConflictError,
+)
 
 _HTTP_CODES = {
     400: "bad_request",
