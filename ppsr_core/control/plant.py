@@ -1,0 +1,205 @@
+"""The simulated plant: true 7-DOF dynamics with friction and a repeating disturbance.
+
+``M(q) q'' + C(q, q') q' + G(q) = tau - tau_d(t) - tau_f(q')`` (paper section 5), integrated
+by pinocchio's ABA on the robot's true model at the control rate with semi-implicit Euler
+(``v += dt a; q += dt v``). What the controllers do not know, and the learning must absorb:
+
+* model error: the controllers use ``robot.perturbed(mass_error_pct, inertia_error_pct,
+  seed)`` (10 % by default), the plant the true model;
+* joint friction, plant only: viscous ``Fv q'`` plus smooth Coulomb ``Fc tanh(q' / eps)``.
+  The Coulomb term is evaluated from the velocity one sample earlier (a 1 ms friction lag,
+  like the pre-sliding lag of dynamic friction models); this keeps the fused learning loop to
+  four numpy operations per step (``ilc._FusedLoop``) and the step-wise ``Plant.step`` does
+  exactly the same;
+* a repeating disturbance ``tau_d(t) = f_g G(q_ref(t)) + A sin(2 pi f t + phi_j)``: a few % of
+  the gravity torque along the reference plus a periodic ripple, identical every iteration.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+
+from ppsr_core.errors import InvalidInputError
+
+N_JOINTS = 7
+
+
+def _seven(name: str, value: Any, *, lo: float = 0.0) -> tuple[float, ...]:
+    arr = np.asarray(value, dtype=float).ravel()
+    if arr.size == 1:
+        arr = np.repeat(arr, N_JOINTS)
+    if arr.size != N_JOINTS:
+        raise InvalidInputError(f"{name} needs 7 values (or one), got {arr.size}", field=name)
+    if not np.all(np.isfinite(arr)) or np.any(arr < lo):
+        raise InvalidInputError(f"{name} must be finite and >= {lo:g}", field=name)
+    return tuple(float(x) for x in arr)
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """What makes the plant differ from the controllers' model (all per joint: 6 arm + carriage).
+
+    Attributes:
+        mass_error_pct: Largest link-mass error of the controllers' model [%].
+        inertia_error_pct: Largest link-inertia error of the controllers' model [%].
+        model_seed: Seed of the perturbed model.
+        viscous_friction: Fv, 7 values [N m s/rad] (arm), [N s/m] (carriage).
+        coulomb_friction: Fc, 7 values [N m] (arm), [N] (carriage).
+        coulomb_velocity: eps of ``tanh(q' / eps)``, 7 values [rad/s], [m/s].
+        disturbance_gravity_fraction: f_g, fraction of the gravity torque along the reference.
+        disturbance_amplitude: A, amplitude of the periodic disturbance, 7 values [N m], [N].
+        disturbance_frequency_hz: f of the periodic disturbance [Hz].
+    """
+
+    mass_error_pct: float = 10.0
+    inertia_error_pct: float = 10.0
+    model_seed: int = 0
+    viscous_friction: tuple[float, ...] = field(default=(0.8, 0.8, 0.5, 0.1, 0.1, 0.05, 2.0))
+    coulomb_friction: tuple[float, ...] = field(default=(1.5, 1.5, 1.0, 0.3, 0.3, 0.05, 0.5))
+    coulomb_velocity: tuple[float, ...] = field(default=(0.05,) * 6 + (0.005,))
+    disturbance_gravity_fraction: float = 0.03
+    disturbance_amplitude: tuple[float, ...] = field(default=(0.8, 0.8, 0.4, 0.1, 0.1, 0.05, 0.2))
+    disturbance_frequency_hz: float = 0.7
+
+    def __post_init__(self) -> None:
+        for name in ("mass_error_pct", "inertia_error_pct"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and 0.0 <= v <= 50.0):
+                raise InvalidInputError(f"{name} must lie in [0, 50] %, got {v:g}", field=name)
+            object.__setattr__(self, name, v)
+        for name in (
+            "viscous_friction",
+            "coulomb_friction",
+            "disturbance_amplitude",
+        ):
+            object.__setattr__(self, name, _seven(name, getattr(self, name)))
+        eps = _seven("coulomb_velocity", self.coulomb_velocity)
+        if min(eps) <= 0.0:
+            raise InvalidInputError("coulomb_velocity must be > 0", field="coulomb_velocity")
+        object.__setattr__(self, "coulomb_velocity", eps)
+        fg = float(self.disturbance_gravity_fraction)
+        if not (math.isfinite(fg) and 0.0 <= fg <= 0.5):
+            raise InvalidInputError("disturbance_gravity_fraction must lie in [0, 0.5]")
+        object.__setattr__(self, "disturbance_gravity_fraction", fg)
+        f = float(self.disturbance_frequency_hz)
+        if not (math.isfinite(f) and 0.0 <= f <= 50.0):
+            raise InvalidInputError("disturbance_frequency_hz must lie in [0, 50]")
+        object.__setattr__(self, "disturbance_frequency_hz", f)
+        object.__setattr__(self, "model_seed", int(self.model_seed))
+
+    @classmethod
+    def ideal(cls) -> PlantConfig:
+        """No model error, no friction, no disturbance (for tests of the loop itself)."""
+        return cls(
+            mass_error_pct=0.0,
+            inertia_error_pct=0.0,
+            viscous_friction=0.0,
+            coulomb_friction=0.0,
+            disturbance_gravity_fraction=0.0,
+            disturbance_amplitude=0.0,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict."""
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+
+
+class Plant:
+    """The true robot under friction and disturbance, plus the controllers' model.
+
+    Args:
+        robot: A ``PPSRRobot`` (the true model).
+        config: Model error, friction, disturbance.
+        dt_s: Integration step = control period [s].
+
+    Attributes:
+        robot: The true robot; ``model`` / ``data`` its pinocchio model and data.
+        ctrl_robot: The controllers' (perturbed) robot; ``ctrl_model`` / ``ctrl_data``.
+    """
+
+    def __init__(self, robot: Any, config: PlantConfig | None = None, dt_s: float = 1e-3) -> None:
+        self.config = config if config is not None else PlantConfig()
+        if not (math.isfinite(dt_s) and 0.0 < dt_s <= 0.01):
+            raise InvalidInputError(f"dt_s must lie in (0, 0.01] s, got {dt_s!r}")
+        self.dt_s = float(dt_s)
+        self.robot = robot
+        self.model = robot.model
+        self.data = self.model.createData()
+        c = self.config
+        if c.mass_error_pct == 0.0 and c.inertia_error_pct == 0.0:
+            self.ctrl_robot = robot
+        else:
+            self.ctrl_robot = robot.perturbed(
+                mass_error_pct=c.mass_error_pct,
+                inertia_error_pct=c.inertia_error_pct,
+                seed=c.model_seed,
+            )
+        self.ctrl_model = self.ctrl_robot.model
+        self.ctrl_data = self.ctrl_model.createData()
+        self.viscous = np.array(c.viscous_friction)
+        self.coulomb = np.array(c.coulomb_friction)
+        self.inv_eps = 1.0 / np.array(c.coulomb_velocity)
+        self._phase = 2.0 * np.pi * np.arange(N_JOINTS) / N_JOINTS
+
+    # --- the disturbance ---------------------------------------------------------------
+
+    def disturbance(self, t_s: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
+        """tau_d at the given instants along the given reference configurations.
+
+        Args:
+            t_s: Instants, shape (M,) [s].
+            q_ref: Reference configurations, shape (M, 7).
+
+        Returns:
+            Disturbance torques, shape (M, 7) [N m], [N].
+        """
+        t = np.atleast_1d(np.asarray(t_s, dtype=float))
+        q = np.atleast_2d(np.asarray(q_ref, dtype=float))
+        c = self.config
+        out = np.zeros((t.shape[0], N_JOINTS))
+        if c.disturbance_gravity_fraction:
+            for i, qi in enumerate(q):
+                out[i] = pin.computeGeneralizedGravity(self.model, self.data, qi)
+            out *= c.disturbance_gravity_fraction
+        if c.disturbance_frequency_hz and any(c.disturbance_amplitude):
+            out += np.array(c.disturbance_amplitude) * np.sin(
+                2.0 * np.pi * c.disturbance_frequency_hz * t[:, None] + self._phase
+            )
+        return out
+
+    # --- step-wise integration (puncture run, reference loop) -------------------------
+
+    def friction_shape(self, v: np.ndarray) -> np.ndarray:
+        """``tanh(v / eps)``, shape (7,): what the lagged Coulomb term uses next step."""
+        return np.tanh(np.asarray(v) * self.inv_eps)
+
+    def step(
+        self,
+        q: np.ndarray,
+        v: np.ndarray,
+        tau: np.ndarray,
+        tau_d: np.ndarray,
+        friction_shape_prev: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Advance one control period.
+
+        Args:
+            q, v: State at the start of the step, shape (7,).
+            tau: Actuation (arm torques, carriage force), shape (7,).
+            tau_d: Disturbance at this instant, shape (7,).
+            friction_shape_prev: ``friction_shape`` of the previous sample's velocity, (7,).
+
+        Returns:
+            ``(q_next, v_next, a, friction_shape(v))``: the next state, the acceleration of
+            this step and the friction shape to pass to the next step.
+        """
+        w = tau - tau_d - self.viscous * v - self.coulomb * friction_shape_prev
+        a = pin.aba(self.model, self.data, q, v, w)
+        v_next = v + self.dt_s * a
+        q_next = q + self.dt_s * v_next
+        return q_next, v_next, a, self.friction_shape(v)
