@@ -229,3 +229,20 @@ def test_subprocess_json():
     s = json.loads(proc.stdout)
     assert s["scenario"] == "clinical" and s["cycles"] == 4 and s["feasible"] is True
     assert s["n_samples"] == 3201
+
+
+def test_insertion_profile_in_request(tmp_path, capsys):
+    doc = {
+        "scans": _scans(PAPER),
+        "frame": "robot",
+        "control_rate_hz": 200,
+        "trigger_delay_s": 1.0,
+        "insertion_cycles": 1.5,
+        "blend_s": 0.1,
+        "breathing": {"hysteresis_mm": 2.0},
+    }
+    code, out, err = _run(capsys, [_write(tmp_path, doc), "--json"])
+    assert code == 0, err
+    s = json.loads(out)
+    assert s["insertion_start_s"] == 1.0 and s["insertion_end_s"] == 7.0
+    assert s["delay_samples"] == 200 and s["breathing"]["hysteresis_mm"] == 2.0

@@ -378,7 +378,7 @@ def test_unreachable_carries_point_and_time(robot):
         build_plan(PlanSpec(points=pts), robot)
     d = ei.value.details
     assert d["reason"] in ("distance", "joint_limit", "singularity", "no_convergence")
-    assert d["t_plan_s"] == 0.0
+    assert d["t_plan_s"] == 0.0 and d["breathing_fraction"] == pytest.approx(1.0)
     np.testing.assert_allclose(d["entry_point_m"], [1.5, 1.5, 0.31])
     assert "t_plan" in ei.value.message
 

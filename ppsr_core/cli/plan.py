@@ -13,8 +13,8 @@ FILE holds ``scans`` (``expiration`` and ``inhalation``, each with ``focus`` and
 Optional: ``breathing`` (``period_s``, ``exponent_n``/``exponent``, ``phase_rad``,
 ``heartbeat`` (true/false/"human"/"pig"), ``rate_bpm``, ``amplitude_mm``,
 ``skin_heartbeat_fraction``, ``hysteresis_mm``), ``cycles``, ``standoff_m``, ``control_rate_hz``,
-``trigger_delay_s``, ``insertion_cycles``, ``name``. Unknown keys, wrong shapes and non-finite
-values are refused (one line on stderr, exit 2).
+``trigger_delay_s``, ``insertion_cycles``, ``blend_s``, ``name``. Unknown keys, wrong shapes
+and non-finite values are refused (one line on stderr, exit 2).
 """
 
 from __future__ import annotations

@@ -276,11 +276,13 @@ def _solve_chain(
     q_start: np.ndarray,
     t_s: np.ndarray,
     pulls: np.ndarray | None = None,
+    breathing: np.ndarray | None = None,
 ) -> np.ndarray:
     """Warm-started IK along a grid; (M, 7) with the actuator column 0.
 
     ``pulls`` (M, 7), when given, replaces the warm start at each knot (used to close a
-    periodic loop); otherwise each solve starts from the previous solution.
+    periodic loop); otherwise each solve starts from the previous solution. ``breathing``
+    (M,), the breathing fraction at each knot, is added to an UnreachableError's details.
     """
     out = np.empty((entries.shape[0], 7))
     q = np.array(q_start, dtype=float)
@@ -293,6 +295,8 @@ def _solve_chain(
             exc.details.setdefault("t_plan_s", float(t_s[i]))
             exc.details.setdefault("entry_point_m", np.asarray(entries[i]).tolist())
             exc.details.setdefault("target_m", np.asarray(targets[i]).tolist())
+            if breathing is not None:
+                exc.details.setdefault("breathing_fraction", float(breathing[i]))
             exc.message = f"{exc.message} (at t_plan = {t_s[i]:.3f} s)"
             exc.args = (exc.message,)
             raise
@@ -319,12 +323,15 @@ def _arm_path(
     m = max(8, int(np.ceil(span * ik_rate_hz - 1e-9)))
     t_k = np.linspace(0.0, span, m + 1)
     entries, targets = _points_at(phys, t_k + offset)
+    frac_k = np.asarray(spec.breathing.fraction(t_k + offset), dtype=float).reshape(-1)
     q0 = np.asarray(spec.q_seed if spec.q_seed is not None else robot.q_home, dtype=float)
     if periodic:
         # Settle onto the periodic branch: the first solve from the seed may move the roll a
         # lot; start the loop from the solution at t = 0 so closure only sees the holonomy.
-        q_first = _solve_chain(robot, entries[:1], targets[:1], spec.standoff_m, q0, t_k[:1])[0]
-        q_k = _solve_chain(robot, entries, targets, spec.standoff_m, q_first, t_k)
+        q_first = _solve_chain(
+            robot, entries[:1], targets[:1], spec.standoff_m, q0, t_k[:1], breathing=frac_k
+        )[0]
+        q_k = _solve_chain(robot, entries, targets, spec.standoff_m, q_first, t_k, breathing=frac_k)
         gap = q_k[-1] - q_k[0]
         if np.max(np.abs(gap)) > 1e-9:
             # Spread the closure gap over the loop and re-solve pulled toward the corrected path.
@@ -342,7 +349,7 @@ def _arm_path(
         q_k[-1, :6] = q_k[0, :6]
         spline = CubicSpline(t_k, q_k[:, :6], axis=0, bc_type="periodic")
     else:
-        q_k = _solve_chain(robot, entries, targets, spec.standoff_m, q0, t_k)
+        q_k = _solve_chain(robot, entries, targets, spec.standoff_m, q0, t_k, breathing=frac_k)
         spline = CubicSpline(t_k, q_k[:, :6], axis=0, bc_type="not-a-knot")
     return spline, t_k, q_k
 

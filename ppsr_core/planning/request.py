@@ -8,9 +8,10 @@ The document holds ``scans`` (``expiration`` and ``inhalation``, each with ``foc
 Optional: ``breathing`` (``period_s``, ``exponent_n``/``exponent``, ``phase_rad``,
 ``heartbeat`` (true/false/"human"/"pig"), ``rate_bpm``, ``amplitude_mm``,
 ``skin_heartbeat_fraction``, ``hysteresis_mm``), ``cycles``, ``standoff_m``,
-``control_rate_hz``, ``trigger_delay_s``, ``insertion_cycles``, ``name``. Unknown keys, wrong
-shapes and non-finite values raise :class:`~ppsr_core.errors.InvalidInputError` (registration
-failures raise their own typed errors).
+``control_rate_hz``, ``trigger_delay_s``, ``insertion_cycles``, ``blend_s``, ``name``.
+Unknown keys, wrong shapes and non-finite values raise
+:class:`~ppsr_core.errors.InvalidInputError` (registration failures raise their own typed
+errors).
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ TOP_KEYS = {
     "control_rate_hz",
     "trigger_delay_s",
     "insertion_cycles",
+    "blend_s",
     "name",
 }
 SCAN_KEYS = {"focus", "skin_marker"}
@@ -206,7 +208,7 @@ def spec_from_request(doc: Any) -> PlanSpec:
         kw.update(_breathing(d["breathing"]))
     if "cycles" in d:
         kw["cycles"] = _integer(d["cycles"], "cycles")
-    for key in ("standoff_m", "control_rate_hz", "trigger_delay_s", "insertion_cycles"):
+    for key in ("standoff_m", "control_rate_hz", "trigger_delay_s", "insertion_cycles", "blend_s"):
         if key in d:
             kw[key] = _number(d[key], key)
     if "name" in d:
