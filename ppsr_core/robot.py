@@ -441,6 +441,12 @@ class PPSRRobot:
             q0[6] = 0.0
         else:
             q0 = _as_vector(q_init, NQ, "q_init")
+            if not (self._lower[6] <= q0[6] <= self._upper[6]):
+                raise InvalidInputError(
+                    f"q_init actuator position {q0[6]:.4f} m is outside the stroke "
+                    f"[0, {self._stroke_m:.3f}] m",
+                    q_init=q0.tolist(),
+                )
         if not (isinstance(max_iter, int | np.integer) and max_iter >= 1):
             raise InvalidInputError(f"max_iter must be an int >= 1, got {max_iter!r}")
         if not (isinstance(tol, int | float) and math.isfinite(tol) and tol > 0):
@@ -462,25 +468,26 @@ class PPSRRobot:
         q, err, Jt = self._dls(q0, p_star, d_star, tol, max_iter)
         sigma_min = _smallest_singular_value(Jt)
         lo, hi = self._lower[:6], self._upper[:6]
-        at_limit = np.flatnonzero((q[:6] <= lo + _LIMIT_EPS) | (q[:6] >= hi - _LIMIT_EPS))
-        common = {"residual_norm": err, "q": q.tolist(), "sigma_min": sigma_min}
+        arm = q[:6]
         if err <= tol:
-            outside = np.flatnonzero((q[:6] < lo) | (q[:6] > hi))
-            if outside.size:
-                j = int(outside[0])
+            # the result is clamped at every step; re-check anyway (cheap)
+            if (arm < lo).any() or (arm > hi).any():
+                j = int(np.flatnonzero((arm < lo) | (arm > hi))[0])
                 raise UnreachableError(
                     f"IK solution puts {JOINT_NAMES[j]} past its limit",
                     reason="joint_limit",
                     joint=JOINT_NAMES[j],
-                    **common,
+                    **_failure_details(err, q, sigma_min),
                 )
             if sigma_min < _SIGMA_MIN:
                 raise UnreachableError(
                     f"IK solution is singular (smallest singular value {sigma_min:.2e})",
                     reason="singularity",
-                    **common,
+                    **_failure_details(err, q, sigma_min),
                 )
             return q
+        common = _failure_details(err, q, sigma_min)
+        at_limit = np.flatnonzero((arm <= lo + _LIMIT_EPS) | (arm >= hi - _LIMIT_EPS))
         if at_limit.size:
             j = int(at_limit[0])
             raise UnreachableError(
@@ -515,8 +522,9 @@ class PPSRRobot:
         model, data, gid = self._model, self._data, self._guide_id
         lo, hi = self._lower[:6], self._upper[:6]
         q = q0.copy()
-        if np.any(q[:6] < lo) or np.any(q[:6] > hi):
-            np.clip(q[:6], lo, hi, out=q[:6])
+        arm = q[:6]  # a view
+        if (arm < lo).any() or (arm > hi).any():
+            np.clip(arm, lo, hi, out=arm)
         ds0, ds1, ds2 = float(d_star[0]), float(d_star[1]), float(d_star[2])
         e = np.empty(5)
         Jt = np.empty((5, 6))
@@ -555,12 +563,12 @@ class PPSRRobot:
             if info != 0:  # not positive definite (cannot happen with damping > 0)
                 x = np.linalg.lstsq(A, e - Jt @ z, rcond=None)[0]
             dq = z + Jt.T @ x
-            step = float(np.max(np.abs(dq)))
+            step = float(abs(dq).max())
             if step > _MAX_STEP_RAD:
                 dq *= _MAX_STEP_RAD / step
-            q[:6] += dq
-            if np.any(q[:6] < lo) or np.any(q[:6] > hi):
-                np.clip(q[:6], lo, hi, out=q[:6])
+            arm += dq
+            if (arm < lo).any() or (arm > hi).any():
+                np.clip(arm, lo, hi, out=arm)
         return q, err, Jt
 
     def solve_guide_path(
@@ -573,7 +581,10 @@ class PPSRRobot:
         tol: float = 1e-9,
         max_iter: int = 200,
     ) -> np.ndarray:
-        """:meth:`solve_guide_ik` along a sequence, each solve warm-started by the previous one.
+        """:meth:`solve_guide_ik` along a sequence, each solve warm-started by the previous ones.
+
+        The warm start of sample ``i >= 2`` is the linear extrapolation of samples ``i - 1`` and
+        ``i - 2`` (so a densely sampled path usually converges in one step).
 
         Args:
             entry_points: Entry points M2(t). Shape: (N, 3) [m].
@@ -597,7 +608,12 @@ class PPSRRobot:
             )
         out = np.empty((len(entries), NQ))
         q = q_init
+        lo, hi = self._lower[:6], self._upper[:6]
         for i in range(len(entries)):
+            if i >= 2:  # linear extrapolation of the two previous solutions: one step fewer
+                q = out[i - 1].copy()
+                q[:6] += q[:6] - out[i - 2, :6]
+                np.clip(q[:6], lo, hi, out=q[:6])
             try:
                 q = self.solve_guide_ik(
                     entries[i], tgts[i], standoff_m, q, tol=tol, max_iter=max_iter
@@ -622,6 +638,10 @@ _MAX_STEP_RAD = 0.3  # largest joint step per iteration
 _LIMIT_EPS = 1e-9  # a joint within this of its limit counts as "at the limit" [rad]
 _SIGMA_MIN = 1e-4  # converged solution with a smaller singular value: singular
 _SIGMA_MIN_STALLED = 1e-3  # stalled iterations with a smaller singular value: singular
+
+
+def _failure_details(err: float, q: np.ndarray, sigma_min: float) -> dict:
+    return {"residual_norm": float(err), "q": q.tolist(), "sigma_min": float(sigma_min)}
 
 
 def _smallest_singular_value(J: np.ndarray) -> float:

@@ -342,6 +342,13 @@ def test_ik_rejects_bad_input(robot, entry, target, standoff):
         robot.solve_guide_ik(entry, target, standoff)
 
 
+def test_ik_rejects_actuator_outside_stroke(robot):
+    q_init = robot.q_home.copy()
+    q_init[6] = 0.3
+    with pytest.raises(InvalidInputError, match="stroke"):
+        robot.solve_guide_ik(M2_EXP, FOCUS_EXP, STANDOFF_M, q_init)
+
+
 def _paper_path(n: int) -> tuple[np.ndarray, np.ndarray]:
     s = np.linspace(0.0, 1.0, n)[:, None]
     return M2_EXP + s * (M2_INH - M2_EXP), FOCUS_EXP + s * (FOCUS_INH - FOCUS_EXP)
