@@ -75,7 +75,7 @@ class ActuatorGeometry:
     housing_size_m: tuple[float, float, float] = (0.06, 0.06, 0.30)  # x, y, z (length)
     housing_mass_kg: float = 0.8
     stroke_m: float = 0.25
-    insertion_velocity_m_s: float = 0.05
+    insertion_velocity_m_s: float = 0.15  # linear-motor needle drivers reach 0.1-0.2 m/s
     insertion_effort_n: float = 50.0
     carriage_size_m: tuple[float, float, float] = (0.04, 0.04, 0.03)
     carriage_mass_kg: float = 0.25  # carriage block + needle

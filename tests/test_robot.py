@@ -69,7 +69,7 @@ def test_urdf_loads_with_named_joints_frames_and_limits(robot):
     np.testing.assert_allclose(robot.lower[:6], -np.pi)
     np.testing.assert_allclose(robot.upper[:6], np.pi)
     assert robot.lower[6] == 0.0 and robot.stroke_m == pytest.approx(0.25)
-    np.testing.assert_allclose(robot.velocity_limit, [3.15, 3.15, 3.15, 3.2, 3.2, 3.2, 0.05])
+    np.testing.assert_allclose(robot.velocity_limit, [3.15, 3.15, 3.15, 3.2, 3.2, 3.2, 0.15])
     np.testing.assert_allclose(robot.effort_limit, [150, 150, 150, 28, 28, 28, 50])
     # UR5 masses from example-robot-data; carriage 0.25 kg; housing 0.8 kg merged in wrist_3
     masses = [robot.model.inertias[j].mass for j in range(1, 8)]

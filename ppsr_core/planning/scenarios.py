@@ -9,8 +9,8 @@ README). Skin-to-focus distance 120.5 mm at expiration, 125.4 mm at inhalation. 
 far larger than a patient's (M2 moves 116 mm, the focus 180 mm, the needle swings ~80 deg) —
 it is the paper's test case, kept as is. The skin-to-focus distance D(t) swings between
 93.4 and 125.4 mm within each half breath and changes at up to 67 mm/s, so the carriage must
-reach ~89 mm/s: with the robot's 0.05 m/s actuator the feasibility report flags the plan
-(``carriage_speed_ok`` False), everything else passes.
+reach ~89 mm/s, within the actuator's 0.15 m/s limit (a 0.05 m/s actuator would fail the
+``carriage_speed_ok`` check).
 
 ``clinical`` — a realistic liver puncture on a supine patient lying along the robot's y axis
 (head towards +y, anterior = +z, the patient's left towards +x), the needle coming from above

@@ -171,7 +171,7 @@
     <child link="needle_carriage"/>
     <origin xyz="0 0 0.3" rpy="0 0 0"/>
     <axis xyz="0 0 1"/>
-    <limit effort="50" lower="0" upper="0.25" velocity="0.05"/>
+    <limit effort="50" lower="0" upper="0.25" velocity="0.15"/>
   </joint>
   <link name="needle_tip"/>
   <joint name="needle_tip_joint" type="fixed">
