@@ -12,6 +12,7 @@ Public names:
 """
 
 from .proxy import (
+    ANONYMOUS_TOKEN_NAME,
     BLOCKED_CLIENT_MESSAGES,
     DEFAULT_COOKIE_NAME,
     ProxyStats,
@@ -20,12 +21,14 @@ from .proxy import (
     fixed_token_check,
     mount_viewer,
 )
-from .runtime import UPSTREAM_KEY_HEADER, ViewerRuntime, ViewerStateError
+from .runtime import UPSTREAM_ACTOR_HEADER, UPSTREAM_KEY_HEADER, ViewerRuntime, ViewerStateError
 from .scene import SceneFrame, SupervisionScene
 
 __all__ = [
+    "ANONYMOUS_TOKEN_NAME",
     "BLOCKED_CLIENT_MESSAGES",
     "DEFAULT_COOKIE_NAME",
+    "UPSTREAM_ACTOR_HEADER",
     "UPSTREAM_KEY_HEADER",
     "ProxyStats",
     "SceneFrame",

@@ -44,9 +44,10 @@ from fastapi.responses import HTMLResponse, RedirectResponse
 
 from ppsr_core.errors import InvalidInputError
 
-from .runtime import UPSTREAM_KEY_HEADER, ViewerRuntime, ViewerStateError
+from .runtime import UPSTREAM_ACTOR_HEADER, UPSTREAM_KEY_HEADER, ViewerRuntime, ViewerStateError
 
 __all__ = [
+    "ANONYMOUS_TOKEN_NAME",
     "BLOCKED_CLIENT_MESSAGES",
     "DEFAULT_COOKIE_NAME",
     "ProxyStats",
@@ -59,8 +60,14 @@ __all__ = [
 _log = logging.getLogger(__name__)
 
 #: ``token -> is it valid``; must not raise (an exception counts as invalid) and should compare
-#: in constant time (see :func:`fixed_token_check`).
-TokenCheck = Callable[[str], bool]
+#: in constant time (see :func:`fixed_token_check`). A check may instead return the token's
+#: name (a non-empty ``str``, e.g. ``TokenRegistry.resolve``) or None: the name is passed on to
+#: the runtime (:meth:`ViewerRuntime.client_token_name`) so dashboard commands carry it as their
+#: actor; a plain ``True`` is named :data:`ANONYMOUS_TOKEN_NAME`.
+TokenCheck = Callable[[str], bool | str | None]
+
+#: Token name used when the check answers ``True`` rather than a name.
+ANONYMOUS_TOKEN_NAME = "token"
 
 DEFAULT_COOKIE_NAME = "ppsr_viewer"
 
@@ -278,7 +285,8 @@ class ViewerProxy:
             await websocket.close(_CLOSE_POLICY)
             return
         token = _decode_cookie(websocket.cookies.get(self.cookie_name))
-        if token is None or not self._valid(token):
+        token_name = None if token is None else self._token_name(token)
+        if token_name is None:
             self.stats.refused_websockets += 1
             _log.warning("viewer: refused websocket without a valid token cookie")
             await websocket.close(_CLOSE_POLICY)
@@ -289,7 +297,10 @@ class ViewerProxy:
             upstream = await websockets.asyncio.client.connect(
                 self.runtime.ws_url,
                 subprotocols=[websockets.Subprotocol(p) for p in offered] or None,
-                additional_headers={UPSTREAM_KEY_HEADER: self.runtime.upstream_key},
+                additional_headers={
+                    UPSTREAM_KEY_HEADER: self.runtime.upstream_key,
+                    UPSTREAM_ACTOR_HEADER: quote(token_name, safe=""),
+                },
                 compression=None,
                 max_size=_WS_MAX_BYTES,
                 proxy=None,
@@ -347,13 +358,20 @@ class ViewerProxy:
     # --- checks ------------------------------------------------------------------------------
 
     def _valid(self, token: str) -> bool:
+        return self._token_name(token) is not None
+
+    def _token_name(self, token: str) -> str | None:
+        """The token's name if it is valid (see :data:`TokenCheck`), else None."""
         if not token or len(token) > _MAX_TOKEN_CHARS:
-            return False
+            return None
         try:
-            return bool(self._token_check(token))
+            verdict = self._token_check(token)
         except Exception:  # Fail closed: a broken check never lets anyone in.
             _log.exception("viewer: token check raised")
-            return False
+            return None
+        if isinstance(verdict, str):
+            return verdict or None
+        return ANONYMOUS_TOKEN_NAME if verdict else None
 
     def _origin_allowed(self, websocket: WebSocket) -> bool:
         origin = websocket.headers.get("origin")

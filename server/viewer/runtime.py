@@ -22,18 +22,23 @@ import logging
 import secrets
 import threading
 from typing import TYPE_CHECKING, Any
+from urllib.parse import unquote
 
 from ppsr_core.errors import InvalidInputError, ViewerStateError
 
 if TYPE_CHECKING:
     import viser
 
-__all__ = ["UPSTREAM_KEY_HEADER", "ViewerRuntime", "ViewerStateError"]
+__all__ = ["UPSTREAM_ACTOR_HEADER", "UPSTREAM_KEY_HEADER", "ViewerRuntime", "ViewerStateError"]
 
 _log = logging.getLogger(__name__)
 
 #: Handshake header carrying the runtime's upstream key (proxy -> Viser only).
 UPSTREAM_KEY_HEADER = "X-PPSR-Viewer-Key"
+
+#: Handshake header naming the access token behind a proxied browser (percent-encoded). Only
+#: trusted together with a valid :data:`UPSTREAM_KEY_HEADER`, i.e. when the proxy set it.
+UPSTREAM_ACTOR_HEADER = "X-PPSR-Viewer-Actor"
 
 #: Websocket close code for a policy violation (RFC 6455).
 _CLOSE_POLICY = 1008
@@ -87,6 +92,7 @@ class ViewerRuntime:
         self.refused_upstream_connections = 0
         #: Share-URL requests that reached Viser and were refused.
         self.refused_share_requests = 0
+        self._client_tokens: dict[int, str] = {}
 
     # --- lifecycle ---------------------------------------------------------------------------
 
@@ -165,6 +171,17 @@ class ViewerRuntime:
         """Secret the proxy sends in :data:`UPSTREAM_KEY_HEADER`; never give it to browsers."""
         return self._key
 
+    def client_token_name(self, client_id: int | None) -> str | None:
+        """Name of the access token a connected Viser client came in with, or None.
+
+        The proxy names the token in :data:`UPSTREAM_ACTOR_HEADER`; the name is forgotten when
+        the client disconnects. ``None`` for unknown clients and server-side events.
+        """
+        if client_id is None:
+            return None
+        with self._counter_lock:
+            return self._client_tokens.get(int(client_id))
+
     def _netloc(self) -> str:
         host = f"[{self._host}]" if ":" in self._host else self._host
         return f"{host}:{self.port}"
@@ -211,6 +228,10 @@ class ViewerRuntime:
             raw = server._websock_server._live_connections.get(conn.client_id)
             offered = "" if raw is None else raw.request.headers.get(UPSTREAM_KEY_HEADER, "")
             if raw is not None and hmac.compare_digest(offered.encode(), key):
+                name = unquote(raw.request.headers.get(UPSTREAM_ACTOR_HEADER, ""))
+                if name:
+                    with self._counter_lock:
+                        self._client_tokens[int(conn.client_id)] = name
                 return
             with self._counter_lock:
                 self.refused_upstream_connections += 1
@@ -218,4 +239,9 @@ class ViewerRuntime:
             if raw is not None:
                 await raw.close(_CLOSE_POLICY, "connect through the ppsr proxy")
 
+        def forget_token(conn: Any) -> None:
+            with self._counter_lock:
+                self._client_tokens.pop(int(conn.client_id), None)
+
         server._websock_server.on_client_connect(require_key)
+        server._websock_server.on_client_disconnect(forget_token)
