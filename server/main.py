@@ -4,7 +4,10 @@ Layout: routers under ``/api/v1`` (``server/api/routes/``), the OpenAPI document
 ``/openapi.json`` and Swagger UI at ``/docs`` (both public; every other route needs the bearer
 token). ``app.state`` holds ``settings``, ``tokens`` (:class:`~server.auth.TokenRegistry`),
 ``store`` (:class:`~server.store.Store`, open while the lifespan runs), ``demo_scenario``
-(``"paper"`` with ``ppsr serve --demo``, else None), ``started_at`` and ``internal_errors``.
+(``"paper"`` with ``ppsr serve --demo``, else None), ``started_at`` and ``internal_errors``;
+while the lifespan runs also ``plans`` (:class:`~server.plans.PlanProvider`). With
+``demo_scenario`` the lifespan first creates the plan named "demo" from it when the store has
+none (its id is in the ``server.start`` audit entry).
 """
 
 from __future__ import annotations
@@ -17,10 +20,11 @@ from fastapi import APIRouter, FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
 from ppsr_core import __version__
-from server.api.routes import audit, health, registrations
+from server.api.routes import audit, health, plans, registrations
 from server.auth import TokenRegistry
 from server.config import Settings
 from server.errors import BodySizeLimitMiddleware, install_exception_handlers
+from server.plans import PlanProvider, ensure_demo_plan
 from server.store import SYSTEM_ACTOR, Store, utc_now
 
 API_PREFIX = "/api/v1"
@@ -68,6 +72,8 @@ def create_app(
             app.state.store = Store.open(settings.data_dir)
         opened: Store = app.state.store
         app.state.started_at = utc_now()
+        app.state.plans = PlanProvider(opened)
+        demo_plan_id = _demo_plan(app.state.plans, demo_scenario) if demo_scenario else None
         opened.append_audit(
             actor=SYSTEM_ACTOR,
             action="server.start",
@@ -76,6 +82,7 @@ def create_app(
                 "demo_scenario": demo_scenario,
                 "token_names": list(tokens.names),
                 "recovered_simulations": list(opened.recovered_simulation_ids),
+                "demo_plan_id": demo_plan_id,
             },
         )
         try:
@@ -99,12 +106,14 @@ def create_app(
     app.state.store = store
     app.state.demo_scenario = demo_scenario
     app.state.started_at = None
+    app.state.plans = None
     install_exception_handlers(app)
 
     api = APIRouter(prefix=API_PREFIX)
     api.include_router(health.router)
     api.include_router(registrations.router)
     api.include_router(audit.router)
+    api.include_router(plans.router)
     app.include_router(api)
 
     # Added last = outermost: CORS headers also go on 413 answers.
@@ -117,3 +126,18 @@ def create_app(
             allow_headers=["Authorization", "Content-Type"],
         )
     return app
+
+
+def _demo_plan(provider: PlanProvider, scenario: str) -> str | None:
+    """Id of the plan named "demo" (``ppsr serve --demo``), built from ``scenario`` if none
+    exists yet. A scenario that fails to build is logged, never fatal."""
+    from ppsr_core.errors import PPSRError
+
+    try:
+        record, created = ensure_demo_plan(provider, scenario)
+    except PPSRError as exc:
+        logger.error("demo plan (%s) not created: %s", scenario, exc)
+        return None
+    if created:
+        logger.info("demo plan %s created from scenario %r", record.id, scenario)
+    return record.id
