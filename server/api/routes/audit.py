@@ -21,7 +21,7 @@ router = APIRouter(
 def list_audit(
     store: StoreDep,
     since_id: Annotated[
-        int | None, Query(ge=0, description="only entries with id > since_id")
+        int | None, Query(ge=0, le=2**63 - 1, description="only entries with id > since_id")
     ] = None,
     action: Annotated[
         str | None,
