@@ -4,6 +4,12 @@
 - :mod:`.plant`: :class:`PlantConfig`, :class:`Plant` (true dynamics, friction, disturbance).
 - :mod:`.controllers`: :class:`DualChannelController` (computed torque + carriage PD).
 - :mod:`.ilc`: :func:`learn`, :class:`IterationRecord`, :class:`LearningResult`.
+- :mod:`.synchronizer`: :class:`Synchronizer`, :class:`SyncConfig`, :class:`CubicPath`,
+  :class:`DelayLine`, :func:`needle_tip`.
+- :mod:`.puncture`: :class:`PunctureRun` (step-wise, abortable), :class:`PunctureConfig`,
+  :class:`PunctureResult`, ``WORKPHASES``.
+- :mod:`.simulation`: :func:`simulate` -> :class:`SimulationResult` (``to_dict()`` is the
+  ``ppsr simulate --json`` contract).
 """
 
 from ppsr_core.control.controllers import DualChannelController
@@ -18,9 +24,21 @@ from ppsr_core.control.ilc import (
 )
 from ppsr_core.control.kinematics import BatchFrameFK
 from ppsr_core.control.plant import Plant, PlantConfig
+from ppsr_core.control.puncture import WORKPHASES, PunctureConfig, PunctureResult, PunctureRun
+from ppsr_core.control.simulation import SimulationResult, patient_physiology, simulate
+from ppsr_core.control.synchronizer import (
+    CubicPath,
+    DelayLine,
+    SyncConfig,
+    Synchronizer,
+    needle_tip,
+)
 
 __all__ = [
+    "WORKPHASES",
     "BatchFrameFK",
+    "CubicPath",
+    "DelayLine",
     "DivergenceGuard",
     "DualChannelController",
     "Gains",
@@ -28,7 +46,16 @@ __all__ = [
     "LearningResult",
     "Plant",
     "PlantConfig",
+    "PunctureConfig",
+    "PunctureResult",
+    "PunctureRun",
+    "SimulationResult",
+    "SyncConfig",
+    "Synchronizer",
     "Trajectory",
     "ilc_update",
     "learn",
+    "needle_tip",
+    "patient_physiology",
+    "simulate",
 ]

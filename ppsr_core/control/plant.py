@@ -145,6 +145,7 @@ class Plant:
         self.coulomb = np.array(c.coulomb_friction)
         self.inv_eps = 1.0 / np.array(c.coulomb_velocity)
         self._phase = 2.0 * np.pi * np.arange(N_JOINTS) / N_JOINTS
+        self._amplitude = np.array(c.disturbance_amplitude)
 
     # --- the disturbance ---------------------------------------------------------------
 
@@ -169,6 +170,20 @@ class Plant:
         if c.disturbance_frequency_hz and any(c.disturbance_amplitude):
             out += np.array(c.disturbance_amplitude) * np.sin(
                 2.0 * np.pi * c.disturbance_frequency_hz * t[:, None] + self._phase
+            )
+        return out
+
+    def disturbance_at(self, t_s: float, q_ref: np.ndarray) -> np.ndarray:
+        """``disturbance`` at one instant, shape (7,) (the step-wise fast path)."""
+        c = self.config
+        out = np.zeros(N_JOINTS)
+        if c.disturbance_gravity_fraction:
+            out = c.disturbance_gravity_fraction * pin.computeGeneralizedGravity(
+                self.model, self.data, np.asarray(q_ref, dtype=float)
+            )
+        if c.disturbance_frequency_hz:
+            out = out + self._amplitude * np.sin(
+                2.0 * np.pi * c.disturbance_frequency_hz * t_s + self._phase
             )
         return out
 

@@ -1,0 +1,495 @@
+"""Phase 2: the synchronized puncture, step-wise so a server can pace it and abort it.
+
+Workphases::
+
+    armed -> waiting_trigger -> inserting -> holding -> done
+    any of armed/waiting_trigger/inserting/holding --abort--> retracting -> aborted
+    waiting_trigger --sensor loss / no trigger--> fault
+    inserting/holding --sensor loss (inserting only) / joint limit--> retracting -> fault
+    any --non-finite state--> fault (immediately: nothing sensible can be commanded)
+
+The patient keeps breathing (regular, or ``IrregularBreathing``), the laser samples the skin
+height, the :class:`~ppsr_core.control.synchronizer.Synchronizer` phase-locks the arm and
+triggers on a detected wave peak, and from then on the paper's fixed timer runs the learned
+paths on ``t_robot`` (the BASELINE: no prediction, no adaptation). The same plant as in
+learning (true model, friction, disturbance) is driven by the same controllers, fed with the
+learned feed-forward. Safety, every step: the carriage reference is 0 before trigger + T',
+clamped to [0, min(planned depth, stroke)], and rate-limited like the arm joints to
+``speed_limit_scale`` times the URDF velocity limits; joint limits and a finite state are
+checked; sensor dropouts longer than ``max_dropout_s`` or a failing signal-quality check
+fault the run while waiting or inserting (an insertion in progress retracts). The needle tip
+(FK) is recorded against the actual focus; ``tip_to_focus_mm`` is taken when the plan's clock
+reaches the end of the insertion (n T).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+
+from ppsr_core.control.controllers import DualChannelController
+from ppsr_core.control.gains import Gains
+from ppsr_core.control.plant import Plant, PlantConfig
+from ppsr_core.control.synchronizer import SyncConfig, Synchronizer
+from ppsr_core.errors import InvalidInputError
+
+WORKPHASES: tuple[str, ...] = (
+    "armed",
+    "waiting_trigger",
+    "inserting",
+    "holding",
+    "done",
+    "retracting",
+    "aborted",
+    "fault",
+)
+FINAL_PHASES = frozenset({"done", "aborted", "fault"})
+
+
+@dataclass(frozen=True)
+class PunctureConfig:
+    """Safety and pacing options of phase 2.
+
+    Attributes:
+        hold_s: Time spent in "holding" after the insertion ends [s].
+        max_wait_s: Fault ("no_trigger") if not triggered by then [s].
+        retract_speed_m_s: Carriage speed when retracting [m/s].
+        max_dropout_s: Longest tolerated sensor dropout while waiting/inserting [s].
+        min_valid_fraction: Signal-quality limit: valid samples in the window.
+        max_noise_std_mm: Signal-quality limit: noise estimate [mm].
+        quality_window_s: Window of the signal-quality monitor [s].
+        speed_limit_scale: Reference speed limit as a fraction of the URDF velocity limits.
+        joint_limit_margin_rad: Fault when a joint passes its limit by more [rad] (carriage: a
+            thousandth of it in metres).
+        record_every: Record the trace every this many steps.
+        sensor_chunk_s: The laser is sampled ahead in chunks of this length [s].
+    """
+
+    hold_s: float = 1.0
+    max_wait_s: float = 30.0
+    retract_speed_m_s: float = 0.01
+    max_dropout_s: float = 0.5
+    min_valid_fraction: float = 0.8
+    max_noise_std_mm: float = 0.5
+    quality_window_s: float = 1.0
+    speed_limit_scale: float = 1.0
+    joint_limit_margin_rad: float = 0.05
+    record_every: int = 10
+    sensor_chunk_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name, lo, hi in (
+            ("hold_s", 0.0, 600.0),
+            ("max_wait_s", 0.1, 3600.0),
+            ("retract_speed_m_s", 1e-4, 1.0),
+            ("max_dropout_s", 0.0, 60.0),
+            ("min_valid_fraction", 0.0, 1.0),
+            ("max_noise_std_mm", 0.0, 100.0),
+            ("quality_window_s", 0.05, 60.0),
+            ("speed_limit_scale", 0.01, 10.0),
+            ("joint_limit_margin_rad", 0.0, 1.0),
+            ("sensor_chunk_s", 0.01, 60.0),
+        ):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise InvalidInputError(f"{name} must be a number", field=name)
+            if not lo <= v <= hi:
+                raise InvalidInputError(f"{name} must lie in [{lo:g}, {hi:g}], got {v!r}")
+        if not (isinstance(self.record_every, int) and self.record_every >= 1):
+            raise InvalidInputError("record_every must be a positive integer")
+
+
+@dataclass(frozen=True)
+class PunctureResult:
+    """Outcome of a puncture run.
+
+    Attributes:
+        phase: Final workphase (``done``, ``aborted`` or ``fault``).
+        fault_reason: Why it faulted (or was aborted), else None.
+        tip_to_focus_mm: Tip to actual focus when t_robot reached n T, None if never.
+        lock_peak_s: Detected peak that phase-locked the arm, or None [s].
+        trigger_s: Detected trigger peak (t_robot = 0), or None [s].
+        trigger_confirmed_s: When the detector confirmed it [s].
+        needle_start_s: trigger + T' [s], or None.
+        true_peak_s: The ground-truth inhalation peak nearest the trigger, or None [s].
+        steps: Control steps run.
+        wall_s: Wall time [s].
+        trace: Recorded samples: ``t_s``, ``t_robot_s``, ``phase``, ``tip_to_focus_mm``,
+            ``depth_m``, ``depth_ref_m``, ``tip_m`` (K, 3), ``focus_m`` (K, 3).
+    """
+
+    phase: str
+    fault_reason: str | None
+    tip_to_focus_mm: float | None
+    lock_peak_s: float | None
+    trigger_s: float | None
+    trigger_confirmed_s: float | None
+    needle_start_s: float | None
+    true_peak_s: float | None
+    steps: int
+    wall_s: float
+    trace: dict[str, Any] = field(repr=False)
+
+    def to_dict(self, include_trace: bool = False) -> dict[str, Any]:
+        """JSON-ready dict (the trace only on request)."""
+        out = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "trace"}
+        if include_trace:
+            out["trace"] = {
+                k: (v.tolist() if isinstance(v, np.ndarray) else list(v))
+                for k, v in self.trace.items()
+            }
+        return out
+
+
+class PunctureRun:
+    """The synchronized puncture, one control step at a time.
+
+    Args:
+        plan: The ``planning.Plan``.
+        learned: The ``LearningResult`` of phase 1 (None: the plan itself, no feed-forward).
+        robot: The true robot (default ``default_robot()``).
+        plant: A Plant or PlantConfig (default ``PlantConfig()``, as learning).
+        physiology: The actual patient (default: the plan's own, regular breathing).
+        sensor: The laser (default ``LaserSensor()``).
+        gains: Gains, or a zero-argument callable returning them (read every step: the
+            feedback gains apply live).
+        sync: Timing rules.
+        config: Safety and pacing options.
+    """
+
+    def __init__(
+        self,
+        plan: Any,
+        learned: Any = None,
+        *,
+        robot: Any = None,
+        plant: Plant | PlantConfig | None = None,
+        physiology: Any = None,
+        sensor: Any = None,
+        gains: Gains | Callable[[], Gains] | None = None,
+        sync: SyncConfig | None = None,
+        config: PunctureConfig | None = None,
+    ) -> None:
+        from ppsr_core.physiology.peaks import PeakDetector
+        from ppsr_core.physiology.quality import SignalQualityMonitor
+        from ppsr_core.physiology.sensor import LaserSensor
+
+        if robot is None:
+            from ppsr_core.robot import default_robot
+
+            robot = default_robot()
+        self.robot = robot
+        self.plan = plan
+        self.config = config or PunctureConfig()
+        if learned is not None:
+            t_s, q_l, u_l = learned.t, learned.q, learned.u_next
+            plant_cfg = learned.plant_config
+        else:
+            t_s, q_l, u_l = plan.t, plan.q_d, np.zeros_like(plan.q_d)
+            plant_cfg = None
+        self.sync = Synchronizer(plan, t_s, q_l, u_l, sync)
+        self.dt_s = self.sync.dt_s
+        if isinstance(plant, Plant):
+            if abs(plant.dt_s - self.dt_s) > 1e-12:
+                raise InvalidInputError("the plant's dt differs from the phase-2 control period")
+            self.plant = plant
+        else:
+            self.plant = Plant(robot, plant if plant is not None else plant_cfg, self.dt_s)
+        self.controller = DualChannelController(self.plant.ctrl_model)
+        fixed = gains if isinstance(gains, Gains) else Gains()
+        self._gains: Callable[[], Gains] = gains if callable(gains) else (lambda: fixed)
+        self.physiology = physiology if physiology is not None else plan.spec.physiology()
+        self.sensor = sensor if sensor is not None else LaserSensor()
+        travel = float(
+            np.linalg.norm(
+                np.asarray(plan.spec.points.skin_marker_inhalation)
+                - np.asarray(plan.spec.points.skin_marker_expiration)
+            )
+        )
+        sc = self.sync.config
+        self.detector = PeakDetector(
+            prominence_m=max(sc.prominence_fraction * travel, 1e-5),
+            min_period_s=sc.min_period_fraction * self.sync.period_s,
+            smooth_s=sc.smooth_s,
+            fit_half_window_s=sc.fit_half_window_s,
+            max_gap_s=max(self.config.max_dropout_s, 0.05),
+            sensor_latency_s=float(self.sensor.latency_s),
+        )
+        self.monitor = SignalQualityMonitor(self.config.quality_window_s)
+        # state
+        self.phase = "armed"
+        self.fault_reason: str | None = None
+        self._final_reason: str | None = None  # what retracting ends in
+        self.t_s = 0.0
+        self.steps = 0
+        q0 = np.concatenate([self.sync.q_hold, [0.0]])
+        self.q = q0.copy()
+        self.v = np.zeros(7)
+        self._shape = self.plant.friction_shape(self.v)
+        self._q_ref_prev = q0.copy()
+        self._retract_ref: float | None = None
+        self._abort_requested: str | None = None
+        self._lock = threading.Lock()
+        self.tip_to_focus_mm: float | None = None
+        self._sensor_buf: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._sensor_i = 0
+        self._sensor_until = 0.0
+        self._last_quality = None
+        vel = np.asarray(robot.velocity_limit, dtype=float) * self.config.speed_limit_scale
+        self._vmax = vel
+        m = self.config.joint_limit_margin_rad
+        margin = np.array([m] * 6 + [m * 1e-3 * 10])
+        self._lo = np.asarray(robot.lower, dtype=float) - margin
+        self._hi = np.asarray(robot.upper, dtype=float) + margin
+        self._depth_cap = min(self.sync.max_depth_m + 1e-3, float(robot.stroke_m))
+        self._tip_fid = robot.model.getFrameId("needle_tip")
+        self._fk_data = robot.model.createData()
+        self._trace: dict[str, list[Any]] = {
+            k: []
+            for k in (
+                "t_s",
+                "t_robot_s",
+                "phase",
+                "tip_to_focus_mm",
+                "depth_m",
+                "depth_ref_m",
+                "tip_m",
+                "focus_m",
+            )
+        }
+        self._wall = 0.0
+        self._focus_cache: tuple[int, np.ndarray] | None = None
+
+    # --- public ---------------------------------------------------------------------------
+
+    @property
+    def done(self) -> bool:
+        """True once the run is in a final workphase."""
+        return self.phase in FINAL_PHASES
+
+    def abort(self, reason: str = "operator") -> None:
+        """Request an abort; applied at the next step (thread-safe)."""
+        with self._lock:
+            if not self.done and self._abort_requested is None:
+                self._abort_requested = str(reason)
+
+    def status(self) -> dict[str, Any]:
+        """JSON-ready snapshot of the run."""
+        tr = self.sync.t_robot(self.t_s)
+        tip = self._tip()
+        return {
+            "phase": self.phase,
+            "fault_reason": self.fault_reason,
+            "t_s": self.t_s,
+            "t_robot_s": tr,
+            "depth_m": float(self.q[6]),
+            "tip_m": tip.tolist(),
+            "tip_to_focus_now_mm": float(1e3 * np.linalg.norm(tip - self._focus_now(self.t_s))),
+            "tip_to_focus_mm": self.tip_to_focus_mm,
+            "trigger_s": self.sync.trigger_s,
+            "lock_peak_s": self.sync.lock_peak_s,
+            "steps": self.steps,
+        }
+
+    def step(self, n: int = 1) -> str:
+        """Advance up to n control steps (fewer if the run ends); returns the workphase."""
+        t0 = time.perf_counter()
+        for _ in range(int(n)):
+            if self.done:
+                break
+            self._step()
+        self._wall += time.perf_counter() - t0
+        return self.phase
+
+    def run(self, max_s: float | None = None) -> PunctureResult:
+        """Step until a final workphase (or ``max_s`` of simulated time); return the result."""
+        limit = math.inf if max_s is None else float(max_s)
+        while not self.done and self.t_s < limit:
+            self.step(500)
+        return self.result()
+
+    def result(self) -> PunctureResult:
+        """The result so far (final once ``done``)."""
+        trig = self.sync.trigger_s
+        truth = None
+        peaks = getattr(self.physiology.breathing, "inhalation_peaks_s", None)
+        if trig is not None:
+            if peaks is None:
+                T = self.sync.period_s
+                off = float(self.plan.spec.t_phys_offset_s)
+                truth = off + T * round((trig - off) / T)
+            else:
+                arr = np.asarray(peaks)
+                truth = float(arr[np.argmin(np.abs(arr - trig))])
+        trace = {
+            k: (list(v) if k in ("phase", "t_robot_s") else np.array(v))
+            for k, v in self._trace.items()
+        }
+        return PunctureResult(
+            phase=self.phase,
+            fault_reason=self.fault_reason,
+            tip_to_focus_mm=self.tip_to_focus_mm,
+            lock_peak_s=self.sync.lock_peak_s,
+            trigger_s=trig,
+            trigger_confirmed_s=getattr(self.sync, "_trigger_accept_s", None),
+            needle_start_s=None if trig is None else trig + self.sync.delay_s / self.sync.time_warp,
+            true_peak_s=truth,
+            steps=self.steps,
+            wall_s=self._wall,
+            trace=trace,
+        )
+
+    # --- internals ------------------------------------------------------------------------
+
+    def _focus_now(self, t: float) -> np.ndarray:
+        return np.asarray(self.physiology.focus(np.array([t]))[0])
+
+    def _focus(self, t: float) -> np.ndarray:
+        """The actual focus at a step instant (evaluated ahead in chunks of steps)."""
+        k = int(round(t / self.dt_s))
+        cache = self._focus_cache
+        if cache is None or not cache[0] <= k < cache[0] + len(cache[1]):
+            ks = np.arange(k, k + 2000)
+            cache = self._focus_cache = (k, np.asarray(self.physiology.focus(ks * self.dt_s)))
+        return cache[1][k - cache[0]]
+
+    def _tip(self) -> np.ndarray:
+        pin.framesForwardKinematics(self.robot.model, self._fk_data, self.q)
+        return np.array(self._fk_data.oMf[self._tip_fid].translation)
+
+    def _sensor_samples(self, t: float):
+        """Yield the laser samples available by time t (sampled ahead in chunks)."""
+        while True:
+            if self._sensor_buf is None or self._sensor_i >= len(self._sensor_buf[0]):
+                start = self._sensor_until
+                self._sensor_until = start + self.config.sensor_chunk_s
+                tr = self.sensor.sample(self.physiology.skin_height, start, self._sensor_until)
+                self._sensor_buf = (np.asarray(tr.t_s), np.asarray(tr.value_m), tr.valid)
+                self._sensor_i = 0
+                if len(self._sensor_buf[0]) == 0:
+                    return
+            ts, vs, ok = self._sensor_buf
+            i = self._sensor_i
+            if ts[i] > t + 1e-12:
+                return
+            self._sensor_i += 1
+            yield float(ts[i]), float(vs[i]), bool(ok[i])
+
+    def _fault(self, reason: str) -> None:
+        """Fault: retract first if the needle is out, else stop at once."""
+        self.fault_reason = reason
+        if self.q[6] > 5e-4 or self.phase in ("inserting", "holding"):
+            self._start_retract("fault")
+        else:
+            self.phase = "fault"
+
+    def _start_retract(self, final: str) -> None:
+        self._final_reason = final
+        self._retract_ref = float(self._q_ref_prev[6])
+        self.phase = "retracting"
+
+    def _step(self) -> None:
+        c = self.config
+        t = self.t_s
+        if self.phase == "armed":
+            self.phase = "waiting_trigger"
+        # 1. abort requests
+        with self._lock:
+            req, self._abort_requested = self._abort_requested, None
+        if req is not None and self.phase not in ("retracting",):
+            self.fault_reason = f"abort: {req}"
+            if self.q[6] > 5e-4 or self.phase in ("inserting", "holding"):
+                self._start_retract("aborted")
+            else:
+                self.phase = "aborted"
+                return
+        # 2. the laser: peaks and signal quality
+        for ts, value, ok in self._sensor_samples(t):
+            status = self.monitor.update(ts, value, ok)
+            self._last_quality = status
+            peak = self.detector.update(ts, value, ok)
+            if peak is not None and self.phase == "waiting_trigger":
+                if self.sync.on_peak(peak, t) == "triggered":
+                    self.phase = "inserting"
+            if self.phase in ("waiting_trigger", "inserting"):
+                # a dropout in progress counts by its length; the window's valid fraction and
+                # noise are judged on the samples that arrive
+                if status.dropout_s > c.max_dropout_s:
+                    self._fault("sensor_dropout")
+                elif ok and not status.is_ok(c.min_valid_fraction, c.max_noise_std_mm, math.inf):
+                    self._fault("sensor_quality")
+        if self.phase == "waiting_trigger" and t > c.max_wait_s:
+            self._fault("no_trigger")
+        if self.phase == "fault":
+            return
+        # 3. references
+        ref, vref, aref, u = self.sync.reference(t)
+        tr = self.sync.t_robot(t)
+        if self.phase == "inserting" and tr is not None and tr >= self.sync.duration_s:
+            self.tip_to_focus_mm = float(1e3 * np.linalg.norm(self._tip() - self._focus_now(t)))
+            self.phase = "holding"
+        elif (
+            self.phase == "holding"
+            and tr is not None
+            and tr >= self.sync.duration_s + c.hold_s * self.sync.time_warp
+        ):
+            self.phase = "done"
+            return
+        if self.phase == "retracting":
+            prev = self._retract_ref if self._retract_ref is not None else float(self.q[6])
+            self._retract_ref = max(0.0, prev - c.retract_speed_m_s * self.dt_s)
+            ref[6] = self._retract_ref
+            vref[6] = -c.retract_speed_m_s if self._retract_ref > 0.0 else 0.0
+            aref[6] = 0.0
+            if self._retract_ref == 0.0 and abs(self.q[6]) < 5e-4:
+                self.phase = self._final_reason or "aborted"
+                return
+        # 4. safety on the references: no advance before trigger + T', depth within the
+        # planned depth and the stroke, speeds within the limits
+        elif self.phase not in ("inserting", "holding") or tr is None or tr < self.sync.delay_s:
+            ref[6] = vref[6] = aref[6] = 0.0
+        ref[6] = min(max(ref[6], 0.0), self._depth_cap)
+        step_max = self._vmax * self.dt_s
+        delta = ref - self._q_ref_prev
+        if (np.abs(delta) > step_max).any():
+            ref = self._q_ref_prev + np.clip(delta, -step_max, step_max)
+            vref = np.clip(vref, -self._vmax, self._vmax)
+        self._q_ref_prev = ref
+        # 5. control and plant
+        tau = self.controller.command(self.q, self.v, ref, vref, aref, u, self._gains())
+        tau_d = self.plant.disturbance_at(tr if tr is not None else t, ref)
+        q, v, _, shape = self.plant.step(self.q, self.v, tau, tau_d, self._shape)
+        self.t_s = t + self.dt_s
+        self.steps += 1
+        if not (np.isfinite(q).all() and np.isfinite(v).all()):
+            self.fault_reason = "non_finite"
+            self.phase = "fault"
+            return
+        self.q, self.v, self._shape = q, v, shape
+        if (q < self._lo).any() or (q > self._hi).any():
+            if self.phase != "retracting":
+                self._fault("joint_limit")
+        # 6. record
+        if self.steps % c.record_every == 0:
+            self._record(ref[6])
+
+    def _record(self, depth_ref: float) -> None:
+        tr = self.sync.t_robot(self.t_s)
+        tip = self._tip()
+        focus = self._focus(self.t_s)
+        rec = self._trace
+        rec["t_s"].append(self.t_s)
+        rec["t_robot_s"].append(tr)
+        rec["phase"].append(self.phase)
+        rec["tip_to_focus_mm"].append(float(1e3 * np.linalg.norm(tip - focus)))
+        rec["depth_m"].append(float(self.q[6]))
+        rec["depth_ref_m"].append(float(depth_ref))
+        rec["tip_m"].append(tip)
+        rec["focus_m"].append(focus)

@@ -1,0 +1,198 @@
+"""The dual-channel run: phase 1 (learning) then phase 2 (synchronized puncture).
+
+``simulate(...)`` builds the plan if given a scenario name or a PlanSpec, learns both
+channels by PD-type ILC over it (each iteration from the plan's initial state), then runs the
+synchronized puncture on a breathing patient (regular, or ``IrregularBreathing(seed)``) with
+the paper's fixed-timer synchronizer, and returns a :class:`SimulationResult` whose
+``to_dict()`` is the ``ppsr simulate --json`` contract.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from ppsr_core.control.gains import Gains
+from ppsr_core.control.ilc import IterationRecord, LearningResult, learn
+from ppsr_core.control.plant import Plant, PlantConfig
+from ppsr_core.control.puncture import PunctureConfig, PunctureResult, PunctureRun
+from ppsr_core.control.synchronizer import SyncConfig
+from ppsr_core.errors import InvalidInputError
+
+BREATHING_KINDS = ("regular", "irregular")
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    """Both phases of one simulated puncture.
+
+    Attributes:
+        scenario: The plan's name.
+        breathing: ``"regular"`` or ``"irregular"``; ``seed`` its seed.
+        plan: The ``planning.Plan``.
+        learning: Phase 1.
+        puncture: Phase 2.
+        wall_s: Total wall time [s].
+    """
+
+    scenario: str
+    breathing: str
+    seed: int
+    plan: Any
+    learning: LearningResult
+    puncture: PunctureResult
+    wall_s: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``ppsr simulate --json`` object (JSON-ready, no NaN)."""
+        final = self.learning.final()
+        final["tip_to_focus_mm"] = self.puncture.tip_to_focus_mm
+        return {
+            "scenario": self.scenario,
+            "breathing": self.breathing,
+            "seed": self.seed,
+            "iterations": self.learning.history(),
+            "final": final,
+            "learning": {
+                "iterations": self.learning.iterations,
+                "stop_reason": self.learning.stop_reason,
+                "wall_s": self.learning.wall_s,
+                "gains": self.learning.gains.to_dict(),
+                "plant": self.learning.plant_config.to_dict(),
+            },
+            "puncture": self.puncture.to_dict(),
+            "plan": {
+                "feasible": bool(self.plan.feasible),
+                "duration_s": float(self.plan.duration_s),
+                "n_samples": int(self.plan.n_samples),
+                "insertion_start_s": float(self.plan.insertion_start_s),
+            },
+            "wall_s": self.wall_s,
+        }
+
+
+def patient_physiology(plan: Any, breathing: str = "regular", seed: int = 0) -> Any:
+    """The actual patient of phase 2: the plan's physiology, breathing regular or irregular."""
+    if breathing not in BREATHING_KINDS:
+        raise InvalidInputError(
+            f"breathing must be one of {', '.join(BREATHING_KINDS)}, got {breathing!r}"
+        )
+    phys = plan.spec.physiology()
+    if breathing == "regular":
+        return phys
+    from ppsr_core.physiology import IrregularBreathing
+
+    b = plan.spec.breathing
+    irregular = IrregularBreathing(
+        seed=int(seed), period_s=float(b.period_s), exponent_n=int(b.exponent_n)
+    )
+    return dataclasses.replace(phys, breathing=irregular)
+
+
+def _as_plan(spec_or_plan: Any, robot: Any) -> Any:
+    from ppsr_core.planning import PlanSpec, build_plan
+
+    if isinstance(spec_or_plan, str):
+        return build_plan(PlanSpec.scenario(spec_or_plan), robot)
+    if isinstance(spec_or_plan, PlanSpec):
+        return build_plan(spec_or_plan, robot)
+    if hasattr(spec_or_plan, "q_d") and hasattr(spec_or_plan, "spec"):
+        return spec_or_plan
+    raise InvalidInputError("simulate needs a scenario name, a PlanSpec or a Plan")
+
+
+def simulate(
+    spec_or_plan: Any,
+    iterations: int = 20,
+    gains: Gains | None = None,
+    breathing: str = "regular",
+    seed: int = 0,
+    *,
+    robot: Any = None,
+    plant: PlantConfig | None = None,
+    sync: SyncConfig | None = None,
+    puncture: PunctureConfig | None = None,
+    sensor: Any = None,
+    learned: LearningResult | None = None,
+    on_iteration: Callable[[IterationRecord], None] | None = None,
+    cancel: threading.Event | None = None,
+    tolerance_mm: float | None = None,
+) -> SimulationResult:
+    """Learn (phase 1) and puncture (phase 2).
+
+    Args:
+        spec_or_plan: ``"paper"`` / ``"clinical"``, a PlanSpec or a built Plan.
+        iterations: ILC iterations of phase 1.
+        gains: Gains (default ``Gains()``).
+        breathing: ``"regular"`` or ``"irregular"`` (``IrregularBreathing(seed)``) in phase 2.
+        seed: Seed of the irregular breathing and of the laser's noise.
+        robot: The true robot (default ``default_robot()``).
+        plant: Plant configuration (default ``PlantConfig()``).
+        sync: Synchronizer timing rules.
+        puncture: Phase-2 safety/pacing options.
+        sensor: A LaserSensor (default ``LaserSensor(seed=seed)``).
+        learned: Reuse a phase-1 result (then ``iterations`` is ignored).
+        on_iteration, cancel, tolerance_mm: Passed to :func:`learn`.
+
+    Returns:
+        The SimulationResult.
+    """
+    t0 = time.perf_counter()
+    if robot is None:
+        from ppsr_core.robot import default_robot
+
+        robot = default_robot()
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise InvalidInputError(f"seed must be a non-negative integer, got {seed!r}")
+    plan = _as_plan(spec_or_plan, robot)
+    physiology = patient_physiology(plan, breathing, seed)
+    gains = gains or Gains()
+    if learned is None:
+        the_plant = Plant(robot, plant, plan.dt_s)
+        learned = learn(
+            plan,
+            gains,
+            iterations,
+            robot=robot,
+            plant=the_plant,
+            on_iteration=on_iteration,
+            cancel=cancel,
+            tolerance_mm=tolerance_mm,
+        )
+    else:
+        the_plant = Plant(robot, learned.plant_config, plan.dt_s)
+    if sensor is None:
+        from ppsr_core.physiology.sensor import LaserSensor
+
+        sensor = LaserSensor(seed=seed)
+    sync_cfg = sync or SyncConfig()
+    if (
+        sync_cfg.control_rate_hz is not None
+        and abs(1.0 / sync_cfg.control_rate_hz - plan.dt_s) > 1e-12
+    ):
+        the_plant = Plant(robot, learned.plant_config, 1.0 / sync_cfg.control_rate_hz)
+    run = PunctureRun(
+        plan,
+        learned,
+        robot=robot,
+        plant=the_plant,
+        physiology=physiology,
+        sensor=sensor,
+        gains=learned.gains,
+        sync=sync_cfg,
+        config=puncture,
+    )
+    result = run.run()
+    return SimulationResult(
+        scenario=str(plan.spec.name),
+        breathing=breathing,
+        seed=int(seed),
+        plan=plan,
+        learning=learned,
+        puncture=result,
+        wall_s=time.perf_counter() - t0,
+    )
