@@ -1,0 +1,396 @@
+"""SupervisionSession on a real short plan: a full run to done, abort in every workphase,
+harmless second aborts, restarts, gains patches, the audit trail, sensor-loss fault, shutdown,
+and subscriptions that never block the control loop.
+
+The plan is the clinical scenario over 2 cycles (8 s of plan) without heartbeat, learned for 2
+iterations; the puncture runs at speed 20 (as fast as this machine allows), triggers on the
+first detected wave peak (``SyncConfig(lock_peaks=0)``) and retracts at 50 mm/s, so a whole
+run takes a couple of seconds.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ppsr_core.control.gains import Gains
+from ppsr_core.control.puncture import PunctureConfig
+from ppsr_core.control.synchronizer import SyncConfig
+from ppsr_core.errors import InvalidInputError, WorkphaseConflictError
+from ppsr_core.physiology.sensor import LaserSensor
+from ppsr_core.planning import build_plan, scenarios
+from ppsr_core.robot import default_robot
+from server.session import SessionState, SupervisionSession, Workphase
+from server.store import NotFoundError, Store
+
+PLAN_ID = "short"
+FINAL = {"done", "aborted", "fault"}
+#: PunctureRun's "needle at zero" threshold [m].
+ZERO_DEPTH_M = 5e-4
+
+
+class _Plans:
+    """A PlanProvider over one built plan (``get`` as ``server.plans.PlanProvider``)."""
+
+    def __init__(self, plan, spec) -> None:
+        self._built = {PLAN_ID: (plan, spec)}
+
+    def get(self, plan_id: str):
+        try:
+            return self._built[plan_id]
+        except KeyError:
+            raise KeyError(plan_id) from None
+
+
+@pytest.fixture(scope="module")
+def short_plan():
+    spec = scenarios.scenario("clinical", cycles=2, heartbeat=None)
+    return build_plan(spec), spec
+
+
+@pytest.fixture
+def store(tmp_path: Path):
+    with Store.open(tmp_path / "data") as s:
+        yield s
+
+
+def _session(store, short_plan, **kwargs) -> SupervisionSession:
+    options = {
+        "puncture_config": PunctureConfig(hold_s=1.0, retract_speed_m_s=0.05),
+        "sync_config": SyncConfig(lock_peaks=0),
+        **kwargs,
+    }
+    return SupervisionSession(
+        store=store, plans=_Plans(*short_plan), robot=default_robot(), **options
+    )
+
+
+@pytest.fixture
+def session(store, short_plan):
+    s = _session(store, short_plan)
+    yield s
+    s.close()
+
+
+def _start(session: SupervisionSession, actor: str = "operator", **kwargs) -> dict:
+    return session.start(PLAN_ID, actor, **{"iterations": 2, "speed": 20.0, **kwargs})
+
+
+def _wait(session: SupervisionSession, workphases: set[str], timeout: float = 60.0):
+    state = session.wait_for(lambda s: s.workphase in workphases, timeout)
+    assert state is not None, f"never reached {workphases}; now {session.state.workphase}"
+    return state
+
+
+def _audit(store, action: str) -> list:
+    return list(reversed(store.list_audit(action=action, limit=500).items))
+
+
+def _axis_distance_mm(robot, state: SessionState) -> float:
+    """Distance of the skin marker from the needle axis [mm]."""
+    origin, direction = robot.needle_axis(np.array(state.q))
+    d = np.array(state.skin_marker) - origin
+    return 1e3 * float(np.linalg.norm(d - np.dot(d, direction) * direction))
+
+
+# --- a full run ---------------------------------------------------------------------------
+
+
+def test_full_run_to_done(session: SupervisionSession, store) -> None:
+    sub = session.subscribe(maxsize=100_000)
+    answer = _start(session)
+    assert answer["action"] == "start" and answer["from"] == "idle" and answer["to"] == "learning"
+    final = _wait(session, FINAL)
+    states = sub.drain()
+    assert final.workphase == "done", final.reason
+    assert sub.dropped == 0
+
+    phases = [s.workphase for s in states]
+    order = [p for i, p in enumerate(phases) if i == 0 or p != phases[i - 1]]
+    assert order == ["learning", "armed", "waiting_trigger", "inserting", "holding", "done"]
+    assert [s.seq for s in states] == sorted(set(s.seq for s in states))  # increasing
+
+    assert final.run_id == answer["run_id"] and final.plan_id == PLAN_ID
+    assert final.iteration == final.iterations_total == 2 and len(final.history) == 2
+    history = final.to_dict()["history"]
+    assert history[1]["tip_error_max_mm"] < history[0]["tip_error_max_mm"]  # it learns
+    assert len(history[0]["joint_error_max_rad"]) == 6
+
+    # At the end of the insertion the tip is on the focus (sub-millimetre here).
+    assert final.errors["tip_to_focus_final_mm"] < 2.0
+    assert final.depth_m > 0.05  # the needle went in (skin to focus ~92 mm)
+
+    # Paced puncture: snapshots at >= 60 Hz of wall time (median spacing), sim time advancing.
+    puncture = [s for s in states if s.workphase in ("waiting_trigger", "inserting", "holding")]
+    gaps = np.diff([s.wall_time_s for s in puncture])
+    assert np.median(gaps) <= 1 / 60, np.median(gaps)
+    assert all(b.t_s >= a.t_s for a, b in zip(puncture, puncture[1:], strict=False))
+    for s in puncture[::10]:
+        d = s.to_dict()
+        assert all(np.isfinite(d["q"])) and len(d["q"]) == 7
+        assert np.isfinite(d["errors"]["tip_to_focus_mm"])
+
+    # Audit: the command and every workphase change, with before -> after.
+    session.flush_audit()
+    starts = _audit(store, "supervision.start")
+    assert [(e.actor, e.before, e.after) for e in starts] == [("operator", "idle", "learning")]
+    changes = [(e.before, e.after) for e in _audit(store, "supervision.workphase")]
+    assert changes == [("idle", "learning"), *zip(order, order[1:], strict=False)]
+
+
+# --- abort --------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "workphase", ["learning", "armed", "waiting_trigger", "inserting", "holding"]
+)
+def test_abort_in_each_workphase(session: SupervisionSession, store, workphase: str) -> None:
+    robot = default_robot()
+    sub = session.subscribe(maxsize=100_000)
+    iterations = 50 if workphase == "learning" else 2
+    _start(session, iterations=iterations)
+    if workphase == "inserting":  # well into the insertion: the needle is out
+        reached = session.wait_for(
+            lambda s: s.workphase in FINAL or (s.workphase == workphase and s.depth_m > 0.01), 60
+        )
+    else:
+        reached = _wait(session, {workphase, *FINAL})
+    assert reached.workphase == workphase or workphase == "armed"
+    if workphase == "learning":
+        _wait_iteration(session, 1)
+    answer = session.abort("alice")
+    assert answer["action"] == ("cancel_learning" if workphase == "learning" else "retract")
+    assert answer["from"] in ({"armed", "waiting_trigger"} if workphase == "armed" else {workphase})
+    assert answer["to"] in ("retracting", "aborted")
+    assert answer["ack_ms"] < 1000
+
+    final = _wait(session, FINAL)
+    assert final.workphase == "aborted", final.reason
+    assert final.depth_m < ZERO_DEPTH_M
+    assert "alice" in final.reason
+
+    after = [s for s in sub.drain() if s.seq > reached.seq]
+    retracting = [s for s in after if s.workphase == "retracting"]
+    if answer["from"] in ("inserting", "holding"):
+        assert answer["to"] == "retracting" and retracting
+        depths = np.array([s.depth_m for s in retracting])
+        # Retracts: never deeper than where it started (small tracking wiggle allowed).
+        assert depths[-1] < depths[0] or depths[0] < ZERO_DEPTH_M
+        assert np.all(depths <= depths[0] + 2e-4)
+        # While retracting the arm keeps the needle axis on the moving skin marker.
+        assert max(_axis_distance_mm(robot, s) for s in retracting) < 5.0
+        assert np.ptp([s.skin_marker[2] for s in retracting]) >= 0.0
+
+    # A second abort is harmless and says so.
+    again = session.abort("operator")
+    assert again["action"] == "none" and again["from"] == again["to"] == "aborted"
+    assert session.state.workphase == "aborted"
+
+    session.flush_audit()
+    aborts = _audit(store, "supervision.abort")
+    assert [(e.actor, e.details["action"]) for e in aborts] == [
+        ("alice", answer["action"]),
+        ("operator", "none"),
+    ]
+    ends = [e for e in _audit(store, "supervision.workphase") if e.after == "aborted"]
+    assert ends and ends[-1].actor == "alice"
+
+    # A new start works after an abort.
+    restarted = _start(session)
+    assert restarted["from"] == "aborted" and restarted["to"] == "learning"
+    assert restarted["run_id"] != final.run_id
+    assert session.state.iteration == 0 and session.state.history == ()
+    session.abort("operator")
+    _wait(session, FINAL)
+
+
+def _wait_iteration(session: SupervisionSession, k: int) -> None:
+    assert session.wait_for(lambda s: s.iteration >= k, 30.0) is not None
+
+
+def test_abort_when_nothing_moves_is_harmless(session: SupervisionSession, store) -> None:
+    for _ in range(2):
+        answer = session.abort("operator")
+        assert answer["action"] == "none" and answer["from"] == answer["to"] == "idle"
+    assert session.state.workphase == "idle"
+    session.flush_audit()
+    assert len(_audit(store, "supervision.abort")) == 2
+
+
+def test_start_conflicts_and_bad_arguments(session: SupervisionSession) -> None:
+    with pytest.raises(NotFoundError):
+        session.start("nope", "operator")
+    for kwargs in (
+        {"iterations": 0},
+        {"iterations": 201},
+        {"iterations": True},
+        {"speed": 0.05},
+        {"speed": 25.0},
+        {"speed": float("nan")},
+        {"breathing": "gasping"},
+        {"seed": -1},
+        {"gains": {"arm_kpp": 1.0}},
+        {"gains": {"arm_kp": -1.0}},
+    ):
+        with pytest.raises(InvalidInputError):
+            session.start(PLAN_ID, "operator", **kwargs)
+    assert session.state.workphase == "idle" and session.gains == Gains()
+
+    _start(session, iterations=50)
+    with pytest.raises(WorkphaseConflictError) as info:
+        _start(session)
+    assert info.value.details["workphase"] == "learning"
+    assert set(info.value.details["allowed"]) == {"idle", "aborted", "done", "fault"}
+    session.abort("operator")
+    _wait(session, FINAL)
+
+
+# --- gains --------------------------------------------------------------------------------
+
+
+def test_gains_patch_valid_and_invalid(session: SupervisionSession, store) -> None:
+    answer = session.update_gains({"arm_kd": 45.0, "actuator_ilc_kp": 2500.0}, "alice")
+    assert answer["applied_live"] == ["arm_kd"]
+    assert answer["from_next_iteration"] == ["actuator_ilc_kp"]
+    assert answer["gains"]["arm_kd"] == [45.0] * 6 and answer["gains"]["actuator_ilc_kp"] == 2500
+    assert session.gains.arm_kd == (45.0,) * 6
+    assert session.state.gains["arm_kd"] == (45.0,) * 6
+
+    before = session.gains
+    for patch in ({"arm_kpp": 1.0}, {"arm_kp": 1e9}, {"q_filter_order": 2.5}, {}, {"arm_kp": "x"}):
+        with pytest.raises(InvalidInputError):
+            session.update_gains(patch, "alice")
+    assert session.gains == before
+
+    session.flush_audit()
+    (entry,) = _audit(store, "supervision.gains")
+    assert entry.actor == "alice"
+    assert (
+        entry.before
+        == '{"actuator_ilc_kp": 3000.0, "arm_kd": [40.0, 40.0, 40.0, 40.0, 40.0, 40.0]}'
+    )
+    assert '"actuator_ilc_kp": 2500.0' in entry.after
+
+
+def test_gains_patch_during_the_puncture_applies_live(session: SupervisionSession) -> None:
+    _start(session)
+    _wait(session, {"inserting", *FINAL})
+    answer = session.update_gains({"actuator_kp": 3500.0}, "operator")
+    assert answer["applied_live"] == ["actuator_kp"] and answer["workphase"] in (
+        "inserting",
+        "holding",
+    )
+    assert "next control step" in answer["message"]
+    final = _wait(session, FINAL)
+    assert final.workphase == "done" and final.gains["actuator_kp"] == 3500.0
+
+
+# --- faults, shutdown ---------------------------------------------------------------------
+
+
+def test_sensor_loss_while_inserting_faults_after_retracting(store, short_plan) -> None:
+    # Trigger at the first peak (~2 s of patient time), insertion from ~4 s: the laser goes
+    # dark from 5 s on, mid-insertion.
+    session = _session(
+        store,
+        short_plan,
+        sensor_factory=lambda seed: LaserSensor(seed=seed, dropouts=((5.0, 60.0),)),
+    )
+    try:
+        sub = session.subscribe(maxsize=100_000)
+        _start(session)
+        final = _wait(session, FINAL)
+        assert final.workphase == "fault"
+        assert "sensor" in final.reason
+        assert final.depth_m < ZERO_DEPTH_M
+        phases = [s.workphase for s in sub.drain()]
+        assert "retracting" in phases and phases.index("retracting") > phases.index("inserting")
+        # Start after a fault works.
+        assert _start(session)["from"] == "fault"
+        session.abort("operator")
+        _wait(session, FINAL)
+    finally:
+        session.close()
+
+
+def test_close_stops_the_run_within_bounds(store, short_plan) -> None:
+    session = _session(store, short_plan)
+    _start(session, speed=1.0)
+    _wait(session, {"inserting", *FINAL})
+    t0 = time.perf_counter()
+    session.close()
+    assert time.perf_counter() - t0 < 5.0
+    state = session.state
+    assert state.workphase in ("aborted", "fault") and "shutdown" in state.reason
+    assert not any(t.name.startswith("ppsr-run-") for t in threading.enumerate())
+    ends = [e for e in _audit(store, "supervision.workphase") if "shutdown" in str(e.details)]
+    assert ends  # the audit writer was drained before close returned
+    with pytest.raises(WorkphaseConflictError):
+        _start(session)
+    session.close()  # idempotent
+
+
+# --- subscriptions ------------------------------------------------------------------------
+
+
+def test_a_consumer_that_never_reads_never_blocks(session: SupervisionSession) -> None:
+    stuck = session.subscribe(maxsize=4)  # never read
+    reader = session.subscribe(maxsize=100_000)
+    t0 = time.perf_counter()
+    _start(session)
+    final = _wait(session, FINAL)
+    elapsed = time.perf_counter() - t0
+    assert final.workphase == "done"
+    assert stuck.pending == 4 and stuck.dropped == stuck.published - 4 > 50
+    got = reader.drain()
+    assert reader.dropped == 0 and len(got) == stuck.published
+    # The 4 kept are the newest.
+    assert [s.seq for s in stuck.drain()] == [s.seq for s in got[-4:]]
+    assert elapsed < 30.0
+    stuck.close()
+    reader.close()
+
+
+def test_subscription_get_aget_and_close(session: SupervisionSession) -> None:
+    sub = session.subscribe(maxsize=8)
+    assert sub.get(timeout=0.01) is None  # nothing published: times out
+    session.update_gains({"arm_kp": 410.0}, "operator")  # publishes a snapshot
+    state = sub.get(timeout=1.0)
+    assert state is not None and state.gains["arm_kp"] == (410.0,) * 6
+
+    async def consume() -> tuple[SessionState | None, SessionState | None, float]:
+        none = await sub.aget(timeout=0.02)
+        threading.Timer(0.05, session.update_gains, args=({"arm_kp": 420.0}, "operator")).start()
+        t0 = time.perf_counter()
+        got = await sub.aget(timeout=5.0)
+        return none, got, time.perf_counter() - t0
+
+    none, got, waited = asyncio.run(consume())
+    assert none is None
+    assert got is not None and got.gains["arm_kp"] == (420.0,) * 6
+    assert waited < 1.0  # woken by the publish, not by the timeout
+
+    sub.close()
+    assert sub.closed and sub.get(timeout=0.5) is None
+    session.update_gains({"arm_kp": 430.0}, "operator")
+    assert sub.pending == 0  # a closed subscription receives nothing
+
+
+def test_workphase_enum_matches_the_contract() -> None:
+    assert [w.value for w in Workphase] == [
+        "idle",
+        "learning",
+        "armed",
+        "waiting_trigger",
+        "inserting",
+        "holding",
+        "retracting",
+        "aborted",
+        "done",
+        "fault",
+    ]
