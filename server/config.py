@@ -108,6 +108,8 @@ class Settings(BaseSettings):
     """Largest accepted request body [bytes]; larger ones get 413."""
     stream_hz: float = Field(default=30.0, ge=1.0, le=200.0)
     """Frame rate of the supervision stream [Hz]."""
+    viewer: bool = True
+    """Serve the Viser dashboard at ``/viewer/`` (``PPSR_VIEWER=0`` turns it off)."""
 
     _token_generated: bool = PrivateAttr(default=False)
 

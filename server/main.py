@@ -8,6 +8,12 @@ token). ``app.state`` holds ``settings``, ``tokens`` (:class:`~server.auth.Token
 while the lifespan runs also ``plans`` (:class:`~server.plans.PlanProvider`). With
 ``demo_scenario`` the lifespan first creates the plan named "demo" from it when the store has
 none (its id is in the ``server.start`` audit entry).
+
+Supervision: the lifespan creates the one :class:`~server.session.SupervisionSession`
+(``app.state.session``) and, unless ``PPSR_VIEWER=0``, starts the Viser runtime behind the
+``/viewer/`` proxy (``app.state.viewer``, mounted by :func:`create_app`) and its dashboard
+(``app.state.dashboard``); shutdown closes the dashboard, the viewer and the session (each
+bounded in time) before the store.
 """
 
 from __future__ import annotations
@@ -20,7 +26,7 @@ from fastapi import APIRouter, FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
 from ppsr_core import __version__
-from server.api.routes import audit, health, plans, registrations
+from server.api.routes import audit, health, plans, registrations, supervision
 from server.auth import TokenRegistry
 from server.config import Settings
 from server.errors import BodySizeLimitMiddleware, install_exception_handlers
@@ -85,9 +91,11 @@ def create_app(
                 "demo_plan_id": demo_plan_id,
             },
         )
+        _open_supervision(app, opened)
         try:
             yield
         finally:
+            _close_supervision(app)
             if owned:
                 opened.close()
                 app.state.store = None
@@ -114,7 +122,16 @@ def create_app(
     api.include_router(registrations.router)
     api.include_router(audit.router)
     api.include_router(plans.router)
+    api.include_router(supervision.router)
     app.include_router(api)
+    app.state.session = None
+    app.state.dashboard = None
+    app.state.viewer = None
+    if settings.viewer:
+        from server.viewer import ViewerRuntime, mount_viewer
+
+        app.state.viewer = ViewerRuntime(host="127.0.0.1", port=0, label="PPSR supervision")
+        mount_viewer(app, app.state.viewer, tokens.resolve)
 
     # Added last = outermost: CORS headers also go on 413 answers.
     app.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes)
@@ -141,3 +158,48 @@ def _demo_plan(provider: PlanProvider, scenario: str) -> str | None:
     if created:
         logger.info("demo plan %s created from scenario %r", record.id, scenario)
     return record.id
+
+
+def _open_supervision(app: FastAPI, store: Store) -> None:
+    """Create the supervision session and, when enabled, start the viewer and its dashboard.
+
+    The viewer is an extra face: if it cannot start, the API and the session still run (the
+    error is logged and ``/viewer/`` answers 502).
+    """
+    from ppsr_core.robot import default_robot
+    from server.session import SupervisionSession
+
+    plans = app.state.plans
+    if plans is None:
+        plans = app.state.plans = PlanProvider(store)
+    robot = default_robot()
+    app.state.session = SupervisionSession(store=store, plans=plans, robot=robot)
+    runtime = app.state.viewer
+    if runtime is None:
+        return
+    try:
+        from server.viewer.dashboard import Dashboard
+
+        runtime.start()
+        app.state.dashboard = Dashboard(runtime, app.state.session, robot, plans)
+    except Exception:
+        logger.exception("the viewer could not start; the API runs without it")
+
+
+def _close_supervision(app: FastAPI) -> None:
+    """Stop the dashboard, the viewer and the session (each bounded), never raising."""
+    dashboard, app.state.dashboard = app.state.dashboard, None
+    if dashboard is not None:
+        try:
+            dashboard.close()
+        except Exception:
+            logger.exception("closing the dashboard failed")
+    runtime = app.state.viewer
+    if runtime is not None:
+        try:
+            runtime.stop()
+        except Exception:
+            logger.exception("stopping the viewer failed")
+    session, app.state.session = app.state.session, None
+    if session is not None:
+        session.close()

@@ -491,3 +491,167 @@ class PlanTrajectory(ResponseModel):
     """(M, 3) skin marker M2 [m]."""
     focus: list[list[float]]
     """(M, 3) focus (lesion) [m]."""
+
+
+# --- supervision --------------------------------------------------------------------------
+
+#: The workphases of the supervision session (``server.session.Workphase``).
+WorkphaseName = Literal[
+    "idle",
+    "learning",
+    "armed",
+    "waiting_trigger",
+    "inserting",
+    "holding",
+    "retracting",
+    "aborted",
+    "done",
+    "fault",
+]
+
+GainValue = Annotated[float, Field(allow_inf_nan=False, ge=-1.0e9, le=1.0e9)]
+"""One gain value (the exact range of each gain is checked by ``Gains.replace``)."""
+GainVector = Annotated[list[GainValue], Field(min_length=1, max_length=6)]
+
+
+def _gain_fields() -> dict[str, Any]:
+    from ppsr_core.control.gains import Gains
+
+    fields: dict[str, Any] = {}
+    for name, lim in Gains.limits().items():
+        bounds = {"ge": lim["min"], "le": lim["max"], "allow_inf_nan": False}
+        desc = (
+            f"[{lim['unit']}] in [{lim['min']:g}, {lim['max']:g}]"
+            + (f"; {lim['length']} values or one for all" if lim["length"] else "")
+            + f"; applies {'live' if lim['applies'] == 'live' else 'from the next iteration'}"
+        )
+        number: type = int if lim["integer"] else float
+        scalar = Annotated[number, Field(**bounds)]
+        if lim["length"]:
+            vector = Annotated[
+                list[Annotated[float, Field(**bounds)]],
+                Field(min_length=lim["length"], max_length=lim["length"]),
+            ]
+            annotation: Any = scalar | vector | None
+        else:
+            annotation = scalar | None
+        fields[name] = (annotation, Field(default=None, description=desc))
+    return fields
+
+
+def _gains_patch_model() -> type[RequestModel]:
+    from pydantic import create_model
+
+    model = create_model(
+        "GainsPatch",
+        __base__=RequestModel,
+        __doc__=(
+            "Gains to change, by name (``Gains.limits()``); unknown names and out-of-range "
+            "values are refused (422). Feedback gains (arm_kp, arm_kd, actuator_kp, "
+            "actuator_kd) apply live; the learning gains from the next iteration."
+        ),
+        **_gain_fields(),
+    )
+    return model
+
+
+GainsPatch = _gains_patch_model()
+
+
+class SupervisionStart(RequestModel):
+    """``POST /supervision/start``: learn over a stored plan, then run the synchronized
+    puncture paced to wall-clock time (``speed`` 2 = twice real time)."""
+
+    plan_id: Annotated[str, Field(min_length=1, max_length=64)]
+    iterations: Annotated[int, Field(ge=1, le=200)] = 20
+    speed: Annotated[float, Field(allow_inf_nan=False, ge=0.1, le=20.0)] = 1.0
+    breathing: Literal["regular", "irregular"] = "regular"
+    """``regular``: the plan's breathing model; ``irregular``: seeded cycle-to-cycle variation."""
+    seed: Annotated[int, Field(ge=0, le=2**31 - 1)] = 0
+    gains: dict[str, GainValue | GainVector] | None = Field(default=None, max_length=32)
+    """Gain overrides for this run and the next ones (validated by ``Gains.replace``)."""
+
+
+class SupervisionStartPublic(ResponseModel):
+    """What ``start`` did."""
+
+    action: Literal["start"]
+    run_id: str
+    plan_id: str
+    from_: WorkphaseName = Field(alias="from")
+    to: WorkphaseName
+    iterations: int
+    speed: float
+    breathing: Literal["regular", "irregular"]
+    seed: int
+    plan_feasible: bool
+    """False when the plan failed a feasibility check (the run's interlocks still apply)."""
+    message: str
+
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
+
+
+class SupervisionAbortPublic(ResponseModel):
+    """What ``abort`` did: ``cancel_learning``, ``retract`` (the needle goes back to zero depth
+    while the arm tracks the skin marker) or ``none`` (nothing to abort; harmless)."""
+
+    action: Literal["cancel_learning", "retract", "none"]
+    from_: WorkphaseName = Field(alias="from")
+    to: WorkphaseName
+    """The workphase once the run acted on the abort (``retracting`` or ``aborted``)."""
+    run_id: str | None
+    message: str
+    ack_ms: float
+    """From the request to the run acting on it [ms]."""
+
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
+
+
+class GainsUpdatePublic(ResponseModel):
+    """The gains after a ``PATCH /supervision/gains`` and when the changed ones apply."""
+
+    gains: dict[str, Any]
+    applied_live: list[str]
+    """Feedback gains: read at the next control step of a puncture (while learning: from the
+    next iteration, which runs with one set)."""
+    from_next_iteration: list[str]
+    """Learning gains: from the next ILC update."""
+    workphase: WorkphaseName
+    message: str
+
+
+class GainsPublic(ResponseModel):
+    """The current gains and the range of each (``Gains.limits()``)."""
+
+    gains: dict[str, Any]
+    limits: dict[str, dict[str, Any]]
+
+
+class SupervisionStatePublic(ResponseModel):
+    """The supervision session now (``SessionState.to_dict(history=False)``; with
+    ``?history=true`` the per-iteration records too). Robot frame, SI units."""
+
+    seq: int
+    t_s: float
+    wall_time_s: float
+    workphase: WorkphaseName
+    plan_id: str | None
+    run_id: str | None
+    iteration: int
+    iterations_total: int
+    q: list[float]
+    """6 arm joints [rad] + carriage [m]."""
+    tip: list[float]
+    skin_marker: list[float]
+    focus: list[float]
+    depth_m: float
+    errors: dict[str, Any]
+    """``tip_to_focus_mm``, ``actuator_error_mm``, ``tip_error_mm``, ``joint_error_rad``, ...
+    (whatever is meaningful in the workphase)."""
+    gains: dict[str, Any]
+    reason: str | None
+    message: str
+    speed: float
+    history_length: int | None = None
+    last_record: dict[str, Any] | None = None
+    history: list[dict[str, Any]] | None = None

@@ -27,7 +27,10 @@ def _clean_ppsr_env(monkeypatch: pytest.MonkeyPatch) -> None:
 
 @pytest.fixture
 def settings(tmp_path) -> Settings:
-    return Settings(data_dir=tmp_path / "data", token=TOKEN, tokens={"alice": ALICE_TOKEN})
+    # viewer=False: the Viser runtime is tested in tests/viewer/ and tests/server/test_e2e.py.
+    return Settings(
+        data_dir=tmp_path / "data", token=TOKEN, tokens={"alice": ALICE_TOKEN}, viewer=False
+    )
 
 
 @pytest.fixture

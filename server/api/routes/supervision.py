@@ -1,0 +1,262 @@
+"""``/supervision``: the one online supervision session (REST commands and the live stream).
+
+Thin routes over :class:`server.session.SupervisionSession` (``app.state.session``); the
+dashboard drives the same object.
+
+Stream: ``WS /api/v1/supervision/stream``. Authentication, checked before the handshake is
+accepted (a missing or wrong token closes with 1008, which the server sends as an HTTP 403
+refusal of the upgrade):
+
+* ``Authorization: Bearer <token>`` header (preferred: headless clients); or
+* ``?token=<token>`` query parameter (browsers cannot set headers; the URL may end up in
+  access logs, so prefer the header where you can).
+
+Server -> client: one JSON text frame per snapshot, ``{"type": "state", "seq", "t_s",
+"wall_time_s", "workphase", "q" (7), "tip" (3), "skin_marker" (3), "focus" (3), "depth_m",
+"errors", "iteration", "iterations_total", "plan_id", "run_id", "reason"}``, robot frame, SI.
+Every published snapshot is relayed (>= 60 Hz during a puncture, at once on a workphase
+change); when nothing is published (idle, between learning iterations) the latest snapshot is
+resent so frames keep coming at ``PPSR_STREAM_HZ`` (30 Hz default). A client that reads too
+slowly loses intermediate frames (never the newest, nor the first frame of a new workphase);
+it never slows the session.
+
+Client -> server (optional): ``{"type": "ping"}`` -> ``{"type": "pong"}``; ``{"type":
+"state"}`` -> ``{"type": "snapshot", "state": <GET /supervision body>}``. Anything else (not
+JSON, not an object, unknown type, binary) gets ``{"type": "error", "code", "message"}`` and
+the stream goes on.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, Query, Request, WebSocket, status
+from starlette.websockets import WebSocketDisconnect, WebSocketState
+
+from server.api.deps import ActorDep, get_actor
+from server.auth import bearer_token
+from server.schemas import (
+    AUTH_RESPONSES,
+    CONFLICT_RESPONSES,
+    NOT_FOUND_RESPONSES,
+    UNPROCESSABLE_RESPONSES,
+    VALIDATION_RESPONSES,
+    GainsPatch,
+    GainsPublic,
+    GainsUpdatePublic,
+    SupervisionAbortPublic,
+    SupervisionStart,
+    SupervisionStartPublic,
+    SupervisionStatePublic,
+)
+from server.session import SessionState, SupervisionSession
+
+logger = logging.getLogger("ppsr.server")
+
+router = APIRouter(prefix="/supervision", tags=["supervision"])
+
+#: Websocket close code for a policy violation (RFC 6455): missing or wrong token.
+CLOSE_POLICY = 1008
+#: Close code when the server shuts down.
+CLOSE_GOING_AWAY = 1001
+#: Largest client message read [characters]; longer ones get an error frame.
+MAX_CLIENT_MESSAGE = 4096
+#: Snapshots a stream client may lag behind before the oldest are dropped.
+STREAM_BACKLOG = 64
+
+
+def get_session(request: Request) -> SupervisionSession:
+    """The app's supervision session (created by the lifespan)."""
+    session = getattr(request.app.state, "session", None)
+    if session is None:
+        raise RuntimeError("the supervision session is not running: run the app with its lifespan")
+    return session
+
+
+SessionDep = Annotated[SupervisionSession, Depends(get_session)]
+_AUTH = [Depends(get_actor)]
+
+
+@router.get(
+    "",
+    response_model=SupervisionStatePublic,
+    response_model_exclude_none=False,
+    dependencies=_AUTH,
+    responses={**AUTH_RESPONSES, **VALIDATION_RESPONSES},
+)
+def get_supervision(
+    session: SessionDep,
+    history: Annotated[bool, Query(description="include the per-iteration records")] = False,
+) -> dict[str, Any]:
+    """The session now: workphase, plan and run ids, learning iteration, live errors, gains."""
+    return session.state.to_dict(history=history)
+
+
+@router.post(
+    "/start",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=SupervisionStartPublic,
+    responses={
+        **AUTH_RESPONSES,
+        **NOT_FOUND_RESPONSES,
+        **CONFLICT_RESPONSES,
+        **UNPROCESSABLE_RESPONSES,
+    },
+)
+def start_supervision(
+    body: SupervisionStart, session: SessionDep, actor: ActorDep
+) -> dict[str, Any]:
+    """Start a run on a stored plan: learning (progress after every iteration), then the
+    synchronized puncture paced to wall-clock time. 202 at once; follow it with
+    ``GET /supervision`` or the stream. 409 ``workphase_conflict`` unless the session is idle,
+    aborted, done or in fault; 404 for an unknown plan."""
+    return session.start(
+        body.plan_id,
+        actor,
+        iterations=body.iterations,
+        speed=body.speed,
+        breathing=body.breathing,
+        seed=body.seed,
+        gains=body.gains,
+    )
+
+
+@router.post(
+    "/abort",
+    response_model=SupervisionAbortPublic,
+    responses=AUTH_RESPONSES,
+)
+def abort_supervision(session: SessionDep, actor: ActorDep) -> dict[str, Any]:
+    """Abort from any workphase. Learning is cancelled (-> aborted); from armed to holding the
+    needle retracts to zero depth at a safe speed while the arm keeps tracking the skin marker
+    (-> retracting, then aborted, the arm holding). Anywhere else it changes nothing and says
+    so (``action: none``): a second abort is harmless."""
+    return session.abort(actor)
+
+
+@router.get("/gains", response_model=GainsPublic, dependencies=_AUTH, responses=AUTH_RESPONSES)
+def get_gains(session: SessionDep) -> dict[str, Any]:
+    """The current gains and the accepted range of each."""
+    from ppsr_core.control.gains import Gains
+
+    return {"gains": session.gains.to_dict(), "limits": Gains.limits()}
+
+
+@router.patch(
+    "/gains",
+    response_model=GainsUpdatePublic,
+    responses={**AUTH_RESPONSES, **UNPROCESSABLE_RESPONSES},
+)
+def patch_gains(body: GainsPatch, session: SessionDep, actor: ActorDep) -> dict[str, Any]:  # type: ignore[valid-type]
+    """Change some gains. Unknown names or out-of-range values: 422. The answer says which
+    apply live (feedback gains) and which from the next iteration (learning gains)."""
+    patch = body.model_dump(exclude_none=True)
+    return session.update_gains(patch, actor)
+
+
+# --- the stream -----------------------------------------------------------------------------
+
+
+def _frames_to_send(first: SessionState, backlog: list[SessionState]) -> list[SessionState]:
+    """Coalesce a backlog: the newest snapshot, plus the last one before each workphase change
+    (so every workphase a client missed still shows up in order)."""
+    states = [first, *backlog]
+    return [
+        s
+        for i, s in enumerate(states)
+        if i == len(states) - 1 or s.workphase != states[i + 1].workphase
+    ]
+
+
+def _error_frame(code: str, message: str) -> str:
+    return json.dumps({"type": "error", "code": code, "message": message})
+
+
+@router.websocket("/stream")
+async def supervision_stream(websocket: WebSocket) -> None:
+    """Live snapshots of the session (module docstring: authentication and frames)."""
+    app = websocket.app
+    token = bearer_token(websocket.headers.get("authorization")) or websocket.query_params.get(
+        "token"
+    )
+    actor = app.state.tokens.resolve(token)
+    if actor is None:
+        await websocket.close(code=CLOSE_POLICY, reason="missing or invalid token")
+        return
+    session: SupervisionSession | None = getattr(app.state, "session", None)
+    if session is None:
+        await websocket.close(code=1011, reason="supervision session not running")
+        return
+    interval = 1.0 / float(app.state.settings.stream_hz)
+    await websocket.accept()
+    send_lock = asyncio.Lock()
+
+    async def send(text: str) -> None:
+        async with send_lock:
+            await websocket.send_text(text)
+
+    async def producer(sub: Any) -> None:
+        while True:
+            state = await sub.aget(timeout=interval)
+            if state is None:
+                if sub.closed:
+                    return
+                await send(session.state.frame_json)  # keep the frame rate while idle
+                continue
+            for s in _frames_to_send(state, sub.drain()):
+                await send(s.frame_json)
+
+    async def consumer() -> None:
+        while True:
+            message = await websocket.receive()
+            if message["type"] == "websocket.disconnect":
+                return
+            text = message.get("text")
+            if text is None:
+                await send(_error_frame("bad_message", "send JSON text frames, not binary"))
+                continue
+            await send(_answer(text, session))
+
+    with session.subscribe(maxsize=STREAM_BACKLOG) as sub:
+        await send(session.state.frame_json)
+        tasks = [
+            asyncio.create_task(producer(sub), name="stream-producer"),
+            asyncio.create_task(consumer(), name="stream-consumer"),
+        ]
+        try:
+            await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for task in tasks:
+                task.cancel()
+            for task in tasks:
+                with contextlib.suppress(
+                    asyncio.CancelledError, WebSocketDisconnect, RuntimeError, OSError
+                ):
+                    await task
+    if websocket.client_state == WebSocketState.CONNECTED:
+        with contextlib.suppress(RuntimeError, OSError, WebSocketDisconnect):
+            await websocket.close(code=CLOSE_GOING_AWAY)
+
+
+def _answer(text: str, session: SupervisionSession) -> str:
+    """The reply to one client text message (never raises)."""
+    if len(text) > MAX_CLIENT_MESSAGE:
+        return _error_frame("bad_message", f"message longer than {MAX_CLIENT_MESSAGE} characters")
+    try:
+        message = json.loads(text)
+    except ValueError:
+        return _error_frame("bad_message", "not JSON")
+    if not isinstance(message, dict) or not isinstance(message.get("type"), str):
+        return _error_frame("bad_message", 'expected a JSON object with a string "type"')
+    kind = message["type"]
+    if kind == "ping":
+        return json.dumps({"type": "pong"})
+    if kind == "state":
+        return json.dumps(
+            {"type": "snapshot", "state": session.state.to_dict(history=False)}, allow_nan=False
+        )
+    return _error_frame("unknown_type", f"unknown message type {kind[:64]!r}; use ping or state")
