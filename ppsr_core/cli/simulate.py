@@ -1,0 +1,173 @@
+"""``ppsr simulate``: dual-channel ILC learning, then the synchronized puncture.
+
+Usage::
+
+    ppsr simulate --scenario paper --iterations 20 --json
+    ppsr simulate --scenario clinical --breathing irregular --seed 7
+    ppsr simulate --gain arm_ilc_kp=300 --gain arm_kd=30,30,30,40,40,40 --json
+
+``--json`` prints one JSON object on stdout: ``iterations`` (one record per ILC iteration:
+``iteration``, ``joint_error_max_rad`` (6), ``actuator_error_max_mm``, ``tip_error_max_mm``,
+...), ``final`` (the paper's Tables 1-3 at the final time of the last iteration, and
+``tip_to_focus_mm`` at the end of the insertion in phase 2), ``puncture``, ``learning``,
+``plan`` and ``wall_s``. Without ``--json`` a readable table. A progress bar goes to stderr
+while learning when stderr is a terminal (not with ``--quiet``); stdout stays pure JSON.
+Gain names are those of ``ppsr_core.control.Gains`` (unknown names or out-of-range values:
+one line on stderr, exit 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from ppsr_core.cli._io import print_json
+from ppsr_core.errors import InvalidInputError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the ``simulate`` options."""
+    parser.add_argument("--scenario", choices=("paper", "clinical"), default="paper")
+    parser.add_argument("--iterations", type=int, default=20, help="ILC iterations (20)")
+    parser.add_argument(
+        "--breathing",
+        choices=("regular", "irregular"),
+        default="regular",
+        help="the patient's breathing in phase 2",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of irregular breathing/noise")
+    parser.add_argument(
+        "--gain",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override a gain (VALUE: a number, or 6 comma-separated per-joint values)",
+    )
+    parser.add_argument("--tolerance-mm", type=float, help="stop learning below this error")
+    parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
+
+
+def parse_gain_overrides(items: list[str]) -> dict[str, Any]:
+    """``["name=1.5", "arm_kp=1,2,3,4,5,6"]`` -> overrides (validated later by Gains)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        if not sep or not name or not value.strip():
+            raise InvalidInputError(f"--gain needs NAME=VALUE, got {item!r}")
+        parts = [p.strip() for p in value.split(",")]
+        try:
+            nums = [float(p) for p in parts]
+        except ValueError:
+            raise InvalidInputError(f"--gain {name}: {value!r} is not a number list") from None
+        out[name] = nums[0] if len(nums) == 1 else nums
+    return out
+
+
+def _progress(args: argparse.Namespace):
+    """A rich progress bar on stderr, or None."""
+    if args.quiet or not sys.stderr.isatty():
+        return None
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+    return Progress(
+        TextColumn("learning"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("tip {task.fields[tip]}"),
+        console=Console(stderr=True),
+        transient=True,
+    )
+
+
+def _print_table(d: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    t = Table(title=f"ILC learning, scenario '{d['scenario']}'")
+    for col in ("it", "tip max [mm]", "actuator max [mm]", "joints max [mrad]", "wall [s]"):
+        t.add_column(col, justify="right")
+    for r in d["iterations"]:
+        t.add_row(
+            str(r["iteration"]),
+            f"{r['tip_error_max_mm']:.3e}",
+            f"{r['actuator_error_max_mm']:.3e}",
+            " ".join(f"{1e3 * x:.4f}" for x in r["joint_error_max_rad"]),
+            f"{r['wall_s']:.2f}",
+        )
+    console.print(t)
+    f = d["final"]
+    ft = Table(title="final time of the last iteration (paper Tables 1-3)")
+    for col in ("", "joints 1-6 [rad]", "actuator [m]"):
+        ft.add_column(col)
+    ft.add_row(
+        "position",
+        " ".join(f"{x:.5f}" for x in f["joint_positions_rad"]),
+        f"{f['actuator_position_m']:.6f}",
+    )
+    ft.add_row(
+        "expected",
+        " ".join(f"{x:.5f}" for x in f["expected_joint_positions_rad"]),
+        f"{f['expected_actuator_position_m']:.6f}",
+    )
+    ft.add_row(
+        "error",
+        " ".join(f"{x:.2e}" for x in f["joint_errors_rad"]),
+        f"{f['actuator_error_m']:.2e}",
+    )
+    console.print(ft)
+    p = d["puncture"]
+    ttf = "n/a" if p["tip_to_focus_mm"] is None else f"{p['tip_to_focus_mm']:.4f} mm"
+    console.print(
+        f"puncture ({d['breathing']} breathing, seed {d['seed']}): {p['phase']}"
+        + (f" ({p['fault_reason']})" if p["fault_reason"] else "")
+        + f", trigger at {p['trigger_s']} s, tip to focus at the end of insertion: {ttf}"
+    )
+    console.print(f"wall time {d['wall_s']:.1f} s")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``ppsr simulate``."""
+    from ppsr_core.control import Gains, simulate
+
+    if not 1 <= args.iterations <= 1000:
+        raise InvalidInputError(f"--iterations must lie in [1, 1000], got {args.iterations}")
+    if args.seed < 0:
+        raise InvalidInputError("--seed must be >= 0")
+    gains = Gains().replace(**parse_gain_overrides(args.gain))
+    progress = _progress(args)
+    if progress is None:
+        result = simulate(
+            args.scenario,
+            iterations=args.iterations,
+            gains=gains,
+            breathing=args.breathing,
+            seed=args.seed,
+            tolerance_mm=args.tolerance_mm,
+        )
+    else:
+        with progress:
+            task = progress.add_task("learn", total=args.iterations, tip="-")
+
+            def tick(rec: Any) -> None:
+                progress.update(task, advance=1, tip=f"{rec.tip_error_max_mm:.2e} mm")
+
+            result = simulate(
+                args.scenario,
+                iterations=args.iterations,
+                gains=gains,
+                breathing=args.breathing,
+                seed=args.seed,
+                tolerance_mm=args.tolerance_mm,
+                on_iteration=tick,
+            )
+    d = result.to_dict()
+    if args.json:
+        print_json(d)
+    else:
+        _print_table(d)
+    return 0
