@@ -1,0 +1,386 @@
+"""The supervision dashboard: the 3D scene and the GUI widgets, driven by the one session.
+
+:class:`Dashboard` composes :class:`~server.viewer.scene.SupervisionScene` and the widgets of
+:mod:`server.viewer.widgets` on the runtime's Viser server and keeps them in step with the
+``SupervisionSession`` (``server/session.py``) the REST API drives too:
+
+* commands: Start calls ``session.start(plan_id, "viewer:<token name>", ...)`` (the call
+  ``POST /supervision/start`` makes), Abort ``session.abort(actor)``, a gain edit
+  ``session.update_gains(patch, actor)``; the token name is the one the browser's cookie
+  carries (the proxy passes it to the runtime, :meth:`ViewerRuntime.client_token_name`).
+  Choosing a scenario ("paper", "clinical") first creates a plan as ``POST /plans`` does
+  (``PlanProvider.create`` + a ``plan.create`` audit entry).
+* rendering: one thread reads ``session.state`` (a lock-free immutable snapshot) at
+  ``rate_hz``; when its ``seq`` changed it poses the scene in one ``server.atomic()`` batch
+  and sends only the GUI values that changed. The session never waits on the viewer: the
+  render thread only reads snapshots, and Viser queues outgoing messages per client (a slow
+  or vanished browser only delays its own websocket).
+* notifications (every browser): trigger (insertion starts), done, abort, fault, read from
+  the workphase sequence of consecutive snapshots.
+
+Everything is on the server-level GUI and scene, so every browser sees the same view.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any
+
+from ppsr_core.control.gains import Gains
+from ppsr_core.errors import InvalidInputError, PPSRError
+
+from .proxy import ANONYMOUS_TOKEN_NAME
+from .scene import SceneFrame, SupervisionScene
+from .widgets import (
+    ErrorPlots,
+    EventLog,
+    GainsPanel,
+    SessionControls,
+    StartRequest,
+    StatusPanel,
+)
+
+if TYPE_CHECKING:
+    from .runtime import ViewerRuntime
+
+__all__ = ["SCENARIO_PREFIX", "Dashboard", "DashboardStats"]
+
+_log = logging.getLogger(__name__)
+
+#: Selector values naming a built-in scenario start with this (``"scenario:paper"``).
+SCENARIO_PREFIX = "scenario:"
+_INSERTION = frozenset({"inserting", "holding"})
+_BEFORE_INSERTION = frozenset({"idle", "learning", "armed", "waiting_trigger"})
+_PLAN_LIST_LIMIT = 30
+_MIN_RATE_HZ, _MAX_RATE_HZ = 1.0, 120.0
+
+
+class DashboardStats:
+    """Counters of the render thread (read them in tests and benchmarks)."""
+
+    def __init__(self) -> None:
+        self.ticks = 0
+        """Render ticks run."""
+        self.frames = 0
+        """Ticks that found a new snapshot and pushed it."""
+        self.errors = 0
+        """Ticks that raised (logged; the thread keeps going)."""
+        self.render_s = 0.0
+        """Total time spent in ticks [s]."""
+
+
+class Dashboard:
+    """Scene + widgets on the runtime's server, kept in step with the supervision session.
+
+    Args:
+        runtime: The started :class:`~server.viewer.runtime.ViewerRuntime`.
+        session: The ``SupervisionSession`` (``.state``, ``.start``, ``.abort``,
+            ``.update_gains``), shared with the REST API.
+        robot: A ``PPSRRobot`` (the scene keeps its own ``pin.Data``).
+        plans: The ``PlanProvider`` (``get``, ``create``, ``store.list_plans``).
+        scenarios: Built-in scenarios offered in the selector (each creates a plan).
+        rate_hz: Render rate [Hz], 1..120.
+        start: Start the render thread now (tests call :meth:`render_once` instead).
+
+    Raises:
+        InvalidInputError: A rate outside [1, 120] Hz, or no scenario and no plan to offer.
+        ViewerStateError: The runtime is not running.
+
+    Thread-safety: :meth:`render_once` is serialised by a lock; GUI callbacks run in Viser's
+    thread pool and only call the session.
+    """
+
+    def __init__(
+        self,
+        runtime: ViewerRuntime,
+        session: Any,
+        robot: Any,
+        plans: Any,
+        *,
+        scenarios: tuple[str, ...] = ("paper", "clinical"),
+        rate_hz: float = 30.0,
+        start: bool = True,
+    ) -> None:
+        if not isinstance(rate_hz, int | float) or not _MIN_RATE_HZ <= rate_hz <= _MAX_RATE_HZ:
+            raise InvalidInputError(
+                f"dashboard rate must be in [{_MIN_RATE_HZ:g}, {_MAX_RATE_HZ:g}] Hz, "
+                f"got {rate_hz!r}",
+                rate_hz=rate_hz,
+            )
+        self._runtime = runtime
+        self._session = session
+        self._plans = plans
+        self._scenarios = tuple(scenarios)
+        self._period_s = 1.0 / float(rate_hz)
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.stats = DashboardStats()
+
+        server = runtime.server
+        self.server = server
+        server.gui.configure_theme(control_width="large", dark_mode=False, show_logo=False)
+        state = session.state
+        with server.atomic():
+            self.scene = SupervisionScene(server, robot)
+            self.status = StatusPanel(server)
+            self.controls = SessionControls(
+                server, self._choices(), on_start=self._start, on_abort=self._abort
+            )
+            self.plots = ErrorPlots(server)
+            self.gains = GainsPanel(
+                server, Gains.limits(), state.gains, on_change=self._update_gains
+            )
+            self.events = EventLog(server)
+
+        self._last_seq: int | None = None
+        self._last: Any = None
+        self._plan_id: str | None = None
+        self._run_id: str | None = None
+        self._notified: set[str] = set()
+        self._last_choices_s = time.monotonic()
+        if start:
+            self.start()
+
+    # --- lifecycle ---------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Start the render thread (idempotent)."""
+        if self._thread is not None:
+            return
+        self._thread = threading.Thread(target=self._loop, name="ppsr-viewer-render", daemon=True)
+        self._thread.start()
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Stop the render thread (the scene and widgets stay until the runtime stops)."""
+        self._stop.set()
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            thread.join(timeout=timeout_s)
+
+    def __enter__(self) -> Dashboard:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def rate_hz(self) -> float:
+        """Render rate [Hz]."""
+        return 1.0 / self._period_s
+
+    def _loop(self) -> None:
+        next_s = time.monotonic()
+        failures = 0
+        while not self._stop.is_set():
+            try:
+                self.render_once()
+                failures = 0
+            except Exception:
+                failures += 1
+                self.stats.errors += 1
+                if failures <= 3 or failures % 300 == 0:
+                    _log.exception("viewer: render tick failed (%d in a row)", failures)
+            next_s += self._period_s
+            now = time.monotonic()
+            if next_s < now:  # Late: drop the missed ticks instead of bursting.
+                next_s = now
+            self._stop.wait(next_s - now)
+
+    # --- rendering ---------------------------------------------------------------------------
+
+    def render_once(self) -> bool:
+        """One render tick: push the session's latest snapshot if it is new.
+
+        Returns:
+            True when a new snapshot was pushed.
+        """
+        with self._lock:
+            t0 = time.perf_counter()
+            self.stats.ticks += 1
+            now = time.monotonic()
+            if now - self._last_choices_s > 2.0:
+                self._last_choices_s = now
+                self._refresh_choices()
+            state = self._session.state
+            if state.seq == self._last_seq:
+                self.stats.render_s += time.perf_counter() - t0
+                return False
+            previous, self._last, self._last_seq = self._last, state, state.seq
+            with self.server.atomic():
+                self._push(state)
+            self._notify(previous, state)
+            self.stats.frames += 1
+            self.stats.render_s += time.perf_counter() - t0
+            return True
+
+    def _push(self, state: Any) -> None:
+        workphase = str(state.workphase)
+        if state.plan_id != self._plan_id:
+            self._show_plan(state.plan_id)
+        if state.run_id != self._run_id:
+            self._run_id = state.run_id
+            self.scene.clear_trail()
+        frame = self._frame(state)
+        if frame is not None:
+            self.scene.update(frame)
+        self.status.update(state)
+        self.controls.set_workphase(workphase)
+        if isinstance(state.gains, Mapping):
+            self.gains.update(state.gains)
+        self.plots.update(tuple(state.history or ()), state.run_id)
+
+    def _frame(self, state: Any) -> SceneFrame | None:
+        errors = {
+            k: float(v)
+            for k, v in dict(state.errors or {}).items()
+            if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+        }
+        try:
+            return SceneFrame(
+                t_s=float(state.t_s),
+                q=state.q,
+                tip=state.tip,
+                skin_marker=state.skin_marker,
+                focus=state.focus,
+                workphase=str(state.workphase),
+                errors=errors,
+            )
+        except InvalidInputError as exc:  # A malformed snapshot is skipped, not drawn.
+            _log.warning("viewer: snapshot %s not drawn: %s", state.seq, exc)
+            return None
+
+    def _show_plan(self, plan_id: str | None) -> None:
+        self._plan_id = plan_id
+        if plan_id is None:
+            return
+        try:
+            plan, spec = self._plans.get(plan_id)
+            self.scene.set_plan(plan.tip_d, spec.points)
+        except (KeyError, PPSRError) as exc:
+            _log.warning("viewer: plan %s not drawn: %s", plan_id, exc)
+            return
+        if plan_id in self.controls.choices.values():
+            self.controls.select(plan_id)
+
+    def _notify(self, previous: Any, state: Any) -> None:
+        """Notifications from the workphase change between two consecutive snapshots.
+
+        At most one of each kind per run. A retraction is an abort when its reason says
+        "aborted by ..." (the session's wording), else the start of a fault stop.
+        """
+        if previous is None:
+            return
+        before, now = str(previous.workphase), str(state.workphase)
+        same_run = previous.run_id == state.run_id
+        if before == now and same_run:
+            return
+        if not same_run:
+            self._notified = set()
+        reason = str(state.reason or "")
+        errors = state.errors or {}
+        if now in _INSERTION and (before in _BEFORE_INSERTION or not same_run):
+            self._once(
+                "trigger",
+                "Insertion triggered",
+                f"breathing wave peak detected: inserting at t = {float(state.t_s):.2f} s",
+            )
+        elif now == "done":
+            distance = errors.get("tip_to_focus_final_mm", errors.get("tip_to_focus_mm"))
+            tail = "" if distance is None else f": tip {float(distance):.2f} mm from the focus"
+            self._once("done", "Puncture done", f"needle inserted and held{tail}")
+        elif now == "retracting" and reason.startswith("aborted"):
+            self._once("abort", "Aborted", f"needle retracting to zero depth ({reason})")
+        elif now == "aborted":
+            self._once("abort", "Aborted", reason or "the run was aborted")
+        elif now in ("retracting", "fault"):
+            what = "retracting before the fault stop" if now == "retracting" else "run stopped"
+            self._once("fault", "Fault", f"{what}: {reason or state.message or 'fault'}")
+
+    def _once(self, kind: str, title: str, body: str) -> None:
+        if kind in self._notified:
+            return
+        self._notified.add(kind)
+        self.events.notify(kind, title, body)
+
+    # --- selector ----------------------------------------------------------------------------
+
+    def _choices(self) -> list[tuple[str, str]]:
+        choices = [
+            (SCENARIO_PREFIX + name, f"new plan: {name} scenario") for name in self._scenarios
+        ]
+        try:
+            page = self._plans.store.list_plans(limit=_PLAN_LIST_LIMIT)
+        except Exception:  # The store is not essential to draw the selector.
+            _log.warning("viewer: could not list plans", exc_info=True)
+            page = None
+        for record in getattr(page, "items", ()):
+            choices.append((record.id, f"{record.name} · {record.id[:8]}"))
+        if not choices:
+            raise InvalidInputError("the dashboard has no scenario and no plan to offer")
+        return choices
+
+    def _refresh_choices(self) -> None:
+        self.controls.set_choices(self._choices())
+
+    # --- commands (Viser thread pool) --------------------------------------------------------
+
+    def actor(self, event: Any) -> str:
+        """The audit actor of a GUI event: ``"viewer:<token name>"``."""
+        client_id = getattr(event, "client_id", None)
+        name = self._runtime.client_token_name(client_id)
+        return f"viewer:{name or ANONYMOUS_TOKEN_NAME}"
+
+    def plan_for(self, selection: str, actor: str) -> str:
+        """The plan id of a selector value, creating the plan for ``scenario:<name>``.
+
+        Raises:
+            PPSRError: The planner refused the scenario.
+        """
+        if not selection.startswith(SCENARIO_PREFIX):
+            return selection
+        from server.plans import scenario_source
+
+        name = selection[len(SCENARIO_PREFIX) :]
+        record, plan = self._plans.create(scenario_source(name), actor=actor)
+        self._plans.store.append_audit(
+            actor=actor,
+            action="plan.create",
+            details={
+                "plan_id": record.id,
+                "name": record.name,
+                "feasible": bool(getattr(plan, "feasible", True)),
+                "registration_id": None,
+                "via": "viewer",
+            },
+        )
+        self._refresh_choices()
+        return record.id
+
+    def _start(self, request: StartRequest, event: Any) -> str:
+        actor = self.actor(event)
+        plan_id = self.plan_for(request.selection, actor)
+        response = self._session.start(
+            plan_id,
+            actor,
+            iterations=request.iterations,
+            speed=request.speed,
+            breathing=request.breathing,
+            seed=request.seed,
+        )
+        run_id = response.get("run_id") if isinstance(response, Mapping) else None
+        return f"started run {run_id} on plan {plan_id[:8]} as {actor}"
+
+    def _abort(self, event: Any) -> str:
+        response = self._session.abort(self.actor(event))
+        if isinstance(response, Mapping):
+            action = response.get("action", "abort")
+            return f"{action}: {response.get('from')} → {response.get('to')}"
+        return "abort sent"
+
+    def _update_gains(self, patch: dict[str, Any], event: Any) -> Mapping[str, Any]:
+        return self._session.update_gains(patch, self.actor(event))
