@@ -1,0 +1,1 @@
+"""Benchmarks of the ppsr control loop (``make bench`` runs :mod:`bench.run`)."""

@@ -1,0 +1,200 @@
+"""``make bench``: accuracy, irregular-breathing baseline and speed of the control loop.
+
+Prints a table and writes ``bench/results/latest.json``:
+
+* ``paper``: 20 ILC iterations of the paper scenario (model error, friction and disturbance
+  on): per-iteration tip / actuator / joint errors, the fall from iteration 1 to 20, the
+  final state (paper Tables 1-3) and the regular-breathing tip-to-focus distance;
+* ``clinical``: the clinical scenario learned once (20 iterations), then phase 2 with regular
+  breathing and with ``IrregularBreathing(seed)`` for ``--seeds`` seeds under the paper's
+  fixed-timer synchronizer (the baseline): tip-to-focus p50 / p95 / max;
+* ``speed``: ``ppsr bench`` (ILC vs bare pinocchio loop, pinocchio vs roboticstoolbox).
+
+Usage: ``python -m bench.run [--seeds 20] [--repeats 3] [--rtb-steps 200] [--quick]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def _paper(iterations: int) -> dict[str, Any]:
+    from ppsr_core.control import simulate
+
+    res = simulate("paper", iterations=iterations, breathing="regular", seed=0)
+    d = res.to_dict()
+    first, last = d["iterations"][0], d["iterations"][-1]
+    return {
+        "iterations": [
+            {
+                k: r[k]
+                for k in (
+                    "iteration",
+                    "tip_error_max_mm",
+                    "actuator_error_max_mm",
+                    "joint_error_max_rad",
+                    "wall_s",
+                )
+            }
+            for r in d["iterations"]
+        ],
+        "tip_error_max_mm_last": last["tip_error_max_mm"],
+        "actuator_error_max_mm_last": last["actuator_error_max_mm"],
+        "tip_fall": first["tip_error_max_mm"] / last["tip_error_max_mm"],
+        "actuator_fall": first["actuator_error_max_mm"] / last["actuator_error_max_mm"],
+        "final": d["final"],
+        "tip_to_focus_mm_regular": d["final"]["tip_to_focus_mm"],
+        "plan_feasible": d["plan"]["feasible"],
+        "learning_wall_s": d["learning"]["wall_s"],
+    }
+
+
+def _clinical(iterations: int, seeds: int) -> dict[str, Any]:
+    from ppsr_core.control import simulate
+    from ppsr_core.planning import PlanSpec, build_plan
+
+    plan = build_plan(PlanSpec.scenario("clinical"))
+    regular = simulate(plan, iterations=iterations, breathing="regular", seed=0)
+    learned = regular.learning
+    per_seed = []
+    for seed in range(seeds):
+        r = simulate(plan, learned=learned, breathing="irregular", seed=seed)
+        p = r.puncture
+        per_seed.append(
+            {
+                "seed": seed,
+                "phase": p.phase,
+                "fault_reason": p.fault_reason,
+                "tip_to_focus_mm": p.tip_to_focus_mm,
+                "trigger_error_s": None
+                if p.trigger_s is None or p.true_peak_s is None
+                else p.trigger_s - p.true_peak_s,
+            }
+        )
+        print(
+            f"  clinical irregular seed {seed:2d}: {p.phase:6s} "
+            f"tip-to-focus {p.tip_to_focus_mm if p.tip_to_focus_mm is not None else 'n/a'}",
+            file=sys.stderr,
+        )
+    ttf = np.array([s["tip_to_focus_mm"] for s in per_seed if s["tip_to_focus_mm"] is not None])
+    last = learned.records[-1]
+    return {
+        "learning_tip_error_max_mm_first": learned.records[0].tip_error_max_mm,
+        "learning_tip_error_max_mm_last": last.tip_error_max_mm,
+        "learning_actuator_error_max_mm_last": last.actuator_error_max_mm,
+        "tip_to_focus_mm_regular": regular.puncture.tip_to_focus_mm,
+        "irregular": {
+            "seeds": seeds,
+            "completed": int(ttf.size),
+            "p50_mm": float(np.percentile(ttf, 50)) if ttf.size else None,
+            "p95_mm": float(np.percentile(ttf, 95)) if ttf.size else None,
+            "max_mm": float(ttf.max()) if ttf.size else None,
+            "per_seed": per_seed,
+        },
+    }
+
+
+def _table(out: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    c = Console()
+    p = out["paper"]
+    t = Table(title="paper scenario, 20 ILC iterations (model error, friction, disturbance on)")
+    for col in ("it", "tip max [mm]", "actuator max [mm]", "max joint [rad]"):
+        t.add_column(col, justify="right")
+    for r in p["iterations"]:
+        t.add_row(
+            str(r["iteration"]),
+            f"{r['tip_error_max_mm']:.3e}",
+            f"{r['actuator_error_max_mm']:.3e}",
+            f"{max(r['joint_error_max_rad']):.2e}",
+        )
+    c.print(t)
+    s = out["speed"]
+    cl = out["clinical"]
+    irr = cl["irregular"]
+    summary = Table(title="summary")
+    summary.add_column("figure")
+    summary.add_column("value", justify="right")
+    summary.add_column("target")
+    rows = [
+        ("paper tip error, last iteration", f"{p['tip_error_max_mm_last']:.2e} mm", "<= 0.05"),
+        (
+            "paper actuator error, last iteration",
+            f"{p['actuator_error_max_mm_last']:.2e} mm",
+            "<= 0.05",
+        ),
+        ("paper tip error fall 1 -> last", f"{p['tip_fall']:.0f}x", ">= 10x"),
+        ("paper tip-to-focus, regular", f"{p['tip_to_focus_mm_regular']:.2e} mm", ""),
+        ("clinical tip-to-focus, regular", f"{cl['tip_to_focus_mm_regular']:.2e} mm", ""),
+        (
+            f"clinical irregular p50 ({irr['completed']}/{irr['seeds']} seeds)",
+            f"{irr['p50_mm']:.2f} mm" if irr["p50_mm"] is not None else "n/a",
+            "baseline",
+        ),
+        (
+            "clinical irregular p95",
+            f"{irr['p95_mm']:.2f} mm" if irr["p95_mm"] is not None else "n/a",
+            "baseline",
+        ),
+        ("ilc_wall_s / bare_wall_s", f"{s['ilc_wall_s']:.2f} / {s['bare_wall_s']:.2f} s", ""),
+        ("ratio (wall)", f"{s['ratio']:.3f}", "<= 1.5"),
+        ("ratio (cpu)", f"{s['ratio_cpu']:.3f}", ""),
+        ("pin_step_us", f"{s['pin_step_us']:.1f}", ""),
+        ("rtb_step_us", f"{s['rtb_step_us']:.0f}" if s["rtb_step_us"] else str(s["rtb_error"]), ""),
+    ]
+    for r in rows:
+        summary.add_row(*r)
+    c.print(summary)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.run", description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--iterations", type=int, default=20)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--rtb-steps", type=int, default=200)
+    ap.add_argument("--quick", action="store_true", help="5 seeds, 1 repeat, 30 rtb steps")
+    ap.add_argument("--out", default=str(RESULTS / "latest.json"))
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.seeds, args.repeats, args.rtb_steps = 5, 1, 30
+    from ppsr_core.control.benchmark import speed_benchmark
+
+    t0 = time.perf_counter()
+    out: dict[str, Any] = {
+        "machine": {"python": platform.python_version(), "platform": platform.platform()},
+    }
+    print("paper scenario ...", file=sys.stderr)
+    out["paper"] = _paper(args.iterations)
+    print("clinical scenario ...", file=sys.stderr)
+    out["clinical"] = _clinical(args.iterations, args.seeds)
+    print("speed ...", file=sys.stderr)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        out["speed"] = speed_benchmark(
+            repeats=args.repeats, rtb_steps=args.rtb_steps, urdf_dir=RESULTS
+        )
+    out["wall_s"] = time.perf_counter() - t0
+    path = Path(args.out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=1, allow_nan=False) + "\n", encoding="utf-8")
+    _table(out)
+    print(f"wrote {path}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
