@@ -19,10 +19,14 @@ The formulation (``ppsr_core.control.controllers``):
       u_{k+1}(t) = (1 - forgetting) u_k(t) + ilc_kp e_{k+1}(t + lead) + ilc_kd e'_{k+1}(t + lead)
 
   then the optional zero-phase Q-filter (``scipy.signal.filtfilt``, Butterworth of order
-  ``q_filter_order`` at ``q_filter_hz``; 0 = off). ``ilc_lead_steps`` aligns the error with
-  the input that caused it: with the plant integrated at the control rate an input applied in
-  step i first shows in the state of sample i + 1, so the discrete form of the paper's
-  same-instant law reads the error one sample ahead (Bristow et al. 2006, eq. 3).
+  ``q_filter_order`` at ``q_filter_hz``; 0 = off). ``e'`` is the backward difference of ``e``
+  (for the semi-implicit Euler plant that is the measured velocity against the discretely
+  consistent desired one; against the analytic q'_d the learning would settle where
+  ``Kp e = -Kd (dt / 2) q''_d``). ``ilc_lead_steps`` reads the error that many samples ahead
+  of the input: one sample because an input applied in step i first shows in the state of
+  sample i + 1 (Bristow et al. 2006, eq. 3), the rest a phase lead (Longman 2000) that keeps
+  ``|1 - L P|`` below 1 to higher frequencies; with the Q-filter at 80 Hz this took the paper
+  scenario from 3.7e-3 mm (lead 1, Q 40 Hz) to 5.8e-4 mm after 20 iterations.
 
 Mapping of the paper's section 8 values (its names are inconsistent) and what is used here:
 
@@ -45,15 +49,19 @@ Kd_motor            -10                     ``actuator_ilc_kd``          55 (see
    with ``L = Kp + Kd s`` the learning factor ``|1 - L P(jw)|`` exceeds 1 above ~1 Hz (the
    plan's insertion blends and friction reversals have content there), so the error
    stalls or grows unless a Q-filter throws the band away, and the first iteration misses by
-   centimetres. 400 / 40 (omega_n = 20 rad/s, zeta = 1) satisfy ``Kd^2 > 2 Kp``, for which
-   ``|1 - L P| = w^2 / |Kp - w^2 + j w Kd| < 1`` at every frequency.
+   centimetres (paper scenario, measured: 51 mm in iteration 1, still 3.5 mm in iteration
+   20; 0.45 mm with a 5 Hz Q-filter and a 50-sample lead). 400 / 40 (omega_n = 20 rad/s,
+   zeta = 1) satisfy ``Kd^2 > 2 Kp``, for which ``|1 - L P| = w^2 / |Kp - w^2 + j w Kd| < 1``
+   at every frequency.
 2. Kd_robot = 1500 N s/m on the 0.25 kg carriage gives ``dt Kd / m = 6`` at 1 kHz: a sampled
    PD with that derivative gain is unstable (the limit is 2). Kp_robot = 3000 is kept and the
    derivative gain set for critical damping, ``2 sqrt(Kp m) = 55`` N s/m.
 3. The paper's arm ILC vectors span five decades (0.05 ... 4000) and have no unit; read as
    acceleration-level gains against arm_kp they diverge at DC on joints 3, 5 and 6
-   (``|1 - Kp_ilc / Kp| > 1``) and learn nothing on joint 1. The learning filter is set equal
-   to the feedback (``L = C``), the classical choice with the bound of note 1.
+   (``|1 - Kp_ilc / Kp| > 1``) and learn nothing on joint 1 (measured: with PID 20 / 5 they
+   leave the joint limits in iteration 2; ``tests/test_control_ilc.py`` keeps that check).
+   The learning filter is set equal to the feedback (``L = C``), the classical choice with
+   the bound of note 1.
 4. Kp_motor = 0.1 N/m against a 3000 N/m loop learns ~3e-5 of the error per iteration, and a
    negative derivative learning gain makes ``Re(L P) < 0`` at high frequency (divergent).
    As for the arm, ``L = C``: 3000 N/m and 55 N s/m.
