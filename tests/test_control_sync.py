@@ -167,7 +167,12 @@ def test_needle_never_advances_before_trigger_plus_delay(regular_run):
     # the carriage itself only sees servo error under the disturbance nobody learned while
     # waiting (the 0.2 N ripple against 3000 N/m: < 0.1 mm)
     assert np.max(np.abs(log[before, 2])) < 2e-4
-    assert np.max(log[:, 1]) <= run.sync.max_depth_m + 1e-3
+    planned = short_plan_depth(run)
+    assert np.max(log[:, 1]) <= planned + 1e-3
+
+
+def short_plan_depth(run: PunctureRun) -> float:
+    return float(run.plan.spec.standoff_m + np.max(run.plan.skin_to_focus_m))
 
 
 # --- abort and faults ---------------------------------------------------------------------

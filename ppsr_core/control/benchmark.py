@@ -134,8 +134,13 @@ def check_twin(twin: Any, model: pin.Model, n: int = 20, seed: int = 0) -> dict[
     }
 
 
-def bare_loop(plant: Plant, plan: Any, iterations: int = BENCH_ITERATIONS) -> float:
-    """Wall time of ``iterations x (N - 1)`` pinocchio rnea + aba calls on the plan's states."""
+def bare_loop(
+    plant: Plant, plan: Any, iterations: int = BENCH_ITERATIONS, per_pass: list | None = None
+) -> float:
+    """Wall time of ``iterations x (N - 1)`` pinocchio rnea + aba calls on the plan's states.
+
+    ``per_pass`` (a list) receives the wall time of each pass over the N - 1 states.
+    """
     mc, dc, mp, dp = plant.ctrl_model, plant.ctrl_model.createData(), plant.model, plant.data
     rnea, aba = pin.rnea, pin.aba
     states = [
@@ -144,9 +149,12 @@ def bare_loop(plant: Plant, plan: Any, iterations: int = BENCH_ITERATIONS) -> fl
     ]
     t0 = time.perf_counter()
     for _ in range(iterations):
+        tp = time.perf_counter()
         for q, v, a in states:
             tau = rnea(mc, dc, q, v, a)
             aba(mp, dp, q, v, tau)
+        if per_pass is not None:
+            per_pass.append(time.perf_counter() - tp)
     return time.perf_counter() - t0
 
 
@@ -204,12 +212,12 @@ def speed_benchmark(
     plant = Plant(robot, PlantConfig(), plan.dt_s)
     n_steps = (plan.n_samples - 1) * BENCH_ITERATIONS
     learn(plan, gains, 1, robot=robot, plant=plant)  # warm-up (allocations, caches)
-    ilc_times, bare_times, iter_times = [], [], []
+    ilc_times, bare_times, iter_times, bare_passes = [], [], [], []
     ilc_cpu, bare_cpu = [], []
     final = None
     for _ in range(int(repeats)):
         c0 = time.process_time()
-        bare_times.append(bare_loop(plant, plan))
+        bare_times.append(bare_loop(plant, plan, per_pass=bare_passes))
         bare_cpu.append(time.process_time() - c0)
         t0, c0 = time.perf_counter(), time.process_time()
         res = learn(plan, gains, BENCH_ITERATIONS, robot=robot, plant=plant)
@@ -231,6 +239,10 @@ def speed_benchmark(
         "bare_cpu_s": min(bare_cpu),
         "ratio_cpu": min(ilc_cpu) / min(bare_cpu),
         "pin_step_us": 1e6 * min(iter_times) / (plan.n_samples - 1),
+        "bare_step_us": 1e6 * min(bare_passes) / (plan.n_samples - 1),
+        # robust to load spikes: the quickest single iteration against the quickest single
+        # bare pass over the same 8,000 states
+        "ratio_best_iteration": min(iter_times) / min(bare_passes),
         "last_tip_error_max_mm": final.tip_error_max_mm if final else None,
         "rtb_step_us": None,
         "rtb_steps": 0,

@@ -472,7 +472,11 @@ def learn(
     idx = np.arange(0, n, tip_stride)
     if idx[-1] != n - 1:
         idx = np.append(idx, n - 1)
-    loop = _FusedLoop(the_plant, n)
+    # The rows and their per-step views are built once per plant and horizon, then reused.
+    cache = the_plant.loop_cache
+    loop = cache.get(n)
+    if loop is None:
+        loop = cache[n] = _FusedLoop(the_plant, n)
     records: list[IterationRecord] = []
     div = _Divergence(guard)
     t_start = time.perf_counter()

@@ -120,6 +120,9 @@ class Plant:
     Attributes:
         robot: The true robot; ``model`` / ``data`` its pinocchio model and data.
         ctrl_robot: The controllers' (perturbed) robot; ``ctrl_model`` / ``ctrl_data``.
+        loop_cache: Preallocated learning loops by horizon length (``ilc.learn``).
+
+    A Plant owns pinocchio Data and preallocated buffers: use one per thread.
     """
 
     def __init__(self, robot: Any, config: PlantConfig | None = None, dt_s: float = 1e-3) -> None:
@@ -145,6 +148,7 @@ class Plant:
         self.coulomb = np.array(c.coulomb_friction)
         self.inv_eps = 1.0 / np.array(c.coulomb_velocity)
         self._phase = 2.0 * np.pi * np.arange(N_JOINTS) / N_JOINTS
+        self.loop_cache: dict[int, Any] = {}
         self._amplitude = np.array(c.disturbance_amplitude)
 
     # --- the disturbance ---------------------------------------------------------------

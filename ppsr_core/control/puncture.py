@@ -248,7 +248,10 @@ class PunctureRun:
         margin = np.array([m] * 6 + [m * 1e-3 * 10])
         self._lo = np.asarray(robot.lower, dtype=float) - margin
         self._hi = np.asarray(robot.upper, dtype=float) + margin
-        self._depth_cap = min(self.sync.max_depth_m + 1e-3, float(robot.stroke_m))
+        # never past the planned depth (standoff + the largest skin-to-focus distance of the
+        # plan, 1 mm of servo margin) nor the stroke
+        planned = float(plan.spec.standoff_m) + float(np.max(plan.skin_to_focus_m))
+        self._depth_cap = min(max(planned, self.sync.max_depth_m) + 1e-3, float(robot.stroke_m))
         self._tip_fid = robot.model.getFrameId("needle_tip")
         self._fk_data = robot.model.createData()
         self._trace: dict[str, list[Any]] = {
