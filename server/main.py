@@ -5,9 +5,10 @@ Layout: routers under ``/api/v1`` (``server/api/routes/``), the OpenAPI document
 token). ``app.state`` holds ``settings``, ``tokens`` (:class:`~server.auth.TokenRegistry`),
 ``store`` (:class:`~server.store.Store`, open while the lifespan runs), ``demo_scenario``
 (``"paper"`` with ``ppsr serve --demo``, else None), ``started_at`` and ``internal_errors``;
-while the lifespan runs also ``plans`` (:class:`~server.plans.PlanProvider`). With
-``demo_scenario`` the lifespan first creates the plan named "demo" from it when the store has
-none (its id is in the ``server.start`` audit entry).
+while the lifespan runs also ``plans`` (:class:`~server.plans.PlanProvider`) and
+``simulations`` (:class:`~server.worker.SimulationRunner`). With ``demo_scenario`` the lifespan
+first creates the plan named "demo" from it when the store has none (its id is in the
+``server.start`` audit entry).
 
 Supervision: the lifespan creates the one :class:`~server.session.SupervisionSession`
 (``app.state.session``) and, unless ``PPSR_VIEWER=0``, starts the Viser runtime behind the
@@ -26,12 +27,13 @@ from fastapi import APIRouter, FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
 from ppsr_core import __version__
-from server.api.routes import audit, health, plans, registrations, supervision
+from server.api.routes import audit, health, plans, registrations, simulations, supervision
 from server.auth import TokenRegistry
 from server.config import Settings
 from server.errors import BodySizeLimitMiddleware, install_exception_handlers
 from server.plans import PlanProvider, ensure_demo_plan
 from server.store import SYSTEM_ACTOR, Store, utc_now
+from server.worker import SimulationRunner
 
 API_PREFIX = "/api/v1"
 
@@ -79,6 +81,7 @@ def create_app(
         opened: Store = app.state.store
         app.state.started_at = utc_now()
         app.state.plans = PlanProvider(opened)
+        app.state.simulations = SimulationRunner(opened)
         demo_plan_id = _demo_plan(app.state.plans, demo_scenario) if demo_scenario else None
         opened.append_audit(
             actor=SYSTEM_ACTOR,
@@ -96,6 +99,7 @@ def create_app(
             yield
         finally:
             _close_supervision(app)
+            app.state.simulations.close()
             if owned:
                 opened.close()
                 app.state.store = None
@@ -115,6 +119,7 @@ def create_app(
     app.state.demo_scenario = demo_scenario
     app.state.started_at = None
     app.state.plans = None
+    app.state.simulations = None
     install_exception_handlers(app)
 
     api = APIRouter(prefix=API_PREFIX)
@@ -122,6 +127,7 @@ def create_app(
     api.include_router(registrations.router)
     api.include_router(audit.router)
     api.include_router(plans.router)
+    api.include_router(simulations.router)
     api.include_router(supervision.router)
     app.include_router(api)
     app.state.session = None

@@ -19,7 +19,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from server.store import AuditEntry, Page, PlanRecord, RegistrationRecord
+from server.store import AuditEntry, Page, PlanRecord, RegistrationRecord, SimulationRecord
 
 #: Largest coordinate magnitude accepted anywhere [m] (|x| < 1e4 m).
 MAX_COORD_M = 1.0e4
@@ -491,6 +491,109 @@ class PlanTrajectory(ResponseModel):
     """(M, 3) skin marker M2 [m]."""
     focus: list[list[float]]
     """(M, 3) focus (lesion) [m]."""
+
+
+# --- simulations --------------------------------------------------------------------------
+
+#: Bounds of ``iterations`` in ``POST /plans/{id}/simulations``.
+MIN_SIM_ITERATIONS, MAX_SIM_ITERATIONS = 1, 200
+
+GainValue = FiniteFloat | Annotated[list[FiniteFloat], Field(min_length=1, max_length=6)]
+"""A gain: a number, or one value per arm joint (6)."""
+
+
+class SimulationCreate(RequestModel):
+    """Body of ``POST /plans/{id}/simulations``: learn the plan by dual-channel ILC, then run the
+    synchronized puncture, headless (as ``ppsr simulate``).
+
+    ``gains``: overrides of the paper defaults by name (``arm_kp``, ``actuator_kp``,
+    ``arm_ilc_kp``, ...; see ``Gains.limits()``); unknown names or out-of-range values give 422.
+    ``breathing``: ``"regular"`` (the plan's model) or ``"irregular"`` (seeded period and
+    depth variation, drift) during the puncture. ``seed``: of the irregular breathing and the
+    sensor noise.
+    """
+
+    iterations: Annotated[int, Field(ge=MIN_SIM_ITERATIONS, le=MAX_SIM_ITERATIONS)] = 20
+    gains: Annotated[dict[str, GainValue], Field(max_length=32)] | None = None
+    breathing: Literal["regular", "irregular"] = "regular"
+    seed: Annotated[int, Field(ge=0, le=2**31 - 1)] = 0
+
+
+class SimulationProgress(ResponseModel):
+    """Learning progress: ``iteration`` of ``iterations`` finished."""
+
+    iteration: int
+    iterations: int
+
+
+class SimulationPublic(ResponseModel):
+    """A simulation run.
+
+    ``status``: ``queued`` -> ``running`` -> ``done`` | ``failed`` | ``cancelled``.
+    ``iterations``: the per-iteration errors so far (``ppsr simulate --json`` records:
+    ``iteration``, ``joint_error_max_rad`` (6), ``joint_error_rms_rad`` (6),
+    ``actuator_error_max_mm``, ``tip_error_max_mm``, ...). When done, ``final`` and
+    ``result`` (the whole ``ppsr simulate --json`` object, whose ``iterations`` equal the
+    ones here). When failed: ``error`` (``{code, message, details}``; a divergence carries
+    ``details.history``; ``interrupted`` when the server stopped or restarted mid-run,
+    ``worker_died`` when the worker process died).
+    """
+
+    id: str
+    plan_id: str
+    status: Literal["queued", "running", "done", "failed", "cancelled"]
+    progress: SimulationProgress
+    request: dict[str, Any]
+    iterations: list[dict[str, Any]]
+    final: dict[str, Any] | None = None
+    result: dict[str, Any] | None = None
+    error: dict[str, Any] | None = None
+    actor: str
+    created_at: str
+    updated_at: str
+    started_at: str | None
+    finished_at: str | None
+
+    @classmethod
+    def from_record(cls, record: SimulationRecord) -> SimulationPublic:
+        result = record.result
+        final = result.get("final") if isinstance(result, dict) else None
+        return cls(
+            id=record.id,
+            plan_id=record.plan_id,
+            status=record.status,
+            progress=SimulationProgress(
+                iteration=record.progress_done, iterations=record.progress_total
+            ),
+            request=record.request,
+            iterations=record.iterations,
+            final=final if isinstance(final, dict) else None,
+            result=result,
+            error=record.error,
+            actor=record.actor,
+            created_at=record.created_at,
+            updated_at=record.updated_at,
+            started_at=record.started_at,
+            finished_at=record.finished_at,
+        )
+
+
+class SimulationPage(ResponseModel):
+    """Simulation runs, newest first."""
+
+    items: list[SimulationPublic]
+    total: int
+    limit: int
+    offset: int
+
+    @classmethod
+    def from_page(cls, page: Page[SimulationRecord]) -> SimulationPage:
+        return cls(
+            items=[SimulationPublic.from_record(r) for r in page.items],
+            total=page.total,
+            limit=page.limit,
+            offset=page.offset,
+        )
 
 
 # --- supervision --------------------------------------------------------------------------

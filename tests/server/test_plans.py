@@ -76,7 +76,7 @@ def data_dir(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def mod_app(data_dir: Path):
-    return create_app(Settings(data_dir=data_dir, token=TOKEN))
+    return create_app(Settings(data_dir=data_dir, token=TOKEN, viewer=False))
 
 
 @pytest.fixture(scope="module")
@@ -414,7 +414,7 @@ def test_provider_builds_once_per_id_and_evicts_lru(data_dir: Path, paper: dict,
 
 
 def test_demo_creates_the_paper_plan_once(tmp_path: Path) -> None:
-    settings = Settings(data_dir=tmp_path / "d", token=TOKEN)
+    settings = Settings(data_dir=tmp_path / "d", token=TOKEN, viewer=False)
     ids = []
     for _ in range(2):
         app = create_app(settings, demo_scenario="paper")
@@ -430,3 +430,21 @@ def test_demo_creates_the_paper_plan_once(tmp_path: Path) -> None:
         assert start["details"]["demo_plan_id"] == demo["id"]
         ids.append(demo["id"])
     assert ids[0] == ids[1]
+
+
+# --- the bench hook ------------------------------------------------------------------------------
+
+
+def test_bench_hook_measures_post_plans_latency() -> None:
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[2] / "bench" / "api_latency.py"
+    spec = importlib.util.spec_from_file_location("bench_api_latency", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)  # `bench` is not a package on pytest's path
+
+    out = module.run(requests=3, warmup=1)
+    assert out["name"] == "api_post_plans_latency" and out["requests"] == 3
+    assert 0.0 < out["min_ms"] <= out["p50_ms"] <= out["p99_ms"] <= out["max_ms"]
+    # every request built a plan: the latency is at least the planner's own time
+    assert out["p50_ms"] >= 0.9 * out["build_p50_ms"] > 0.0

@@ -1,0 +1,157 @@
+"""``/plans/{id}/simulations`` and ``/simulations``: headless ILC + puncture runs (as
+``ppsr simulate``), executed FIFO by the one worker process (``server/worker.py``)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Path, Query, Request, Response, status
+
+from server.api.deps import ActorDep, StoreDep, get_actor
+from server.schemas import (
+    AUTH_RESPONSES,
+    CONFLICT_RESPONSES,
+    NOT_FOUND_RESPONSES,
+    UNPROCESSABLE_RESPONSES,
+    VALIDATION_RESPONSES,
+    SimulationCreate,
+    SimulationPage,
+    SimulationPublic,
+)
+from server.worker import SimulationRunner
+
+router = APIRouter(
+    tags=["simulations"],
+    dependencies=[Depends(get_actor)],
+    responses=AUTH_RESPONSES,
+)
+
+RecordId = Annotated[str, Path(min_length=1, max_length=64, description="uuid4 hex id")]
+
+
+def get_runner(request: Request) -> SimulationRunner:
+    """The app's :class:`SimulationRunner` (created by the lifespan with the store)."""
+    runner = getattr(request.app.state, "simulations", None)
+    if runner is None:
+        raise RuntimeError("the simulation runner is not ready: run the app with its lifespan")
+    return runner
+
+
+RunnerDep = Annotated[SimulationRunner, Depends(get_runner)]
+
+
+@router.post(
+    "/plans/{plan_id}/simulations",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=SimulationPublic,
+    responses={**NOT_FOUND_RESPONSES, **UNPROCESSABLE_RESPONSES, **CONFLICT_RESPONSES},
+)
+def create_simulation(
+    plan_id: RecordId,
+    body: SimulationCreate,
+    store: StoreDep,
+    runner: RunnerDep,
+    actor: ActorDep,
+) -> SimulationPublic:
+    """Queue a simulation of the plan; poll ``GET /simulations/{id}`` for progress and result.
+
+    422 ``invalid_input`` for unknown gain names or out-of-range gains (``details.unknown``,
+    ``details.known``); 404 for an unknown plan; 409 while the server shuts down.
+    """
+    from ppsr_core.control.gains import Gains
+
+    Gains().replace(**(body.gains or {}))  # validated here, so a bad gain never queues a run
+    store.get_plan(plan_id)  # 404 before anything is stored
+    record = store.create_simulation(
+        plan_id=plan_id,
+        request=body.model_dump(),
+        total_iterations=body.iterations,
+        actor=actor,
+    )
+    runner.submit(record.id)
+    store.append_audit(
+        actor=actor,
+        action="simulation.create",
+        after="queued",
+        details={"simulation_id": record.id, "plan_id": plan_id, "iterations": body.iterations},
+    )
+    return SimulationPublic.from_record(record)
+
+
+@router.get(
+    "/plans/{plan_id}/simulations",
+    response_model=SimulationPage,
+    responses={**NOT_FOUND_RESPONSES, **VALIDATION_RESPONSES},
+)
+def list_plan_simulations(
+    plan_id: RecordId,
+    store: StoreDep,
+    limit: Annotated[int, Query(ge=1, le=200)] = 50,
+    offset: Annotated[int, Query(ge=0, le=10**9)] = 0,
+) -> SimulationPage:
+    """The plan's simulation runs, newest first."""
+    store.get_plan(plan_id)
+    return SimulationPage.from_page(
+        store.list_simulations(plan_id=plan_id, limit=limit, offset=offset)
+    )
+
+
+@router.get("/simulations", response_model=SimulationPage, responses=VALIDATION_RESPONSES)
+def list_simulations(
+    store: StoreDep,
+    limit: Annotated[int, Query(ge=1, le=200)] = 50,
+    offset: Annotated[int, Query(ge=0, le=10**9)] = 0,
+) -> SimulationPage:
+    """All simulation runs, newest first."""
+    return SimulationPage.from_page(store.list_simulations(limit=limit, offset=offset))
+
+
+@router.get(
+    "/simulations/{simulation_id}",
+    response_model=SimulationPublic,
+    responses={**NOT_FOUND_RESPONSES, **VALIDATION_RESPONSES},
+)
+def get_simulation(simulation_id: RecordId, store: StoreDep) -> SimulationPublic:
+    """Status, progress, the per-iteration errors so far, and the result once done."""
+    return SimulationPublic.from_record(store.get_simulation(simulation_id))
+
+
+@router.delete(
+    "/simulations/{simulation_id}",
+    response_model=SimulationPublic,
+    responses={
+        202: {
+            "model": SimulationPublic,
+            "description": "Cancellation requested; the running run had not stopped yet.",
+        },
+        **NOT_FOUND_RESPONSES,
+        **CONFLICT_RESPONSES,
+        **VALIDATION_RESPONSES,
+    },
+)
+def cancel_simulation(
+    simulation_id: RecordId, store: StoreDep, runner: RunnerDep, actor: ActorDep, response: Response
+) -> SimulationPublic:
+    """Cancel a queued or running run: 200 with the run once ``cancelled`` (202 if a running
+    run has not stopped within 10 s; it will); 409 when it is already done, failed or
+    cancelled (also when it finished before the cancellation reached it)."""
+    before = store.get_simulation(simulation_id).status
+    record, settled = runner.cancel(simulation_id, actor)
+    store.append_audit(
+        actor=actor,
+        action="simulation.cancel",
+        before=before,
+        after=record.status,
+        details={"simulation_id": simulation_id, "settled": settled},
+    )
+    if settled and record.status != "cancelled":
+        from server.store import StateConflictError
+
+        raise StateConflictError(
+            f"simulation {simulation_id} finished ({record.status}) before it could be cancelled",
+            current=record.status,
+            requested="cancelled",
+        )
+    if not settled:
+        response.status_code = status.HTTP_202_ACCEPTED
+    return SimulationPublic.from_record(record)

@@ -1,0 +1,506 @@
+"""Simulation runs off the API process: ONE worker process, runs queued FIFO.
+
+Parent side (:class:`SimulationRunner`, in the server process): ``submit(simulation_id)`` queues
+a stored run; a dispatcher thread takes runs in order, starts the child when needed, sends it
+the plan's source document and the run's request over a pipe, and writes what comes back
+(``progress`` after every learning iteration, then ``done`` / ``failed`` / ``cancelled``) to the
+store. Only the parent touches SQLite. ``cancel(simulation_id)`` drops a queued run, or sets
+the shared ``multiprocessing.Event`` that ``learn``/``simulate`` poll (every few ms) for the
+running one. A child that dies mid-run fails that run (``worker_died``) and is restarted for
+the next one. ``close()`` (app shutdown) stops the child and marks runs still in flight failed
+(``interrupted``).
+
+Child side (:func:`child_main`, a ``spawn`` context process): imports ppsr_core, rebuilds the
+plan from its source (``server.plans.build_from_source``; the last few are cached), runs the
+simulation and streams records back. It exits when the pipe closes, on a ``stop`` message, or
+when its parent is gone (a watchdog thread polls the parent pid), so a killed server never
+leaves a worker computing for nobody. It ignores SIGINT (Ctrl-C reaches the whole process
+group; the parent stops it).
+
+Messages (child -> parent, picklable tuples): ``("started", sim_id, info)``,
+``("progress", sim_id, record)``, ``("done", sim_id, result)``, ``("failed", sim_id, error)``,
+``("cancelled", sim_id, error)``; ``error`` is ``PPSRError.to_dict()``-shaped.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import multiprocessing
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable, Mapping
+from multiprocessing.connection import Connection, wait
+from typing import Any
+
+from server.store import (
+    TERMINAL_STATUSES,
+    NotFoundError,
+    SimulationRecord,
+    StateConflictError,
+    Store,
+)
+
+logger = logging.getLogger("ppsr.server")
+
+#: Error code of runs that a server stop or restart interrupted.
+INTERRUPTED = "interrupted"
+#: Error code of runs whose worker process died.
+WORKER_DIED = "worker_died"
+#: Seconds between two checks of the parent by the child's watchdog.
+PARENT_POLL_S = 0.25
+#: Built plans the child keeps (by plan id).
+CHILD_PLAN_CACHE = 2
+
+
+# --- child ------------------------------------------------------------------------------------
+
+
+def _watch_parent(parent_pid: int) -> None:
+    """Exit the child as soon as its parent process is gone."""
+    while True:
+        time.sleep(PARENT_POLL_S)
+        if os.getppid() != parent_pid:
+            os._exit(3)
+
+
+def run_simulation(
+    source: Mapping[str, Any],
+    request: Mapping[str, Any],
+    *,
+    cancel: Any,
+    on_iteration: Callable[[dict[str, Any]], None],
+    built: tuple[Any, Any] | None = None,
+) -> dict[str, Any]:
+    """Run one simulation request on a plan (in the child; callable in-process for tests).
+
+    Args:
+        source: The plan's stored source document.
+        request: The run's request (``iterations``, ``gains``, ``breathing``, ``seed``).
+        cancel: An Event-like object (``is_set()``) polled by the learner.
+        on_iteration: Called with each iteration record (dict) as it finishes.
+        built: ``(plan, spec)`` already built from ``source``, if any.
+
+    Returns:
+        The ``ppsr simulate --json`` object (``iterations``, ``final``, ``wall_s``, ...).
+
+    Raises:
+        PPSRError: Bad gains, a plan that no longer builds, divergence, cancellation.
+    """
+    from ppsr_core.control.gains import Gains
+    from ppsr_core.errors import CancelledError
+
+    if built is None:
+        from server.plans import build_from_source
+
+        built = build_from_source(source)
+    plan, _spec = built
+    gains = Gains().replace(**dict(request.get("gains") or {}))
+    if cancel.is_set():
+        raise CancelledError("cancelled before learning started", history=[], iteration=0)
+    from ppsr_core.control import simulation
+
+    result = simulation.simulate(
+        plan,
+        gains=gains,
+        iterations=int(request["iterations"]),
+        breathing=str(request.get("breathing", "regular")),
+        seed=int(request.get("seed", 0)),
+        on_iteration=lambda rec: on_iteration(rec.to_dict()),
+        cancel=cancel,
+    )
+    if cancel.is_set():  # cancelled during the puncture phase, which runs to its end
+        raise CancelledError(
+            "cancelled during the puncture phase",
+            history=result.learning.history(),
+            iteration=result.learning.iterations,
+            phase="puncture",
+        )
+    return result.to_dict()
+
+
+def _error_dict(exc: Any) -> dict[str, Any]:
+    """``exc.to_dict()`` with numpy values made plain (the parent makes non-finite ones
+    strings before storing)."""
+    import numpy as np
+
+    def plain(obj: Any) -> Any:
+        if isinstance(obj, dict):
+            return {str(k): plain(v) for k, v in obj.items()}
+        if isinstance(obj, list | tuple):
+            return [plain(v) for v in obj]
+        if isinstance(obj, np.ndarray | np.generic):
+            return plain(obj.tolist())
+        if obj is None or isinstance(obj, bool | int | float | str):
+            return obj
+        return str(obj)
+
+    return plain(exc.to_dict())
+
+
+def child_main(conn: Connection, cancel: Any, parent_pid: int) -> None:
+    """Entry point of the worker process (module docstring)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        os.nice(10)  # background work: the API process keeps the CPU when both want it
+    except OSError:  # pragma: no cover - nice is always allowed to lower the priority
+        pass
+    threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True).start()
+    from ppsr_core.errors import CancelledError, PPSRError
+
+    cache: collections.OrderedDict[str, tuple[Any, Any]] = collections.OrderedDict()
+
+    def send(*msg: Any) -> None:
+        conn.send(msg)
+
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        if not isinstance(msg, tuple) or msg[0] != "run":
+            return
+        _, sim_id, plan_id, source, request = msg
+        try:
+            from server.plans import build_from_source
+
+            built = cache.get(plan_id)
+            if built is None:
+                built = build_from_source(source)
+                cache[plan_id] = built
+                while len(cache) > CHILD_PLAN_CACHE:
+                    cache.popitem(last=False)
+            cache.move_to_end(plan_id)
+            send("started", sim_id, {"pid": os.getpid(), "n_samples": int(built[0].n_samples)})
+            result = run_simulation(
+                source,
+                request,
+                cancel=cancel,
+                on_iteration=lambda rec, sid=sim_id: send("progress", sid, rec),
+                built=built,
+            )
+            send("done", sim_id, result)
+        except CancelledError as exc:
+            send("cancelled", sim_id, _error_dict(exc))
+        except PPSRError as exc:
+            send("failed", sim_id, _error_dict(exc))
+        except (EOFError, OSError, BrokenPipeError):
+            return
+        except Exception as exc:  # noqa: BLE001 - reported to the parent, never lost
+            error = {
+                "code": "internal_error",
+                "message": f"the simulation failed: {type(exc).__name__}: {exc}",
+                "details": {},
+            }
+            try:
+                send("failed", sim_id, error)
+            except (EOFError, OSError):
+                return
+
+
+# --- parent -----------------------------------------------------------------------------------
+
+
+class SimulationRunner:
+    """Queue of simulation runs executed one at a time by one worker process.
+
+    Args:
+        store: The open store (the only writer of run state is this object's thread and
+            :meth:`cancel`).
+        cancel_wait_s: How long :meth:`cancel` waits for a running run to stop.
+    """
+
+    def __init__(self, store: Store, *, cancel_wait_s: float = 10.0) -> None:
+        self._store = store
+        self._ctx = multiprocessing.get_context("spawn")
+        self._cancel_wait_s = float(cancel_wait_s)
+        self._lock = threading.Lock()
+        self._wake = threading.Condition(self._lock)
+        self._queue: collections.deque[str] = collections.deque()
+        self._current: str | None = None
+        self._current_cancelled_by: str | None = None
+        self._finished: dict[str, threading.Event] = {}
+        self._closing = False
+        self._thread: threading.Thread | None = None
+        self._proc: Any = None
+        self._conn: Connection | None = None
+        self._cancel_event = self._ctx.Event()
+        self.spawned = 0
+        """Number of worker processes started so far."""
+
+    # --- public ---------------------------------------------------------------------------
+
+    @property
+    def worker_pid(self) -> int | None:
+        """Pid of the live worker process, if one is running."""
+        proc = self._proc
+        return proc.pid if proc is not None and proc.is_alive() else None
+
+    @property
+    def current(self) -> str | None:
+        """Id of the run being executed, if any."""
+        return self._current
+
+    def queued(self) -> list[str]:
+        """Ids waiting, in the order they will run."""
+        with self._lock:
+            return list(self._queue)
+
+    def submit(self, simulation_id: str) -> None:
+        """Queue a stored run (status ``queued``); starts the dispatcher on first use.
+
+        Raises:
+            StateConflictError: The runner is shutting down.
+        """
+        with self._lock:
+            if self._closing:
+                raise StateConflictError("the server is shutting down", simulation_id=simulation_id)
+            self._queue.append(simulation_id)
+            self._finished[simulation_id] = threading.Event()
+            if self._thread is None:
+                self._thread = threading.Thread(
+                    target=self._dispatch, name="ppsr-simulations", daemon=True
+                )
+                self._thread.start()
+            self._wake.notify_all()
+
+    def cancel(self, simulation_id: str, actor: str) -> tuple[SimulationRecord, bool]:
+        """Cancel a queued or running run.
+
+        Returns:
+            ``(record, settled)``: the run as stored afterwards, and False when a running
+            run had not stopped within ``cancel_wait_s`` (it will, soon).
+
+        Raises:
+            NotFoundError: No such run.
+            StateConflictError: The run is already done, failed or cancelled.
+        """
+        record = self._store.get_simulation(simulation_id)
+        if record.terminal:
+            raise StateConflictError(
+                f"simulation {simulation_id} is already {record.status}",
+                current=record.status,
+                requested="cancelled",
+            )
+        with self._lock:
+            if simulation_id in self._queue:
+                self._queue.remove(simulation_id)
+                record = self._store.update_simulation(simulation_id, status="cancelled")
+                self._signal_finished(simulation_id)
+                return record, True
+            if self._current == simulation_id:
+                self._current_cancelled_by = actor
+                self._cancel_event.set()
+                done = self._finished.get(simulation_id)
+            else:
+                done = None
+        if done is None:
+            # Stored as queued/running but unknown to this runner: left over by a store shared
+            # with another process; settle it here.
+            return self._store.update_simulation(simulation_id, status="cancelled"), True
+        settled = done.wait(self._cancel_wait_s)
+        return self._store.get_simulation(simulation_id), settled
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Stop: interrupt the running run, fail the queued ones, stop the worker process."""
+        with self._lock:
+            if self._closing:
+                return
+            self._closing = True
+            queued = list(self._queue)
+            self._queue.clear()
+            if self._current is not None:
+                self._cancel_event.set()
+            self._wake.notify_all()
+            thread = self._thread
+        for sim_id in queued:
+            self._fail(sim_id, INTERRUPTED, "the server stopped before the run started")
+            self._signal_finished(sim_id)
+        if thread is not None:
+            thread.join(timeout_s)
+        self._stop_child(timeout_s=min(timeout_s, 5.0))
+        current = self._current
+        if current is not None:  # the run did not stop in time: the child was terminated
+            self._fail(current, INTERRUPTED, "the server stopped while the run was running")
+
+    # --- dispatcher -----------------------------------------------------------------------
+
+    def _signal_finished(self, sim_id: str) -> None:
+        event = self._finished.pop(sim_id, None)
+        if event is not None:
+            event.set()
+
+    def _next(self) -> str | None:
+        with self._lock:
+            while not self._queue and not self._closing:
+                self._wake.wait()
+            if self._closing:
+                return None
+            sim_id = self._queue.popleft()
+            self._current = sim_id
+            self._current_cancelled_by = None
+            self._cancel_event.clear()
+            try:
+                self._store.update_simulation(sim_id, status="running")
+            except (NotFoundError, StateConflictError) as exc:
+                logger.warning("simulation %s not started: %s", sim_id, exc)
+                self._current = None
+                self._signal_finished(sim_id)
+                return ""
+            return sim_id
+
+    def _dispatch(self) -> None:
+        while True:
+            sim_id = self._next()
+            if sim_id is None:
+                return
+            if not sim_id:
+                continue
+            try:
+                self._run(sim_id)
+            except Exception:  # noqa: BLE001 - the thread must survive any bug in one run
+                logger.exception("simulation %s: dispatcher error", sim_id)
+                self._fail(sim_id, "internal_error", "internal error while running the simulation")
+            finally:
+                with self._lock:
+                    self._current = None
+                    self._signal_finished(sim_id)
+
+    def _ensure_child(self) -> Connection:
+        if self._proc is not None and self._proc.is_alive() and self._conn is not None:
+            return self._conn
+        self._stop_child(timeout_s=1.0)
+        parent_conn, child_conn = self._ctx.Pipe(duplex=True)
+        proc = self._ctx.Process(
+            target=child_main,
+            args=(child_conn, self._cancel_event, os.getpid()),
+            name="ppsr-simulation-worker",
+            daemon=True,
+        )
+        proc.start()
+        child_conn.close()
+        self._proc, self._conn = proc, parent_conn
+        self.spawned += 1
+        return parent_conn
+
+    def _stop_child(self, timeout_s: float) -> None:
+        proc, conn = self._proc, self._conn
+        self._proc = self._conn = None
+        if conn is not None:
+            try:
+                conn.send(("stop",))
+            except (OSError, EOFError, BrokenPipeError):
+                pass
+        if proc is not None:
+            proc.join(timeout_s)
+            if proc.is_alive():
+                proc.terminate()
+                proc.join(1.0)
+            if proc.is_alive():  # pragma: no cover - SIGTERM is not ignored by the child
+                proc.kill()
+                proc.join(1.0)
+        if conn is not None:
+            conn.close()
+
+    def _run(self, sim_id: str) -> None:
+        record = self._store.get_simulation(sim_id)
+        plan = self._store.get_plan(record.plan_id)
+        conn = self._ensure_child()
+        conn.send(("run", sim_id, plan.id, plan.spec, record.request))
+        proc = self._proc
+        while True:
+            ready = wait([conn, proc.sentinel], timeout=1.0)
+            if conn in ready:
+                try:
+                    msg = conn.recv()
+                except (EOFError, OSError):
+                    ready = [proc.sentinel]
+                else:
+                    if self._handle(sim_id, msg):
+                        return
+                    continue
+            if proc.sentinel in ready or not proc.is_alive():
+                proc.join(1.0)
+                code = proc.exitcode
+                self._proc = None
+                if conn is not None:
+                    conn.close()
+                self._conn = None
+                if self._closing:
+                    self._fail(sim_id, INTERRUPTED, "the server stopped while the run was running")
+                else:
+                    self._fail(
+                        sim_id,
+                        WORKER_DIED,
+                        f"the simulation worker process exited (exit code {code})",
+                        exitcode=code,
+                    )
+                return
+
+    def _handle(self, sim_id: str, msg: tuple[Any, ...]) -> bool:
+        """Write one child message to the store; True once the run is final."""
+        kind, msg_id, payload = msg[0], msg[1], msg[2]
+        if msg_id != sim_id:
+            logger.warning("simulation %s: stray message %r for %s", sim_id, kind, msg_id)
+            return False
+        from server.errors import json_safe
+
+        store = self._store
+        try:
+            if kind == "started":
+                return False
+            if kind == "progress":
+                record = store.get_simulation(sim_id)
+                store.update_simulation(
+                    sim_id,
+                    append_iterations=[payload],
+                    progress_done=min(record.progress_done + 1, record.progress_total),
+                )
+                return False
+            if kind == "done":
+                iterations = payload.get("iterations")
+                store.update_simulation(
+                    sim_id,
+                    status="done",
+                    result=payload,
+                    iterations=iterations if isinstance(iterations, list) else None,
+                    progress_done=len(iterations) if isinstance(iterations, list) else None,
+                )
+                return True
+            if kind == "cancelled":
+                if self._closing and self._current_cancelled_by is None:
+                    self._fail(sim_id, INTERRUPTED, "the server stopped while the run was running")
+                else:
+                    error = json_safe(payload)
+                    error.setdefault("details", {})["cancelled_by"] = self._current_cancelled_by
+                    store.update_simulation(sim_id, status="cancelled", error=error)
+                return True
+            if kind == "failed":
+                store.update_simulation(sim_id, status="failed", error=json_safe(payload))
+                return True
+        except ValueError as exc:  # e.g. a non-finite number in a result
+            logger.error("simulation %s: cannot store %s: %s", sim_id, kind, exc)
+            self._fail(sim_id, "unstorable_result", f"the {kind} record could not be stored")
+            return kind in ("done", "failed", "cancelled")
+        except (NotFoundError, StateConflictError) as exc:
+            logger.warning("simulation %s: %s ignored: %s", sim_id, kind, exc)
+            return kind in ("done", "failed", "cancelled")
+        logger.warning("simulation %s: unknown message %r", sim_id, kind)
+        return False
+
+    def _fail(self, sim_id: str, code: str, message: str, **details: Any) -> None:
+        from server.errors import json_safe
+
+        try:
+            record = self._store.get_simulation(sim_id)
+            if record.status in TERMINAL_STATUSES:
+                return
+            self._store.update_simulation(
+                sim_id,
+                status="failed",
+                error={"code": code, "message": message, "details": json_safe(details)},
+            )
+        except (NotFoundError, StateConflictError) as exc:
+            logger.warning("simulation %s: could not mark failed: %s", sim_id, exc)
