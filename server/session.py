@@ -1138,7 +1138,10 @@ class SupervisionSession:
                 run.wake.wait(next_tick - now)
                 next_tick += period
             else:
-                next_tick = now + period
+                # Behind: still release the GIL for a moment every tick, so the API, the
+                # stream and the viewer stay responsive while the simulation runs flat out.
+                run.wake.wait(_MIN_IDLE_S)
+                next_tick = time.perf_counter() + period
 
     def _step_and_report(
         self, run: _Run, puncture: Any, tracker: _PunctureView, phase: str, abort_sent: bool
@@ -1175,6 +1178,9 @@ class SupervisionSession:
         reason = "server shutdown" + ("" if puncture.done else " (retraction cut short)")
         self._change(run, final, cause="shutdown", reason=reason, **tracker.snapshot())
 
+
+#: Least idle time per tick of the paced puncture when it runs behind schedule [s].
+_MIN_IDLE_S = 0.001
 
 _MESSAGES = {
     "waiting_trigger": "waiting for the breathing wave peak (trigger)",

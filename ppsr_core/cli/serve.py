@@ -1,6 +1,7 @@
 """``ppsr serve``: run the REST API (uvicorn, one worker) on the SQLite store of a data dir.
 
-Prints the docs URL and, when it was generated, the access token, once. The listening socket is
+Prints the docs URL, the viewer URL (``/viewer/?token=...`` with the token when it was
+generated) and, when it was generated, the access token, once. The listening socket is
 bound here, before uvicorn starts, so a port in use is a one-line error (exit 2) and ``--port 0``
 picks a free port (the printed URL says which).
 """
@@ -112,6 +113,17 @@ def run(args: argparse.Namespace) -> int:
     else:
         names = ", ".join(settings.named_tokens())
         print(f"ppsr serve: access tokens from PPSR_TOKEN/PPSR_TOKENS ({names})", file=out)
+    if not settings.viewer:
+        print("ppsr serve: viewer off (PPSR_VIEWER=0)", file=out)
+    elif settings.token_generated:
+        token = settings.token.get_secret_value()
+        print(f"ppsr serve: viewer at {url}/viewer/?token={token}", file=out)
+    else:
+        print(
+            f"ppsr serve: viewer at {url}/viewer/?token=<token> (your PPSR_TOKEN or a "
+            "PPSR_TOKENS secret; kept in a cookie after the first visit)",
+            file=out,
+        )
     if store.recovered_simulation_ids:
         n = len(store.recovered_simulation_ids)
         print(f"ppsr serve: {n} run(s) in flight at the last stop marked failed", file=out)

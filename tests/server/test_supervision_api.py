@@ -275,3 +275,54 @@ def _next_non_state(ws) -> dict:
         if message["type"] != "state":
             return message
     raise AssertionError("no reply among 200 frames")
+
+
+# --- a run over REST, watched on the stream -----------------------------------------------
+
+
+def test_run_abort_mid_insertion_over_rest_and_stream(client: TestClient, auth, plan_id) -> None:
+    frames: list[dict] = []
+    with client.websocket_connect(f"{SUP}/stream", headers=auth) as ws:
+        started = client.post(
+            f"{SUP}/start", json={"plan_id": plan_id, "iterations": 2, "speed": 20}, headers=auth
+        )
+        assert started.status_code == 202, started.text
+        deadline = time.monotonic() + 60
+        while not (
+            frames and frames[-1]["workphase"] == "inserting" and frames[-1]["depth_m"] > 2e-3
+        ):
+            assert time.monotonic() < deadline, frames[-1]
+            frames.append(ws.receive_json())
+        t_abort = time.monotonic()
+        aborted = client.post(f"{SUP}/abort", headers=auth)
+        assert aborted.status_code == 200
+        body = aborted.json()
+        assert body["action"] == "retract" and body["from"] == "inserting"
+        assert body["to"] == "retracting" and body["ack_ms"] < 1000
+        while frames[-1]["workphase"] != "aborted":
+            assert time.monotonic() < deadline, frames[-1]
+            frames.append(ws.receive_json())
+        t_end = time.monotonic()
+    run_frames = [f for f in frames if f["run_id"] == started.json()["run_id"]]
+    phases = [f["workphase"] for f in run_frames]
+    order = [p for i, p in enumerate(phases) if i == 0 or p != phases[i - 1]]
+    assert order[0] == "learning" and order[-3:] == ["inserting", "retracting", "aborted"]
+    assert "waiting_trigger" in order
+    assert all(b["seq"] >= a["seq"] for a, b in zip(run_frames, run_frames[1:], strict=False))
+    retracting = [f for f in run_frames if f["workphase"] == "retracting"]
+    assert retracting and retracting[0]["depth_m"] > 1e-3
+    assert run_frames[-1]["depth_m"] < 5e-4  # needle back at zero depth
+    # Stream rate while the puncture ran: the session publishes ~100 Hz and the stream relays
+    # it (measured 36-88 Hz here in-process on the shared 2-core machine at load 6-8, the
+    # simulation running flat out at speed 20 in the same process; the >= 30 Hz requirement is
+    # checked against the real server in test_e2e.py). Bound here: clearly above the 30 Hz
+    # idle resend alone would not reach with gaps.
+    puncture = [f for f in run_frames if f["workphase"] in ("waiting_trigger", "inserting")]
+    span = puncture[-1]["wall_time_s"] - puncture[0]["wall_time_s"]
+    assert len(puncture) / span >= 20.0, (len(puncture), span)
+    assert t_end - t_abort < 30.0
+
+    state = client.get(SUP, headers=auth).json()
+    assert state["workphase"] == "aborted" and state["depth_m"] < 5e-4
+    changes = [(e["before"], e["after"]) for e in _audit(client, auth, "supervision.workphase")]
+    assert ("inserting", "retracting") in changes and ("retracting", "aborted") in changes

@@ -67,6 +67,8 @@ CLOSE_GOING_AWAY = 1001
 MAX_CLIENT_MESSAGE = 4096
 #: Snapshots a stream client may lag behind before the oldest are dropped.
 STREAM_BACKLOG = 64
+#: A backlog longer than this is coalesced (the client is slow), a shorter one sent whole.
+COALESCE_ABOVE = 8
 
 
 def get_session(request: Request) -> SupervisionSession:
@@ -162,9 +164,12 @@ def patch_gains(body: GainsPatch, session: SessionDep, actor: ActorDep) -> dict[
 
 
 def _frames_to_send(first: SessionState, backlog: list[SessionState]) -> list[SessionState]:
-    """Coalesce a backlog: the newest snapshot, plus the last one before each workphase change
-    (so every workphase a client missed still shows up in order)."""
+    """All of a short backlog (the event loop woke late); a long one (the client reads too
+    slowly) is coalesced to the newest snapshot plus the last one before each workphase change,
+    so every workphase a client missed still shows up, in order."""
     states = [first, *backlog]
+    if len(states) <= COALESCE_ABOVE:
+        return states
     return [
         s
         for i, s in enumerate(states)
@@ -191,7 +196,8 @@ async def supervision_stream(websocket: WebSocket) -> None:
     if session is None:
         await websocket.close(code=1011, reason="supervision session not running")
         return
-    interval = 1.0 / float(app.state.settings.stream_hz)
+    # Resend a little early so wake-up latency never pulls the idle rate under stream_hz.
+    interval = 0.9 / float(app.state.settings.stream_hz)
     await websocket.accept()
     send_lock = asyncio.Lock()
 
