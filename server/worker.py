@@ -453,10 +453,12 @@ class SimulationRunner:
                 return False
             if kind == "progress":
                 record = store.get_simulation(sim_id)
+                k = payload.get("iteration") if isinstance(payload, dict) else None
+                done = int(k) if isinstance(k, int) else record.progress_done + 1
                 store.update_simulation(
                     sim_id,
                     append_iterations=[payload],
-                    progress_done=min(record.progress_done + 1, record.progress_total),
+                    progress_done=min(done, record.progress_total),
                 )
                 return False
             if kind == "done":
