@@ -36,6 +36,7 @@ from ppsr_core.errors import InvalidInputError, PPSRError
 from .proxy import ANONYMOUS_TOKEN_NAME
 from .scene import SceneFrame, SupervisionScene
 from .widgets import (
+    STARTABLE_WORKPHASES,
     ErrorPlots,
     EventLog,
     GainsPanel,
@@ -129,7 +130,11 @@ class Dashboard:
             self.scene = SupervisionScene(server, robot)
             self.status = StatusPanel(server)
             self.controls = SessionControls(
-                server, self._choices(), on_start=self._start, on_abort=self._abort
+                server,
+                self._choices(),
+                on_start=self._start,
+                on_abort=self._abort,
+                on_select=self.preview,
             )
             self.plots = ErrorPlots(server)
             self.gains = GainsPanel(
@@ -142,6 +147,11 @@ class Dashboard:
         self._plan_id: str | None = None
         self._run_id: str | None = None
         self._notified: set[str] = set()
+        # Until a run draws its own plan: the newest stored plan (camera on its puncture site).
+        stored = [v for v in self.controls.choices.values() if not v.startswith(SCENARIO_PREFIX)]
+        if state.plan_id is None and stored:
+            self.controls.select(stored[0])
+            self.preview(stored[0])
         self._last_choices_s = time.monotonic()
         if start:
             self.start()
@@ -266,6 +276,24 @@ class Dashboard:
             return
         if plan_id in self.controls.choices.values():
             self.controls.select(plan_id)
+
+    def preview(self, plan_id: str) -> bool:
+        """Draw a stored plan (path, CT points; aims new browsers' camera) while nothing runs.
+
+        Returns:
+            True if it was drawn (not while a run moves, not for a scenario or unknown plan).
+        """
+        if plan_id.startswith(SCENARIO_PREFIX):
+            return False
+        if str(self._session.state.workphase) not in STARTABLE_WORKPHASES:
+            return False
+        try:
+            plan, spec = self._plans.get(plan_id)
+            self.scene.set_plan(plan.tip_d, spec.points)
+        except (KeyError, PPSRError) as exc:
+            _log.warning("viewer: plan %s not previewed: %s", plan_id, exc)
+            return False
+        return True
 
     def _notify(self, previous: Any, state: Any) -> None:
         """Notifications from the workphase change between two consecutive snapshots.

@@ -129,6 +129,7 @@ class SessionControls:
         on_start: Called with the :class:`StartRequest` and the GUI event when Start is
             clicked; returns a one-line result to show, raises ``PPSRError`` to refuse.
         on_abort: Called with the GUI event when Abort is clicked; returns a result line.
+        on_select: Called with the selected value when a browser changes the selector.
         folder: Folder title.
 
     Raises:
@@ -142,11 +143,13 @@ class SessionControls:
         *,
         on_start: Callable[[StartRequest, Any], str],
         on_abort: Callable[[Any], str],
+        on_select: Callable[[str], None] | None = None,
         folder: str = "Session",
     ) -> None:
         self._server = server
         self._on_start = on_start
         self._on_abort = on_abort
+        self._on_select = on_select
         self._lock = threading.Lock()
         self._label_to_value: dict[str, str] = {}
         labels = self._set_choices(choices)
@@ -188,6 +191,7 @@ class SessionControls:
             self.feedback = gui.add_markdown("")
         self.start.on_click(self._start_clicked)
         self.abort.on_click(self._abort_clicked)
+        self.selector.on_update(self._selected)
 
     # --- callbacks (Viser thread pool) ---------------------------------------------------
 
@@ -206,6 +210,15 @@ class SessionControls:
         )
         self._show(f"… starting {label}")
         self._show(self._run(lambda: self._on_start(request, event)))
+
+    def _selected(self, event: Any) -> None:
+        value = self._label_to_value.get(self.selector.value)
+        if event.client_id is None or value is None or self._on_select is None:
+            return
+        try:
+            self._on_select(value)
+        except Exception:  # A preview must never break the selector.
+            _log.warning("viewer: could not preview %s", value, exc_info=True)
 
     def _abort_clicked(self, event: Any) -> None:
         self._show(self._run(lambda: self._on_abort(event)))
@@ -606,7 +619,10 @@ class ErrorPlots:
     * ``convergence``: max tip error [mm] and max actuator error [mm] per iteration;
     * ``joints``: max error of each arm joint [mrad] per iteration.
 
-    Both log-scaled on y (values clamped at 1e-6 so a zero does not break the axis).
+    Both log-scaled on y (values clamped at 1e-6 so a zero does not break the axis). Before
+    the first iteration a chart holds one empty sample (x = 1, y = NaN): uPlot 1.6 keeps the
+    x-scale of a chart created with no data at NaN for good, and a fixed x-range would stop it
+    following the data (viser keeps a static x-range as if the user had zoomed).
 
     Args:
         server: The Viser server.
@@ -615,22 +631,24 @@ class ErrorPlots:
 
     def __init__(self, server: viser.ViserServer, *, folder: str = "Learning") -> None:
         gui = server.gui
-        log_y = {"x": {"time": False}, "y": {"distr": 3, "log": 10}}
-        empty = np.zeros(0)
+        scales = {"x": {"time": False}, "y": {"distr": 3, "log": 10}}
+        ticks = {"stroke": "#ced4da", "width": 1}
+        axes = ({"incrs": (1, 2, 5, 10, 20, 50, 100), "ticks": ticks}, {"ticks": ticks})
         with gui.add_folder(folder):
             self.convergence = gui.add_uplot(
-                (empty, empty, empty),
+                _placeholder(3),
                 (
                     {"label": "iteration"},
                     {"label": "tip error max [mm]", "stroke": "#e03131", "width": 2},
                     {"label": "actuator error max [mm]", "stroke": "#1971c2", "width": 2},
                 ),
                 title="Convergence (log)",
-                scales=log_y,
+                scales=scales,
+                axes=axes,
                 aspect=1.6,
             )
             self.joints = gui.add_uplot(
-                (empty,) * 7,
+                _placeholder(7),
                 (
                     {"label": "iteration"},
                     *(
@@ -639,7 +657,8 @@ class ErrorPlots:
                     ),
                 ),
                 title="Joint error per iteration (log)",
-                scales=log_y,
+                scales=scales,
+                axes=axes,
                 aspect=1.6,
             )
         self._key: tuple[Any, int] | None = None
@@ -651,6 +670,10 @@ class ErrorPlots:
             return False
         self._key = key
         n = len(history)
+        if n == 0:
+            self.convergence.data = _placeholder(3)
+            self.joints.data = _placeholder(7)
+            return True
         x = np.array([float(r.get("iteration", i + 1)) for i, r in enumerate(history)])
         tip = np.array([_num(r.get("tip_error_max_mm")) for r in history])
         act = np.array([_num(r.get("actuator_error_max_mm")) for r in history])
@@ -663,6 +686,11 @@ class ErrorPlots:
         self.convergence.data = (x, np.maximum(tip, clamp), np.maximum(act, clamp))
         self.joints.data = (x, *np.maximum(joints, clamp))
         return True
+
+
+def _placeholder(n_arrays: int) -> tuple[np.ndarray, ...]:
+    """One empty sample: x = 1, every series NaN (drawn as nothing)."""
+    return (np.ones(1), *(np.full(1, np.nan) for _ in range(n_arrays - 1)))
 
 
 def _num(value: Any) -> float:

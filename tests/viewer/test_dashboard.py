@@ -308,6 +308,33 @@ def test_named_controls_exist_with_gain_ranges_and_rules(stack):
     }
 
 
+def test_idle_dashboard_previews_the_selected_stored_plan(stack):
+    d = stack.dashboard
+    newest = stack.store.list_plans(limit=1).items[0]
+    assert d.controls.choices[d.controls.selector.value] == newest.id
+    planned = d.scene.nodes["/ppsr/paths/planned"]
+    plan, spec = stack.plans.get(newest.id)
+    assert planned.visible
+    np.testing.assert_allclose(
+        _node_position(stack, "/ppsr/ct/skin_marker_inhalation"),
+        spec.points.skin_marker_inhalation,
+        atol=1e-6,
+    )
+    # A browser picks another plan: it is drawn for everyone (nothing runs).
+    alice = stack.browser("alice")
+    other = next(label for label, v in d.controls.choices.items() if v == stack.plan_id)
+    before = np.array(planned.points).copy()
+    alice.send_gui_update(d.controls.selector, other)
+    other_plan, _ = stack.plans.get(stack.plan_id)
+    assert _wait_for(lambda: not np.array_equal(np.array(planned.points), before))
+    np.testing.assert_allclose(planned.points[0, 0], other_plan.tip_d[0], atol=1e-6)
+    # While a run moves, the selector no longer redraws the scene.
+    stack.session.start(stack.plan_id, "rest-client", iterations=LONG_LEARNING)
+    stack.settle(lambda s: s.workphase == "learning")
+    assert not d.preview(stack.fast_plan_id)
+    stack.session.abort("tester")
+
+
 # --- start / abort ----------------------------------------------------------------------------
 
 
@@ -591,6 +618,9 @@ def test_scene_nodes_follow_the_session_state(stack):
 def test_plots_get_the_learning_history_and_numbers_show(stack):
     browser = stack.browser("alice")
     d = stack.dashboard
+    # No iteration yet: one empty sample (a chart never gets zero-length data, see ErrorPlots).
+    x0, tip0, _ = d.plots.convergence.data
+    assert list(x0) == [1.0] and np.isnan(tip0).all()
     stack.session.start(stack.plan_id, "rest-client", iterations=3)
     state = stack.settle(lambda s: len(s.history) == 3 or s.workphase not in ("learning",))
     state = stack.session.state
