@@ -9,6 +9,10 @@ Public names:
 * :func:`fixed_token_check` -- a constant-time :data:`TokenCheck` for one token.
 * :class:`SupervisionScene` / :class:`SceneFrame` -- the named 3D nodes and their per-frame
   update (node names documented in :mod:`server.viewer.scene`).
+
+The dashboard itself, :class:`server.viewer.dashboard.Dashboard` (scene + the GUI widgets of
+:mod:`server.viewer.widgets`, driven by ``server.session.SupervisionSession``), is imported from
+its module: it pulls in the session and the control code, which the proxy does not need.
 """
 
 from .proxy import (
