@@ -76,6 +76,7 @@ from server.store import NotFoundError
 
 __all__ = [
     "ABORTABLE",
+    "AbortSignal",
     "MOVING",
     "STARTABLE",
     "PlanProviderLike",
@@ -512,6 +513,18 @@ class _Run:
     abort_requested_at: float | None = None
     closing: bool = False
     thread: threading.Thread | None = None
+    workphase: str = Workphase.IDLE.value
+    """The run's own last published workphase (the session's may belong to a newer run)."""
+
+
+@dataclass(frozen=True)
+class AbortSignal:
+    """What :meth:`SupervisionSession.signal_abort` did: the workphase it found, when, and the
+    run it told to abort (None: nothing was running)."""
+
+    workphase: str
+    requested_at: float
+    run: _Run | None = field(default=None, repr=False)
 
 
 # --- the session ----------------------------------------------------------------------------
@@ -570,6 +583,7 @@ class SupervisionSession:
 
         self._gains = Gains()
         self._cmd_lock = threading.RLock()
+        self._signal_lock = threading.Lock()
         self._pub_lock = threading.Lock()
         self._phase_cond = threading.Condition(threading.Lock())
         self._subs: tuple[Subscription, ...] = ()
@@ -674,6 +688,7 @@ class SupervisionSession:
         before = self._state.workphase
         if message is None:
             message = f"{before} -> {workphase.value}" + (f": {reason}" if reason else "")
+        run.workphase = workphase.value  # before the publish: waiters check it on notify
         state = self._publish(workphase=workphase.value, reason=reason, message=message, **changes)
         self._audit.put(
             actor=actor or self._system,
@@ -692,15 +707,16 @@ class SupervisionSession:
         )
         return state
 
-    def _wait_phase(self, predicate: Callable[[str], bool], timeout: float) -> str:
+    def _wait_run(self, run: _Run, predicate: Callable[[str], bool], timeout: float) -> str:
+        """Wait until ``run``'s own workphase satisfies ``predicate`` (or it ended); returns it."""
         deadline = time.monotonic() + timeout
         with self._phase_cond:
-            while not predicate(self._state.workphase):
+            while not predicate(run.workphase) and not run.finished.is_set():
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     break
                 self._phase_cond.wait(remaining)
-            return self._state.workphase
+            return run.workphase
 
     # --- commands -----------------------------------------------------------------------------
 
@@ -845,23 +861,51 @@ class SupervisionSession:
             )
         return current
 
-    def abort(self, actor: str) -> dict[str, Any]:
+    def signal_abort(self, actor: str) -> AbortSignal:
+        """The fast half of :meth:`abort`: tell the running run to abort NOW, without waiting
+        and without the command lock (safe on an event loop). Idempotent; :meth:`abort` calls
+        it first, and the route calls it on the event loop before handing the rest (waiting
+        for the run to act, the audit entry) to a thread."""
+        t0 = time.perf_counter()
+        state = self._state
+        run = self._run
+        current = state.workphase
+        if (
+            run is None
+            or run.finished.is_set()
+            or run.run_id != state.run_id
+            or Workphase(current) not in ABORTABLE
+        ):
+            return AbortSignal(current, t0, None)
+        with self._signal_lock:
+            if run.abort_actor is None:
+                run.abort_actor = actor
+                run.abort_requested_at = t0
+        run.cancel.set()
+        run.wake.set()
+        return AbortSignal(current, t0, run)
+
+    def abort(self, actor: str, *, signal: AbortSignal | None = None) -> dict[str, Any]:
         """Abort from any workphase; says what it did.
 
         During learning: cancels it (-> aborted). From armed to holding: the needle retracts to
         zero depth at the run's safe speed while the arm tracks the skin marker (-> retracting,
         then aborted). Otherwise (idle, retracting, aborted, done, fault): a no-op that says so.
 
+        Args:
+            actor: Who asks (token name; ``"viewer:<name>"`` from the dashboard).
+            signal: The result of an earlier :meth:`signal_abort` for this request (None: it
+                is signalled here).
+
         Returns:
             ``{"action": "cancel_learning" | "retract" | "none", "from", "to", "message",
-            "run_id", "ack_ms"}`` (``to`` is the workphase once the worker acted on it).
+            "run_id", "ack_ms"}`` (``to`` is the run's workphase once it acted on the abort).
         """
-        t0 = time.perf_counter()
+        signal = signal if signal is not None else self.signal_abort(actor)
+        current = Workphase(signal.workphase)
+        run = signal.run
         with self._cmd_lock:
-            state = self._state
-            current = Workphase(state.workphase)
-            run = self._run
-            if current not in ABORTABLE or run is None or run.finished.is_set():
+            if run is None:
                 why = {
                     Workphase.RETRACTING: "already retracting to zero depth",
                     Workphase.ABORTED: "already aborted; the needle is at zero depth",
@@ -873,24 +917,21 @@ class SupervisionSession:
                     "action": "none",
                     "from": current.value,
                     "to": current.value,
-                    "run_id": state.run_id,
+                    "run_id": self._state.run_id,
                     "message": f"abort ignored: {why}",
                 }
             else:
-                if run.abort_actor is None:
-                    run.abort_actor = actor
-                    run.abort_requested_at = t0
-                run.cancel.set()
-                run.wake.set()
                 if current == Workphase.LEARNING:
                     action = "cancel_learning"
-                    reached = self._wait_phase(
-                        lambda wp: wp != Workphase.LEARNING.value, self._ack_timeout_s
+                    reached = self._wait_run(
+                        run, lambda wp: wp != Workphase.LEARNING.value, self._ack_timeout_s
                     )
                 else:
                     action = "retract"
-                    reached = self._wait_phase(
-                        lambda wp: Workphase(wp) not in _PUNCTURE_ABORTABLE, self._ack_timeout_s
+                    reached = self._wait_run(
+                        run,
+                        lambda wp: Workphase(wp) not in _PUNCTURE_ABORTABLE,
+                        self._ack_timeout_s,
                     )
                 if action == "retract" and reached == Workphase.RETRACTING.value:
                     message = "retracting the needle to zero depth; the arm tracks the skin marker"
@@ -905,7 +946,7 @@ class SupervisionSession:
                     "run_id": run.run_id,
                     "message": message,
                 }
-            result["ack_ms"] = 1e3 * (time.perf_counter() - t0)
+            result["ack_ms"] = 1e3 * (time.perf_counter() - signal.requested_at)
             self._audit.put(
                 actor=actor,
                 action="supervision.abort",
@@ -1123,6 +1164,10 @@ class SupervisionSession:
             sim_target += period * speed
             while puncture.t_s + 0.5 * dt < sim_target and not puncture.done:
                 phase = self._step_and_report(run, puncture, tracker, phase, abort_sent)
+                # Offer the GIL after every step: a request or a stream frame waiting for it
+                # gets it within one control step instead of the interpreter's 5 ms switch
+                # interval (a few microseconds per step when nobody waits).
+                time.sleep(0)
                 if run.wake.is_set():
                     break
                 if time.perf_counter() >= next_tick:  # publish on time even when behind

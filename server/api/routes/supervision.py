@@ -35,10 +35,12 @@ import logging
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Query, Request, WebSocket, status
+from fastapi.concurrency import run_in_threadpool
+from fastapi.security import HTTPAuthorizationCredentials
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
-from server.api.deps import ActorDep, get_actor
-from server.auth import bearer_token
+from server.api.deps import ActorDep, bearer_scheme, get_actor
+from server.auth import authenticate, bearer_token
 from server.schemas import (
     AUTH_RESPONSES,
     CONFLICT_RESPONSES,
@@ -71,7 +73,7 @@ STREAM_BACKLOG = 64
 COALESCE_ABOVE = 8
 
 
-def get_session(request: Request) -> SupervisionSession:
+async def get_session(request: Request) -> SupervisionSession:
     """The app's supervision session (created by the lifespan)."""
     session = getattr(request.app.state, "session", None)
     if session is None:
@@ -81,6 +83,16 @@ def get_session(request: Request) -> SupervisionSession:
 
 SessionDep = Annotated[SupervisionSession, Depends(get_session)]
 _AUTH = [Depends(get_actor)]
+
+
+async def get_actor_now(
+    request: Request,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)],
+) -> str:
+    """:func:`~server.api.deps.get_actor` on the event loop itself (a sync dependency would
+    first hop to the thread pool): the abort path does not queue behind anything."""
+    header = None if credentials is None else f"Bearer {credentials.credentials}"
+    return authenticate(request.app.state.tokens, header)
 
 
 @router.get(
@@ -132,12 +144,16 @@ def start_supervision(
     response_model=SupervisionAbortPublic,
     responses=AUTH_RESPONSES,
 )
-def abort_supervision(session: SessionDep, actor: ActorDep) -> dict[str, Any]:
+async def abort_supervision(
+    session: SessionDep, actor: Annotated[str, Depends(get_actor_now)]
+) -> dict[str, Any]:
     """Abort from any workphase. Learning is cancelled (-> aborted); from armed to holding the
     needle retracts to zero depth at a safe speed while the arm keeps tracking the skin marker
     (-> retracting, then aborted, the arm holding). Anywhere else it changes nothing and says
-    so (``action: none``): a second abort is harmless."""
-    return session.abort(actor)
+    so (``action: none``): a second abort is harmless. The answer comes once the run acted on
+    it (``to``: ``retracting`` or ``aborted``)."""
+    signal = session.signal_abort(actor)  # on the event loop: the run is told at once
+    return await run_in_threadpool(session.abort, actor, signal=signal)
 
 
 @router.get("/gains", response_model=GainsPublic, dependencies=_AUTH, responses=AUTH_RESPONSES)

@@ -1,0 +1,249 @@
+"""Abort latency of the supervision session, as a stream client sees it (issue 4 §6).
+
+What runs: the real ``ppsr serve`` process on a loopback port (its own interpreter, so the
+client never shares a GIL with the server; the viewer on by default, as ``ppsr serve`` runs)
+and, in this process, a websocket client on ``/api/v1/supervision/stream`` that stamps every
+frame on arrival. One cycle: ``POST /supervision/start`` (a short plan: the clinical scenario
+with a 2 s breathing period over 2 cycles, no heartbeat; 1 learning iteration; speed 20, so
+the puncture runs as fast as the machine allows, the worst case for the server's
+responsiveness), wait for a frame in
+``inserting`` with the needle out (depth > 1 mm), then ``POST /supervision/abort``. Latency =
+from just before the abort request is sent to the arrival of the first frame of that run in
+``retracting``. Then wait for ``aborted`` and repeat. Target: p99 <= 20 ms over >= 50 aborts.
+
+Run: ``python -m bench.abort_latency [--aborts N]`` (prints JSON) or
+``bench.abort_latency.run(n=50)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+_TOKEN = "bench-abort-latency-token-0123"
+MIN_ABORTS = 50
+TARGET_P99_MS = 20.0
+SHORT_PLAN = {
+    "scenario": "clinical",
+    "cycles": 2,
+    "breathing": {"period_s": 2.0, "heartbeat": False},
+}
+_REPO = Path(__file__).resolve().parents[1]
+
+
+class _Server:
+    """``ppsr serve --port 0`` in a subprocess; stopped with SIGTERM (graceful)."""
+
+    def __init__(self, data_dir: Path, viewer: bool) -> None:
+        env = {k: v for k, v in os.environ.items() if not k.startswith("PPSR_")}
+        if "PPSR_ASSETS_DIR" in os.environ:
+            env["PPSR_ASSETS_DIR"] = os.environ["PPSR_ASSETS_DIR"]
+        env.update(PPSR_TOKEN=_TOKEN, PPSR_VIEWER="1" if viewer else "0", PYTHONUNBUFFERED="1")
+        code = "import sys; from ppsr_core.cli import main; sys.exit(main())"
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", code, "serve", "--port", "0", "--data-dir", str(data_dir)]
+            + ["--log-level", "warning"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+            env=env,
+            cwd=_REPO,
+        )
+        self.url = ""
+        deadline = time.monotonic() + 90
+        assert self.proc.stdout is not None
+        while not self.url:
+            line = self.proc.stdout.readline()
+            if not line or time.monotonic() > deadline:
+                self.stop()
+                raise RuntimeError("ppsr serve did not start")
+            if m := re.search(r"API docs at (http://127\.0\.0\.1:\d+)/docs", line):
+                self.url = m.group(1)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=10)
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+
+
+class _Stream(threading.Thread):
+    """Stream frames stamped with ``time.perf_counter()`` on arrival."""
+
+    def __init__(self, url: str) -> None:
+        from websockets.sync.client import connect
+
+        super().__init__(daemon=True, name="bench-stream")
+        self.ws = connect(url, additional_headers={"Authorization": f"Bearer {_TOKEN}"})
+        self.frames: list[tuple[float, dict[str, Any]]] = []
+        self._halt = threading.Event()
+        self.start()
+
+    def run(self) -> None:
+        while not self._halt.is_set():
+            try:
+                message = self.ws.recv(timeout=0.5)
+            except TimeoutError:
+                continue
+            except Exception:
+                return
+            stamp = time.perf_counter()
+            frame = json.loads(message)
+            if frame.get("type") == "state":
+                self.frames.append((stamp, frame))
+
+    def first(self, predicate: Any, since: int, timeout: float) -> tuple[int, float, dict]:
+        """Index, arrival time and frame of the first frame at or after ``since`` matching."""
+        deadline = time.monotonic() + timeout
+        i = since
+        while time.monotonic() < deadline:
+            frames = self.frames
+            while i < len(frames):
+                stamp, frame = frames[i]
+                if predicate(frame):
+                    return i, stamp, frame
+                i += 1
+            time.sleep(0.0005)
+        raise RuntimeError(f"no matching frame within {timeout} s; last {self.frames[-1:]}")
+
+    def close(self) -> None:
+        self._halt.set()
+        self.ws.close()
+        self.join(timeout=5)
+
+
+def run(n: int = MIN_ABORTS, speed: float = 20.0, viewer: bool = True) -> dict[str, Any]:
+    """Measure the abort latency over ``n`` start/abort cycles.
+
+    Args:
+        n: Aborts measured (>= 50 for a meaningful p99).
+        speed: Puncture speed factor (20: flat out, the worst case).
+        viewer: Run the server with the viewer and its dashboard (as ``ppsr serve`` does).
+
+    Returns:
+        ``{"name", "aborts", "p50_ms", "p99_ms", "max_ms", "mean_ms", "ack_p50_ms",
+        "ack_p99_ms", "http_p50_ms", "target_p99_ms", "meets_target", "speed", "viewer",
+        "wall_s"}``: latency from the abort request to the first ``retracting`` frame; ``ack``
+        is the server's own figure (request handled -> the run acted on it), ``http`` the
+        abort request's round trip.
+    """
+    import httpx
+    import numpy as np
+
+    if n < 1:
+        raise ValueError("n must be >= 1")
+    t_start = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="ppsr-bench-abort-") as tmp:
+        server = _Server(Path(tmp) / "data", viewer)
+        stream = None
+        try:
+            headers = {"Authorization": f"Bearer {_TOKEN}"}
+            with httpx.Client(base_url=server.url, headers=headers, timeout=60.0) as client:
+                _wait_healthy(client)
+                r = client.post("/api/v1/plans", json=SHORT_PLAN)
+                r.raise_for_status()
+                plan_id = r.json()["id"]
+                stream = _Stream(
+                    server.url.replace("http://", "ws://") + "/api/v1/supervision/stream"
+                )
+                latencies, acks, https = [], [], []
+                for _ in range(n):
+                    r = client.post(
+                        "/api/v1/supervision/start",
+                        json={"plan_id": plan_id, "iterations": 1, "speed": speed},
+                    )
+                    r.raise_for_status()
+                    run_id = r.json()["run_id"]
+                    i, _, _ = stream.first(
+                        lambda f, rid=run_id: (
+                            f["run_id"] == rid
+                            and f["workphase"] == "inserting"
+                            and f["depth_m"] > 1e-3
+                        ),
+                        since=len(stream.frames) - 1 if stream.frames else 0,
+                        timeout=120,
+                    )
+                    t0 = time.perf_counter()
+                    r = client.post("/api/v1/supervision/abort")
+                    http_s = time.perf_counter() - t0
+                    r.raise_for_status()
+                    body = r.json()
+                    if body["action"] != "retract":
+                        raise RuntimeError(f"abort did not retract: {body}")
+                    _, t_frame, _ = stream.first(
+                        lambda f, rid=run_id: f["run_id"] == rid and f["workphase"] == "retracting",
+                        since=i,
+                        timeout=30,
+                    )
+                    latencies.append(t_frame - t0)
+                    acks.append(body["ack_ms"] / 1e3)
+                    https.append(http_s)
+                    stream.first(
+                        lambda f, rid=run_id: (
+                            f["run_id"] == rid and f["workphase"] in ("aborted", "fault")
+                        ),
+                        since=i,
+                        timeout=60,
+                    )
+        finally:
+            if stream is not None:
+                stream.close()
+            server.stop()
+    ms = 1e3 * np.asarray(latencies)
+    p99 = float(np.percentile(ms, 99))
+    return {
+        "name": "abort_latency",
+        "aborts": n,
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p99_ms": p99,
+        "max_ms": float(ms.max()),
+        "mean_ms": float(ms.mean()),
+        "ack_p50_ms": float(np.percentile(1e3 * np.asarray(acks), 50)),
+        "ack_p99_ms": float(np.percentile(1e3 * np.asarray(acks), 99)),
+        "http_p50_ms": float(np.percentile(1e3 * np.asarray(https), 50)),
+        "target_p99_ms": TARGET_P99_MS,
+        "meets_target": p99 <= TARGET_P99_MS,
+        "speed": speed,
+        "viewer": viewer,
+        "wall_s": time.perf_counter() - t_start,
+    }
+
+
+def _wait_healthy(client: Any) -> None:
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        try:
+            if client.get("/api/v1/health").status_code == 200:
+                return
+        except Exception:
+            pass
+        time.sleep(0.05)
+    raise RuntimeError("the bench server never became healthy")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--aborts", type=int, default=MIN_ABORTS)
+    parser.add_argument("--speed", type=float, default=20.0)
+    parser.add_argument("--no-viewer", action="store_true")
+    args = parser.parse_args(argv)
+    print(json.dumps(run(args.aborts, args.speed, not args.no_viewer), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
