@@ -57,15 +57,18 @@ class ResponseModel(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
-def _check_points_m(points: list[list[float]] | None, units: str, name: str) -> None:
+def _check_points_m(
+    points: list[list[float]] | None, units: str, name: str, *, indexed: bool = True
+) -> None:
     if points is None:
         return
     scale = _UNIT_SCALE_M[units]
     for i, point in enumerate(points):
         for value in point:
             if abs(value) * scale >= MAX_COORD_M:
+                where = f"{name}[{i}]" if indexed else name
                 raise ValueError(
-                    f"{name}[{i}] has a coordinate of {value} {units}; "
+                    f"{where} has a coordinate of {value} {units}; "
                     f"|x| must stay below {MAX_COORD_M:g} m"
                 )
 
@@ -409,15 +412,10 @@ class PlanCreate(RequestModel):
                 f'"frame": "robot" with the scans; got {", ".join(given) or "none"}'
             )
         units = self.units or "m"
-        _check_points_m(
-            [
-                getattr(getattr(self.scans, phase), key)
-                for phase in ("expiration", "inhalation")
-                for key in ("focus", "skin_marker")
-            ],
-            units,
-            "scans",
-        )
+        for phase in ("expiration", "inhalation"):
+            for key in ("focus", "skin_marker"):
+                point = getattr(getattr(self.scans, phase), key)
+                _check_points_m([point], units, f"scans.{phase}.{key}", indexed=False)
         return self
 
 
