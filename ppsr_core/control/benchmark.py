@@ -171,7 +171,6 @@ def rtb_loop(
     kp, kd = gains.feedback_kp7(), gains.feedback_kd7()
     tau_d = plant.disturbance(plan.t[:steps], plan.q_d[:steps])
     q, v = np.array(plan.q_d[0]), np.array(plan.qd_d[0])
-    shape = plant.friction_shape(v)
     out = np.empty((steps + 1, 7))
     out[0] = q
     dt = plant.dt_s
@@ -182,9 +181,8 @@ def rtb_loop(
         a_cmd[6] = plan.qdd_d[i, 6]
         tau = np.asarray(twin_ctrl.rne(q, v, a_cmd), dtype=float).ravel()
         tau[6] = kp[6] * e[6] + kd[6] * ed[6]
-        w = tau - tau_d[i] - plant.viscous * v - plant.coulomb * shape
+        w = tau - tau_d[i] - plant.friction(v)
         a = np.asarray(twin_true.accel(q, v, w), dtype=float).ravel()
-        shape = plant.friction_shape(v)
         v = v + dt * a
         q = q + dt * v
         out[i + 1] = q

@@ -14,13 +14,14 @@ followed by the optional zero-phase Q-filter. Errors, tip errors (vectorised FK 
 recorded joints, on a stride) and the update are computed after the iteration, never in the
 loop.
 
-The hot loop (``_FusedLoop``) keeps every sample of an iteration in one preallocated row
-``[q v | c | a_cmd | p | a | consts]`` and per step does: RNEA, zero the carriage row, one
-in-place add (controller torque + plant-side offsets), ABA, copy the acceleration into the
-row, ONE matrix-vector product that integrates (semi-implicit Euler) and produces the next
-sample's state, RNEA acceleration command and plant-side offsets (PD force of the carriage,
-viscous friction, lagged Coulomb friction, disturbance, learned input), and one in-place tanh
-(the Coulomb shape). Cancellation and divergence are checked every ``CHECK_EVERY`` steps.
+The hot loop (``_FusedLoop``) keeps the whole iteration in one preallocated workspace; per
+step it makes the two pinocchio calls (RNEA of the controller's model, ABA of the true model)
+and two calls of compiled glue (``_kernels``, numba): add the plant-side offset (carriage PD
+force, friction, disturbance, learned input) to the RNEA torques, and integrate (semi-implicit
+Euler), record the sample and prepare the next acceleration command and offset. Everything
+per sample that does not depend on the state is precomputed vectorised before the iteration.
+Cancellation and divergence are checked every ``CHECK_EVERY`` steps. ``reference_iteration``
+runs the same laws step-wise in plain numpy (the tests check both agree).
 """
 
 from __future__ import annotations
@@ -43,10 +44,6 @@ from ppsr_core.errors import CancelledError, DivergenceError, InvalidInputError
 
 #: Steps between two checks of the cancel event and of the state (finite, within limits).
 CHECK_EVERY = 50
-
-# Row layout of the fused loop.
-_Q, _V, _T, _AC, _P, _A, _CA, _CP, _W = 0, 7, 14, 21, 28, 35, 42, 49, 56
-_OUT = 35  # the matrix product writes [q v c a_cmd p] of the next row
 
 
 class Trajectory(Protocol):
@@ -197,52 +194,34 @@ def _ro(a: np.ndarray) -> np.ndarray:
 
 
 class _FusedLoop:
-    """Preallocated rows and views of one horizon; runs one closed-loop iteration."""
+    """Preallocated workspace of one horizon; runs one closed-loop iteration.
+
+    Per step two pinocchio calls and two compiled glue calls (``_kernels``): RNEA of the
+    controller's model on the prepared acceleration command, the plant-side offset added,
+    ABA of the true model, then semi-implicit Euler that records the sample and prepares the
+    next command and offset. Everything per sample that does not depend on the state (the
+    learned input, desired trajectories, disturbance) is precomputed in two (N, 7) constants.
+    """
 
     def __init__(self, plant: Plant, n_samples: int) -> None:
-        self.plant = plant
-        self.n = n_samples
-        self.rows = np.zeros((n_samples, _W))
-        r = self.rows
-        views = [
-            (
-                r[i, _Q:_V],
-                r[i, _V:_T],
-                r[i, _AC:_P],
-                r[i, _P:_A],
-                r[i, _A:_CA],
-                r[i],
-                r[i + 1, :_OUT],
-                r[i + 1, _T:_AC],
-            )
-            for i in range(n_samples - 1)
-        ]
-        self.chunks = [views[s : s + CHECK_EVERY] for s in range(0, len(views), CHECK_EVERY)]
-        self.chunk_ends = [
-            min(s + CHECK_EVERY, n_samples - 1) for s in range(0, len(views), CHECK_EVERY)
-        ]
+        from ppsr_core.control import _kernels
 
-    def _matrix(self, kp: np.ndarray, kd: np.ndarray) -> np.ndarray:
-        """The (35, 56) map from row i (with a_i) to [q v c a_cmd p] of row i + 1."""
-        p = self.plant
-        dt = p.dt_s
-        eye = np.eye(7)
-        x = np.zeros((14, _W))
-        x[0:7, _Q:_V] = eye
-        x[0:7, _V:_T] = dt * eye
-        x[0:7, _A:_CA] = dt * dt * eye
-        x[7:14, _V:_T] = eye
-        x[7:14, _A:_CA] = dt * eye
-        qn, vn = x[0:7], x[7:14]
-        g = -p.inv_eps[:, None] * vn  # tanh(g) = -tanh(v / eps)
-        ac = -(kp[:, None] * qn + kd[:, None] * vn)
-        ac[6] = 0.0
-        ac[:, _CA:_CP] += eye
-        pp = -p.viscous[:, None] * vn
-        pp[6] -= kp[6] * qn[6] + kd[6] * vn[6]
-        pp[:, _T:_AC] += np.diag(p.coulomb)  # lagged Coulomb: c of row i
-        pp[:, _CP:_W] += eye
-        return np.vstack([x, g, ac, pp])
+        self.kernels = _kernels
+        self.plant = plant
+        self.n = n = n_samples
+        self.work = w = np.zeros((n + _kernels.EXTRA_ROWS, _kernels.WIDTH))
+        self.q, self.v, self.a_cmd = w[n, :7], w[n + 1, :7], w[n + 2, :7]
+        self.chunks = [range(s, min(s + CHECK_EVERY, n - 1)) for s in range(0, n - 1, CHECK_EVERY)]
+
+    @property
+    def q_record(self) -> np.ndarray:
+        """Recorded joints of the last run, shape (N, 7) (a view)."""
+        return self.work[: self.n, 0:7]
+
+    @property
+    def v_record(self) -> np.ndarray:
+        """Recorded joint velocities of the last run, shape (N, 7) (a view)."""
+        return self.work[: self.n, 7:14]
 
     def run(
         self,
@@ -256,46 +235,47 @@ class _FusedLoop:
         upper: np.ndarray,
         cancel: threading.Event | None,
     ) -> str | None:
-        """One iteration from (q0, v0). Returns None, or "non_finite"/"joint_limit" at a stop.
+        """One iteration from (q0, v0); None, or "cancelled"/"non_finite"/"joint_limit".
 
         Args:
-            c_acc: Per-sample constant of the RNEA acceleration command, (N, 7).
-            c_plant: Per-sample constant of the plant-side offset, (N, 7).
+            c_acc: Per-sample constant of the RNEA acceleration command, (N, 7): the command
+                is ``c_acc - Kp q - Kd q'`` on the arm joints, ``c_acc`` on the carriage.
+            c_plant: Per-sample constant of the plant-side offset, (N, 7): the offset is
+                ``c_plant - Fv q' - Fc tanh(q' / eps)``, minus ``Kp q + Kd q'`` on the
+                carriage (its PD).
         """
-        p = self.plant
-        r = self.rows
-        r[:] = 0.0
-        r[:-1, _CA:_CP] = c_acc[1:]
-        r[:-1, _CP:_W] = c_plant[1:]
-        # Row 0 by the same laws (the Coulomb lag starts from v0).
-        r[0, _Q:_V] = q0
-        r[0, _V:_T] = v0
-        t0 = -np.tanh(v0 * p.inv_eps)
-        r[0, _T:_AC] = t0
+        p, n, w = self.plant, self.n, self.work
+        w[:n, 14:21] = c_acc
+        w[:n, 21:28] = c_plant
+        w[n + 5, :7] = kp
+        w[n + 6, :7] = kd
+        w[n + 7, :7] = p.viscous
+        w[n + 8, :7] = p.coulomb
+        w[n + 9, :7] = p.inv_eps
+        w[n + 10, 0] = p.dt_s
+        shape0 = np.tanh(v0 * p.inv_eps)
         ac0 = c_acc[0] - kp * q0 - kd * v0
         ac0[6] = c_acc[0, 6]
-        r[0, _AC:_P] = ac0
-        p0 = c_plant[0] - p.viscous * v0 + p.coulomb * t0
+        p0 = c_plant[0] - p.viscous * v0 - p.coulomb * shape0
         p0[6] -= kp[6] * q0[6] + kd[6] * v0[6]
-        r[0, _P:_A] = p0
-        big = self._matrix(kp, kd)
+        w[n, :7], w[n + 1, :7], w[n + 2, :7], w[n + 3, :7], w[n + 4, :7] = q0, v0, ac0, p0, shape0
+        w[0, 0:7], w[0, 7:14] = q0, v0
         center = 0.5 * (lower + upper)
         half = 0.5 * (upper - lower)
 
-        rnea, aba, dot, tanh, add = pin.rnea, pin.aba, np.dot, np.tanh, np.add
+        rnea, aba = pin.rnea, pin.aba
+        add_offset, integrate = self.kernels.add_plant_offset, self.kernels.integrate
         mc, dc, mp, dp = p.ctrl_model, p.ctrl_data, p.model, p.data
-        for chunk, end in zip(self.chunks, self.chunk_ends, strict=True):
+        q, v, ac = self.q, self.v, self.a_cmd
+        for steps in self.chunks:
             if cancel is not None and cancel.is_set():
                 return "cancelled"
-            for q, v, ac, pl, a_slot, row, nxt, c_next in chunk:
+            for i in steps:
                 tau = rnea(mc, dc, q, v, ac)
-                tau[6] = 0.0
-                add(tau, pl, tau)
-                a_slot[:] = aba(mp, dp, q, v, tau)
-                dot(big, row, nxt)
-                tanh(c_next, c_next)
-            if not (np.abs(r[end, _Q:_V] - center) <= half).all():
-                return "non_finite" if not np.isfinite(r[end, :_T]).all() else "joint_limit"
+                add_offset(tau, w)
+                integrate(i, aba(mp, dp, q, v, tau), w)
+            if not (np.abs(q - center) <= half).all():
+                return "non_finite" if not np.isfinite(w[n : n + 2, :7]).all() else "joint_limit"
         return None
 
 
@@ -472,7 +452,7 @@ def learn(
     idx = np.arange(0, n, tip_stride)
     if idx[-1] != n - 1:
         idx = np.append(idx, n - 1)
-    # The rows and their per-step views are built once per plant and horizon, then reused.
+    # The workspace is built once per plant and horizon, then reused.
     cache = the_plant.loop_cache
     loop = cache.get(n)
     if loop is None:
@@ -507,8 +487,8 @@ def learn(
                 reason=stopped,
                 iteration=k,
             )
-        q = loop.rows[:, _Q:_V]
-        v = loop.rows[:, _V:_T]
+        q = loop.q_record
+        v = loop.v_record
         e = q_d - q
         # e' of the learning law: backward difference of e. The plant is integrated with
         # semi-implicit Euler, so v_i = (q_i - q_{i-1}) / dt exactly and this equals the
@@ -582,12 +562,11 @@ def reference_iteration(
     ctrl = DualChannelController(plant.ctrl_model)
     tau_d = plant.disturbance(t, q_d)
     q, v = q_d[0].copy(), qd_d[0].copy()
-    shape = plant.friction_shape(v)
     qs, vs = np.empty((n, 7)), np.empty((n, 7))
     qs[0], vs[0] = q, v
     for i in range(n - 1):
         tau = ctrl.command(q, v, q_d[i], qd_d[i], qdd_d[i], u[i], gains)
-        q, v, _, shape = plant.step(q, v, tau, tau_d[i], shape)
+        q, v, _ = plant.step(q, v, tau, tau_d[i])
         qs[i + 1], vs[i + 1] = q, v
     return qs, vs
 

@@ -6,11 +6,8 @@ by pinocchio's ABA on the robot's true model at the control rate with semi-impli
 
 * model error: the controllers use ``robot.perturbed(mass_error_pct, inertia_error_pct,
   seed)`` (10 % by default), the plant the true model;
-* joint friction, plant only: viscous ``Fv q'`` plus smooth Coulomb ``Fc tanh(q' / eps)``.
-  The Coulomb term is evaluated from the velocity one sample earlier (a 1 ms friction lag,
-  like the pre-sliding lag of dynamic friction models); this keeps the fused learning loop to
-  four numpy operations per step (``ilc._FusedLoop``) and the step-wise ``Plant.step`` does
-  exactly the same;
+* joint friction, plant only: viscous ``Fv q'`` plus smooth Coulomb ``Fc tanh(q' / eps)``,
+  evaluated like every other force at the state at the start of the step;
 * a repeating disturbance ``tau_d(t) = f_g G(q_ref(t)) + A sin(2 pi f t + phi_j)``: a few % of
   the gravity torque along the reference plus a periodic ripple, identical every iteration.
 """
@@ -193,32 +190,26 @@ class Plant:
 
     # --- step-wise integration (puncture run, reference loop) -------------------------
 
-    def friction_shape(self, v: np.ndarray) -> np.ndarray:
-        """``tanh(v / eps)``, shape (7,): what the lagged Coulomb term uses next step."""
-        return np.tanh(np.asarray(v) * self.inv_eps)
+    def friction(self, v: np.ndarray) -> np.ndarray:
+        """Joint friction ``Fv v + Fc tanh(v / eps)``, shape (7,) [N m], [N]."""
+        v = np.asarray(v, dtype=float)
+        return self.viscous * v + self.coulomb * np.tanh(v * self.inv_eps)
 
     def step(
-        self,
-        q: np.ndarray,
-        v: np.ndarray,
-        tau: np.ndarray,
-        tau_d: np.ndarray,
-        friction_shape_prev: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Advance one control period.
+        self, q: np.ndarray, v: np.ndarray, tau: np.ndarray, tau_d: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Advance one control period (semi-implicit Euler).
 
         Args:
             q, v: State at the start of the step, shape (7,).
             tau: Actuation (arm torques, carriage force), shape (7,).
             tau_d: Disturbance at this instant, shape (7,).
-            friction_shape_prev: ``friction_shape`` of the previous sample's velocity, (7,).
 
         Returns:
-            ``(q_next, v_next, a, friction_shape(v))``: the next state, the acceleration of
-            this step and the friction shape to pass to the next step.
+            ``(q_next, v_next, a)``: the next state and the acceleration of this step.
         """
-        w = tau - tau_d - self.viscous * v - self.coulomb * friction_shape_prev
+        w = tau - tau_d - self.friction(v)
         a = pin.aba(self.model, self.data, q, v, w)
         v_next = v + self.dt_s * a
         q_next = q + self.dt_s * v_next
-        return q_next, v_next, a, self.friction_shape(v)
+        return q_next, v_next, a

@@ -232,7 +232,6 @@ class PunctureRun:
         q0 = np.concatenate([self.sync.q_hold, [0.0]])
         self.q = q0.copy()
         self.v = np.zeros(7)
-        self._shape = self.plant.friction_shape(self.v)
         self._q_ref_prev = q0.copy()
         self._retract_ref: float | None = None
         self._abort_requested: str | None = None
@@ -468,14 +467,14 @@ class PunctureRun:
         # 5. control and plant
         tau = self.controller.command(self.q, self.v, ref, vref, aref, u, self._gains())
         tau_d = self.plant.disturbance_at(tr if tr is not None else t, ref)
-        q, v, _, shape = self.plant.step(self.q, self.v, tau, tau_d, self._shape)
+        q, v, _ = self.plant.step(self.q, self.v, tau, tau_d)
         self.t_s = t + self.dt_s
         self.steps += 1
         if not (np.isfinite(q).all() and np.isfinite(v).all()):
             self.fault_reason = "non_finite"
             self.phase = "fault"
             return
-        self.q, self.v, self._shape = q, v, shape
+        self.q, self.v = q, v
         if (q < self._lo).any() or (q > self._hi).any():
             if self.phase != "retracting":
                 self._fault("joint_limit")
