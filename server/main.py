@@ -49,6 +49,14 @@ Every route except `GET /api/v1/health` needs `Authorization: Bearer <token>` (t
 Errors: `{"detail": {"code", "message", "details"}}`, except request validation errors (422),
 which use FastAPI's list format `{"detail": [{"loc", "msg", "type", "ctx"}]}`.
 SI units on the wire (metres, radians, seconds); other units are in the field name (`fre_mm`).
+
+Live supervision stream (not in this document, it is a websocket):
+`ws://<host>/api/v1/supervision/stream`, token in `Authorization: Bearer <token>` (preferred) or
+`?token=<token>`; a missing or wrong token is refused before the handshake completes (close
+1008, sent as HTTP 403). JSON frames `{"type": "state", "seq", "t_s", "wall_time_s",
+"workphase", "q", "tip", "skin_marker", "focus", "depth_m", "errors", ...}` at >= 30 Hz (every
+snapshot the session publishes, ~100 Hz during a puncture); send `{"type": "ping"}` or
+`{"type": "state"}`; anything else gets an error frame and the stream goes on.
 """
 
 
