@@ -26,6 +26,7 @@ runs the same laws step-wise in plain numpy (the tests check both agree).
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 import time
@@ -313,11 +314,15 @@ def _check_plan(plan: Any) -> tuple[np.ndarray, ...]:
 def _butter(gains: Gains, dt: float) -> tuple[np.ndarray, np.ndarray] | None:
     if gains.q_filter_hz <= 0.0:
         return None
-    nyq = 0.5 / dt
-    wn = gains.q_filter_hz / nyq
+    wn = gains.q_filter_hz / (0.5 / dt)
     if wn >= 1.0:
         return None
-    b, a = butter(gains.q_filter_order, wn)
+    return _butter_cached(int(gains.q_filter_order), float(wn))
+
+
+@functools.lru_cache(maxsize=32)
+def _butter_cached(order: int, wn: float) -> tuple[np.ndarray, np.ndarray]:
+    b, a = butter(order, wn)
     return b, a
 
 
@@ -477,13 +482,14 @@ def learn(
         c_plant = -tau_d
         c_plant[:, 6] += kp[6] * q_d[:, 6] + kd[6] * qd_d[:, 6] + u[:, 6]
         stopped = loop.run(q_d[0], qd_d[0], c_acc, c_plant, kp, kd, lower, upper, cancel)
-        history = [r.to_dict() for r in records]
         if stopped == "cancelled":
-            raise CancelledError("learning cancelled", history=history, iteration=k)
+            raise CancelledError(
+                "learning cancelled", history=[r.to_dict() for r in records], iteration=k
+            )
         if stopped is not None:
             raise DivergenceError(
                 f"learning diverged in iteration {k} ({stopped.replace('_', ' ')})",
-                history=history,
+                history=[r.to_dict() for r in records],
                 reason=stopped,
                 iteration=k,
             )
@@ -515,7 +521,7 @@ def learn(
         if reason is not None:
             raise DivergenceError(
                 f"learning diverged at iteration {k} ({reason.replace('_', ' ')})",
-                history=history + [rec.to_dict()],
+                history=[r.to_dict() for r in records] + [rec.to_dict()],
                 reason=reason,
                 iteration=k,
             )
