@@ -26,7 +26,15 @@ EXTRA_ROWS = 11
 WIDTH = 28
 
 
-@njit(cache=True, nogil=True)
+def _jit(fn):  # type: ignore[no-untyped-def]
+    """njit with the on-disk cache, or without it where no cache folder is writable."""
+    try:
+        return njit(cache=True, nogil=True)(fn)
+    except RuntimeError:  # numba: "cannot cache function ...: no locator available"
+        return njit(nogil=True)(fn)
+
+
+@_jit
 def add_plant_offset(tau: np.ndarray, W: np.ndarray) -> None:  # noqa: N803
     """tau[0:6] += p[0:6]; tau[6] = p[6] (the carriage has its own channel)."""
     n = W.shape[0] - EXTRA_ROWS
@@ -35,7 +43,7 @@ def add_plant_offset(tau: np.ndarray, W: np.ndarray) -> None:  # noqa: N803
     tau[6] = W[n + 3, 6]
 
 
-@njit(cache=True, nogil=True)
+@_jit
 def integrate(i: int, a: np.ndarray, W: np.ndarray) -> None:  # noqa: N803
     """Semi-implicit Euler from sample i with acceleration a; prepare sample i + 1."""
     n = W.shape[0] - EXTRA_ROWS
