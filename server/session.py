@@ -750,6 +750,34 @@ class SupervisionSession:
             NotFoundError: Unknown plan (404).
             WorkphaseConflictError: The workphase does not allow a start (409).
         """
+        try:
+            return self._start(plan_id, actor, iterations, speed, breathing, seed, gains)
+        except (InvalidInputError, NotFoundError, WorkphaseConflictError) as exc:
+            self._audit_refusal("supervision.start", actor, exc, plan_id=str(plan_id)[:64])
+            raise
+
+    def _audit_refusal(self, action: str, actor: str, exc: Exception, **details: Any) -> None:
+        """A refused command is audited too (who tried what, in which workphase, and why)."""
+        code = getattr(exc, "code", "not_found")
+        self._audit.put(
+            actor=actor,
+            action=action,
+            before=self._state.workphase,
+            after=None,
+            details={"refused": code, "message": str(exc)[:500], **details},
+        )
+        self._audit.flush(self._ack_timeout_s)
+
+    def _start(
+        self,
+        plan_id: str,
+        actor: str,
+        iterations: int,
+        speed: float,
+        breathing: str,
+        seed: int,
+        gains: Mapping[str, Any] | None,
+    ) -> dict[str, Any]:
         iterations = _check_int("iterations", iterations, *ITERATIONS_RANGE)
         seed = _check_int("seed", seed, 0, MAX_SEED)
         speed = _check_speed(speed)
@@ -971,8 +999,14 @@ class SupervisionSession:
         Raises:
             InvalidInputError: Not a mapping, empty, unknown names or out of range (422).
         """
-        if not isinstance(patch, Mapping) or not patch:
-            raise InvalidInputError("give at least one gain to change, as name -> value")
+        try:
+            if not isinstance(patch, Mapping) or not patch:
+                raise InvalidInputError("give at least one gain to change, as name -> value")
+            after = _apply_gains(self._gains, patch)
+        except InvalidInputError as exc:
+            names = sorted(str(k) for k in patch)[:32] if isinstance(patch, Mapping) else []
+            self._audit_refusal("supervision.gains", actor, exc, names=names)
+            raise
         with self._cmd_lock:
             before = self._gains
             after = _apply_gains(before, patch)
@@ -1133,6 +1167,9 @@ class SupervisionSession:
             sync=self._sync_config,
             config=self._puncture_config,
         )
+        if run.closing or run.abort_actor is not None:  # asked while phase 2 was being set up
+            self._end_on_cancel(run, "learning")
+            return
         tracker = _PunctureView(run.plan, puncture)
         self._change(
             run,

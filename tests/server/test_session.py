@@ -142,6 +142,12 @@ def test_full_run_to_done(session: SupervisionSession, store) -> None:
     changes = [(e.before, e.after) for e in _audit(store, "supervision.workphase")]
     assert changes == [("idle", "learning"), *zip(order, order[1:], strict=False)]
 
+    # A new start works after done.
+    again = _start(session)
+    assert again["from"] == "done" and again["to"] == "learning"
+    session.abort("operator")
+    assert _wait(session, FINAL).workphase == "aborted"
+
 
 # --- abort --------------------------------------------------------------------------------
 
@@ -222,7 +228,7 @@ def test_abort_when_nothing_moves_is_harmless(session: SupervisionSession, store
     assert len(_audit(store, "supervision.abort")) == 2
 
 
-def test_start_conflicts_and_bad_arguments(session: SupervisionSession) -> None:
+def test_start_conflicts_and_bad_arguments(session: SupervisionSession, store) -> None:
     with pytest.raises(NotFoundError):
         session.start("nope", "operator")
     for kwargs in (
@@ -243,11 +249,20 @@ def test_start_conflicts_and_bad_arguments(session: SupervisionSession) -> None:
 
     _start(session, iterations=50)
     with pytest.raises(WorkphaseConflictError) as info:
-        _start(session)
+        _start(session, actor="bob")
     assert info.value.details["workphase"] == "learning"
     assert set(info.value.details["allowed"]) == {"idle", "aborted", "done", "fault"}
     session.abort("operator")
     _wait(session, FINAL)
+
+    # Refused commands are audited too: who tried, in which workphase, why.
+    session.flush_audit()
+    starts = _audit(store, "supervision.start")
+    refused = [(e.actor, e.before, e.details["refused"]) for e in starts if e.after is None]
+    assert refused[0] == ("operator", "idle", "not_found")
+    assert refused.count(("operator", "idle", "invalid_input")) == 10
+    assert refused[-1] == ("bob", "learning", "workphase_conflict")
+    assert [(e.before, e.after) for e in starts if e.after is not None] == [("idle", "learning")]
 
 
 # --- gains --------------------------------------------------------------------------------
@@ -268,7 +283,11 @@ def test_gains_patch_valid_and_invalid(session: SupervisionSession, store) -> No
     assert session.gains == before
 
     session.flush_audit()
-    (entry,) = _audit(store, "supervision.gains")
+    entries = _audit(store, "supervision.gains")
+    (entry,) = [e for e in entries if e.after is not None]
+    refused = [e for e in entries if e.after is None]
+    assert len(refused) == 5 and all(e.details["refused"] == "invalid_input" for e in refused)
+    assert refused[0].details["names"] == ["arm_kpp"] and refused[0].before == "idle"
     assert entry.actor == "alice"
     assert (
         entry.before

@@ -312,11 +312,10 @@ def test_run_abort_mid_insertion_over_rest_and_stream(client: TestClient, auth, 
     retracting = [f for f in run_frames if f["workphase"] == "retracting"]
     assert retracting and retracting[0]["depth_m"] > 1e-3
     assert run_frames[-1]["depth_m"] < 5e-4  # needle back at zero depth
-    # Stream rate while the puncture ran: the session publishes ~100 Hz and the stream relays
-    # it (measured 36-88 Hz here in-process on the shared 2-core machine at load 6-8, the
-    # simulation running flat out at speed 20 in the same process; the >= 30 Hz requirement is
-    # checked against the real server in test_e2e.py). Bound here: clearly above the 30 Hz
-    # idle resend alone would not reach with gaps.
+    # Stream rate while the puncture ran. The session publishes ~100 Hz; in-process, with the
+    # simulation running flat out (speed 20) in the same interpreter on the shared 2-core
+    # machine, 36-88 Hz arrived. The >= 30 Hz requirement is checked on the real server in
+    # test_e2e.py; here the bound leaves room for a loaded CI machine.
     puncture = [f for f in run_frames if f["workphase"] in ("waiting_trigger", "inserting")]
     span = puncture[-1]["wall_time_s"] - puncture[0]["wall_time_s"]
     assert len(puncture) / span >= 20.0, (len(puncture), span)
