@@ -1,0 +1,18 @@
+<?xml version="1.0"?>
+<robot name="ppsr_folded">
+  <link name="l0"/>
+  <link name="l1"><inertial><origin xyz="0 0 0" rpy="0 0 0"/><mass value="3.8013516486178762"/><inertia ixx="0.0097947530988113009" ixy="0" ixz="0" iyy="0.0097947530988113009" iyz="0" izz="0.0063533559027334754"/></inertial></link>
+  <joint name="shoulder_pan_joint" type="revolute"><parent link="l0"/><child link="l1"/><origin xyz="0.45000000000000001 0 0.089159000000000002" rpy="0 -0 3.1415926535897931"/><axis xyz="0 0 1"/><limit lower="-3.1415926535897931" upper="3.1415926535897931" effort="1000" velocity="10"/></joint>
+  <link name="l2"><inertial><origin xyz="0 0 0.28000000000000003" rpy="0 0 0"/><mass value="7.6224781572792972"/><inertia ixx="0.2049516015982524" ixy="0" ixz="0" iyy="0.2049516015982524" iyz="0" izz="0.01364659792019674"/></inertial></link>
+  <joint name="shoulder_lift_joint" type="revolute"><parent link="l1"/><child link="l2"/><origin xyz="0 0.13585 0" rpy="0 1.57079632679 0"/><axis xyz="0 1 0"/><limit lower="-3.1415926535897931" upper="3.1415926535897931" effort="1000" velocity="10"/></joint>
+  <link name="l3"><inertial><origin xyz="0 0 0.24999999999999994" rpy="0 0 0"/><mass value="2.4175379588361241"/><inertia ixx="0.053524914241866034" ixy="0" ixz="0" iyy="0.053524914241866034" iyz="0" izz="0.0044330468177904538"/></inertial></link>
+  <joint name="elbow_joint" type="revolute"><parent link="l2"/><child link="l3"/><origin xyz="0 -0.1197 0.42499999999999999" rpy="0 -0 0"/><axis xyz="0 1 0"/><limit lower="-3.1415926535897931" upper="3.1415926535897931" effort="1000" velocity="10"/></joint>
+  <link name="l4"><inertial><origin xyz="0 0 0" rpy="0 0 0"/><mass value="1.2449978021320385"/><inertia ixx="0.11627550854489586" ixy="0" ixz="0" iyy="0.11627550854489586" iyz="0" izz="0.22949122708222178"/></inertial></link>
+  <joint name="wrist_1_joint" type="revolute"><parent link="l3"/><child link="l4"/><origin xyz="0 0 0.39224999999999999" rpy="0 1.57079632679 0"/><axis xyz="0 1 0"/><limit lower="-3.1415926535897931" upper="3.1415926535897931" effort="1000" velocity="10"/></joint>
+  <link name="l5"><inertial><origin xyz="0 0 0" rpy="0 0 0"/><mass value="1.2296357729192702"/><inertia ixx="0.12084639557260744" ixy="0" ixz="0" iyy="0.12084639557260744" iyz="0" izz="0.23851271824550241"/></inertial></link>
+  <joint name="wrist_2_joint" type="revolute"><parent link="l4"/><child link="l5"/><origin xyz="0 0.092999999999999999 0" rpy="0 -0 0"/><axis xyz="0 0 1"/><limit lower="-3.1415926535897931" upper="3.1415926535897931" effort="1000" velocity="10"/></joint>
+  <link name="l6"><inertial><origin xyz="0 0.1881162060937342 5.9479364107005812e-13" rpy="0 0 0"/><mass value="1.0503063452233323"/><inertia ixx="0.028446130988238397" ixy="0" ixz="0" iyy="0.015864474373801219" iyz="-4.8779865846814269e-14" izz="0.043472243821004466"/></inertial></link>
+  <joint name="wrist_3_joint" type="revolute"><parent link="l5"/><child link="l6"/><origin xyz="0 0 0.094649999999999998" rpy="0 -0 0"/><axis xyz="0 1 0"/><limit lower="-3.1415926535897931" upper="3.1415926535897931" effort="1000" velocity="10"/></joint>
+  <link name="l7"><inertial><origin xyz="0 0 -0.28500000000000003" rpy="0 0 0"/><mass value="0.26787021382937848"/><inertia ixx="4.7224849742765254e-05" ixy="0" ixz="0" iyy="4.7224849742765254e-05" iyz="0" izz="6.0447807670739526e-05"/></inertial></link>
+  <joint name="needle_insertion" type="prismatic"><parent link="l6"/><child link="l7"/><origin xyz="0 0.38229999999999997 1.4689915950327759e-12" rpy="-1.57079632679 -0 0"/><axis xyz="0 0 1"/><limit lower="0" upper="0.25" effort="1000" velocity="10"/></joint>
+</robot>
