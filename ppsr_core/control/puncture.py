@@ -189,12 +189,11 @@ class PunctureRun:
         self.plan = plan
         self.config = config or PunctureConfig()
         if learned is not None:
-            t_s, q_l, u_l = learned.t, learned.q, learned.u_next
+            self.sync = Synchronizer.from_learning(plan, learned, sync)
             plant_cfg = learned.plant_config
         else:
-            t_s, q_l, u_l = plan.t, plan.q_d, np.zeros_like(plan.q_d)
+            self.sync = Synchronizer(plan, plan.t, plan.q_d, np.zeros_like(plan.q_d), sync)
             plant_cfg = None
-        self.sync = Synchronizer(plan, t_s, q_l, u_l, sync)
         self.dt_s = self.sync.dt_s
         if isinstance(plant, Plant):
             if abs(plant.dt_s - self.dt_s) > 1e-12:

@@ -271,6 +271,13 @@ class Synchronizer:
         self.trigger_s: float | None = None
         self.peaks_seen = 0
 
+    @classmethod
+    def from_learning(
+        cls, plan: Any, learned: Any, config: SyncConfig | None = None
+    ) -> Synchronizer:
+        """From a ``LearningResult``: P', D' = its last iteration, feed-forward = ``u_next``."""
+        return cls(plan, learned.t, learned.q, learned.u_next, config)
+
     # --- clock ----------------------------------------------------------------------------
 
     def t_robot(self, t: float) -> float | None:
