@@ -125,7 +125,8 @@ def _print_table(d: dict[str, Any]) -> None:
     console.print(
         f"puncture ({d['breathing']} breathing, seed {d['seed']}): {p['phase']}"
         + (f" ({p['fault_reason']})" if p["fault_reason"] else "")
-        + f", trigger at {p['trigger_s']} s, tip to focus at the end of insertion: {ttf}"
+        + (", no trigger" if p["trigger_s"] is None else f", trigger at {p['trigger_s']:.3f} s")
+        + f", tip to focus at the end of insertion: {ttf}"
     )
     console.print(f"wall time {d['wall_s']:.1f} s")
 
