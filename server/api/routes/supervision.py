@@ -270,7 +270,7 @@ def _answer(text: str, session: SupervisionSession) -> str:
         return _error_frame("bad_message", f"message longer than {MAX_CLIENT_MESSAGE} characters")
     try:
         message = json.loads(text)
-    except ValueError:
+    except (ValueError, RecursionError):  # RecursionError: JSON nested too deeply
         return _error_frame("bad_message", "not JSON")
     if not isinstance(message, dict) or not isinstance(message.get("type"), str):
         return _error_frame("bad_message", 'expected a JSON object with a string "type"')
