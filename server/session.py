@@ -49,6 +49,7 @@ import asyncio
 import contextlib
 import dataclasses
 import enum
+import gc
 import json
 import logging
 import math
@@ -1167,6 +1168,9 @@ class SupervisionSession:
             sync=self._sync_config,
             config=self._puncture_config,
         )
+        # Collect the learning's garbage now, while nothing moves: a full collection (~50 ms
+        # here) during the paced puncture would delay an abort by as much.
+        gc.collect()
         if run.closing or run.abort_actor is not None:  # asked while phase 2 was being set up
             self._end_on_cancel(run, "learning")
             return
@@ -1179,6 +1183,10 @@ class SupervisionSession:
             "wave peak",
             **tracker.snapshot(),
         )
+        self._paced_loop(run, puncture, tracker)
+
+    def _paced_loop(self, run: _Run, puncture: Any, tracker: _PunctureView) -> None:
+        """Step the puncture in wall-clock ticks until it ends (module docstring)."""
         period = 1.0 / self._publish_hz
         dt = float(puncture.dt_s)
         speed = run.speed
