@@ -11,38 +11,59 @@ it opens nothing (the store opens in the lifespan).
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
-from reliability_support import TOKEN, Route, app_routes, collection_app, openapi_operations
+from reliability_support import (
+    TOKEN,
+    Operation,
+    Route,
+    app_routes,
+    collection_app,
+    openapi_operations,
+    query_params,
+)
 
 from server.config import Settings
 from server.main import create_app
 from server.store import Store
 
+#: Parametrized fixtures: name -> the OpenAPI operations it runs over.
+OPERATION_SETS: dict[str, Callable[[Operation], bool]] = {
+    "openapi_operation": lambda o: True,
+    "body_operation": lambda o: o.json_body_schema is not None,
+    "id_operation": lambda o: bool(o.path_params),
+    "numeric_query_operation": lambda o: bool(query_params(o, ("number", "integer"))),
+    "integer_query_operation": lambda o: bool(query_params(o, ("integer",))),
+}
+#: Parametrized fixtures: name -> the entries of ``app.routes`` it runs over.
+ROUTE_SETS: dict[str, Callable[[Route], bool]] = {
+    "http_route": lambda r: r.kind == "http",
+    "protected_route": lambda r: r.kind == "http" and not r.public,
+    "cookie_route": lambda r: r.kind == "http" and not r.public and not r.is_api,
+    "ws_route": lambda r: r.kind == "websocket",
+    "api_ws_route": lambda r: r.kind == "websocket" and r.is_api,
+}
+
 
 def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
-    names = metafunc.fixturenames
-    if "openapi_operation" in names:
-        ops = openapi_operations(collection_app())
-        metafunc.parametrize("openapi_operation", ops, ids=[o.label for o in ops])
-    if "body_operation" in names:
-        ops = [o for o in openapi_operations(collection_app()) if o.json_body_schema is not None]
-        metafunc.parametrize("body_operation", ops, ids=[o.label for o in ops])
-    if "body_route" in names:
-        ops = [o for o in openapi_operations(collection_app()) if o.json_body_schema is not None]
+    app = collection_app()
+    for name, keep in OPERATION_SETS.items():
+        if name in metafunc.fixturenames:
+            ops = [o for o in openapi_operations(app) if keep(o)]
+            metafunc.parametrize(name, ops, ids=[o.label for o in ops])
+    for name, keep in ROUTE_SETS.items():
+        if name in metafunc.fixturenames:
+            routes = [r for r in app_routes(app) if keep(r)]
+            metafunc.parametrize(name, routes, ids=[r.label for r in routes])
+    if "body_route" in metafunc.fixturenames:
+        ops = [o for o in openapi_operations(app) if o.json_body_schema is not None]
         routes = [Route("http", o.method, o.path) for o in ops]
         metafunc.parametrize("body_route", routes, ids=[r.label for r in routes])
-    if "http_route" in names:
-        routes = [r for r in app_routes(collection_app()) if r.kind == "http"]
-        metafunc.parametrize("http_route", routes, ids=[r.label for r in routes])
-    if "ws_route" in names:
-        routes = [r for r in app_routes(collection_app()) if r.kind == "websocket"]
-        metafunc.parametrize("ws_route", routes, ids=[r.label for r in routes])
 
 
 # --- the app under test -------------------------------------------------------------------

@@ -78,6 +78,10 @@ class Route:
     def public(self) -> bool:
         return self.path in PUBLIC_PATHS
 
+    @property
+    def is_api(self) -> bool:
+        return self.path.startswith("/api/")
+
     def concrete_path(self) -> str:
         """The path with every ``{param}`` replaced by a plausible, unknown id."""
         return _PARAM_RE.sub("0" * 32, self.path)
@@ -91,6 +95,17 @@ def openapi_operations(app: FastAPI) -> list[Operation]:
             if method in {"get", "put", "post", "delete", "patch", "head", "options", "trace"}:
                 ops.append(Operation(method.upper(), path, spec))
     return ops
+
+
+def query_params(op: Operation, types: tuple[str, ...]) -> list[str]:
+    """Names of the query parameters of ``op`` whose schema allows one of the JSON ``types``."""
+    out = []
+    for p in op.spec.get("parameters", []):
+        schema = p.get("schema", {})
+        allowed = {schema.get("type")} | {s.get("type") for s in schema.get("anyOf", [])}
+        if p.get("in") == "query" and allowed & set(types):
+            out.append(p["name"])
+    return out
 
 
 def _flat_routes(app: FastAPI) -> list[Any]:

@@ -81,9 +81,8 @@ def _is_api(route: Route) -> bool:
 # --- HTTP ---------------------------------------------------------------------------------
 
 
-def test_route_refuses_missing_and_wrong_tokens(client: TestClient, http_route: Route) -> None:
-    if http_route.public:
-        pytest.skip("public route")
+def test_route_refuses_missing_and_wrong_tokens(client: TestClient, protected_route: Route):
+    http_route = protected_route
     for headers in WRONG_HEADERS:
         r = _request(client, http_route, headers, follow_redirects=True)
         assert r.status_code == 401, (http_route.label, headers, r.status_code, r.text[:200])
@@ -110,11 +109,9 @@ def test_route_accepts_the_token(client: TestClient, http_route: Route) -> None:
     assert r.status_code not in (401, 403), (http_route.label, r.status_code, r.text[:200])
 
 
-def test_wrong_viewer_cookie_is_refused(client: TestClient, http_route: Route) -> None:
-    if _is_api(http_route) or http_route.public:
-        pytest.skip("the cookie is the viewer's credential only")
+def test_wrong_viewer_cookie_is_refused(client: TestClient, cookie_route: Route) -> None:
     client.cookies.set("ppsr_viewer", base64.b64encode(WRONG_TOKEN.encode()).decode())
-    r = _request(client, http_route, {}, follow_redirects=True)
+    r = _request(client, cookie_route, {}, follow_redirects=True)
     assert r.status_code == 401, r.text[:200]
 
 

@@ -36,7 +36,7 @@ import schemathesis
 from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from reliability_support import AUTH, TOKEN, Operation, headless_settings
+from reliability_support import AUTH, TOKEN, Operation, headless_settings, query_params
 from schemathesis import GenerationMode
 from schemathesis.checks import not_a_server_error
 from schemathesis.specs.openapi import checks as oa_checks
@@ -113,6 +113,14 @@ def _st_operation(client: TestClient, op: Operation):
         _SCHEMAS.clear()
         _SCHEMAS[key] = schemathesis.openapi.from_dict(client.app.openapi())
     return _SCHEMAS[key][op.path][op.method]
+
+
+def _concrete(op: Operation) -> str:
+    """The operation's path with every id replaced by an unknown one."""
+    path = op.path
+    for param in op.path_params:
+        path = path.replace("{" + param + "}", "0" * 32)
+    return path
 
 
 def _send(client: TestClient, case: Any):
@@ -213,11 +221,9 @@ def existing_ids(shared_client: TestClient) -> dict[str, str]:
 
 
 def test_fuzz_operation_with_real_ids(
-    openapi_operation: Operation, fuzz_counts: Counter[str], request: pytest.FixtureRequest
+    id_operation: Operation, fuzz_counts: Counter[str], request: pytest.FixtureRequest
 ) -> None:
-    op = openapi_operation
-    if not op.path_params:
-        pytest.skip("no path parameters")
+    op = id_operation
     ids = request.getfixturevalue("existing_ids")
     client = request.getfixturevalue("client")
     missing = [p for p in op.path_params if p not in ids]
@@ -333,55 +339,29 @@ def _is_number(x: Any) -> bool:
     return isinstance(x, int | float) and not isinstance(x, bool)
 
 
-def _numeric_query_params(op: Operation) -> list[str]:
-    out = []
-    for p in op.spec.get("parameters", []):
-        schema = p.get("schema", {})
-        types = {schema.get("type")} | {s.get("type") for s in schema.get("anyOf", [])}
-        if p.get("in") == "query" and types & {"number", "integer"}:
-            out.append(p["name"])
-    return out
-
-
 @pytest.mark.parametrize("literal", ["nan", "NaN", "inf", "-inf", "Infinity", "1e400"])
 def test_non_finite_literals_in_query_get_422(
-    openapi_operation: Operation, client: TestClient, literal: str
+    numeric_query_operation: Operation, client: TestClient, literal: str
 ) -> None:
-    names = _numeric_query_params(openapi_operation)
-    if not names:
-        pytest.skip("no numeric query parameters")
-    path = openapi_operation.path
-    for param in openapi_operation.path_params:
-        path = path.replace("{" + param + "}", "0" * 32)
-    for name in names:
-        r = client.request(
-            openapi_operation.method, path, params={name: literal}, headers=AUTH, json=None
-        )
-        assert r.status_code == 422, (openapi_operation.label, name, literal, r.text)
+    op = numeric_query_operation
+    for name in query_params(op, ("number", "integer")):
+        r = client.request(op.method, _concrete(op), params={name: literal}, headers=AUTH)
+        assert r.status_code == 422, (op.label, name, literal, r.text)
         locs = [item["loc"] for item in r.json()["detail"]]
         assert ["query", name] in locs, r.text
 
 
 @pytest.mark.parametrize("value", [2**63 - 1, 2**63, 2**64, 10**30, -(2**63) - 1])
 def test_huge_integer_query_values_are_refused_or_served(
-    openapi_operation: Operation, client: TestClient, value: int
+    integer_query_operation: Operation, client: TestClient, value: int
 ) -> None:
     """Integers past SQLite's 64-bit range must be refused by validation (422), not reach the
     store (``OverflowError`` -> 500, found by the fuzzer on ``GET /audit?since_id=``)."""
-    names = [
-        p["name"]
-        for p in openapi_operation.spec.get("parameters", [])
-        if p.get("in") == "query" and "integer" in json.dumps(p.get("schema", {}))
-    ]
-    if not names:
-        pytest.skip("no integer query parameters")
-    path = openapi_operation.path
-    for param in openapi_operation.path_params:
-        path = path.replace("{" + param + "}", "0" * 32)
-    for name in names:
-        r = client.request(openapi_operation.method, path, params={name: str(value)}, headers=AUTH)
-        assert r.status_code < 500, (openapi_operation.label, name, value, r.text[:300])
-        assert str(r.status_code) in openapi_operation.spec["responses"], r.status_code
+    op = integer_query_operation
+    for name in query_params(op, ("integer",)):
+        r = client.request(op.method, _concrete(op), params={name: str(value)}, headers=AUTH)
+        assert r.status_code < 500, (op.label, name, value, r.text[:300])
+        assert str(r.status_code) in op.spec["responses"], r.status_code
 
 
 # --- total --------------------------------------------------------------------------------

@@ -96,9 +96,9 @@ def _answer(ws: Any) -> tuple[dict[str, Any], int]:
 
 
 @pytest.mark.timeout(120)
-def test_malformed_messages_never_end_the_stream(stream_client: TestClient, ws_route: Route):
-    if not ws_route.path.startswith("/api/"):
-        pytest.skip("the viewer relays msgpack to Viser; its filtering is tested in tests/viewer")
+def test_malformed_messages_never_end_the_stream(stream_client: TestClient, api_ws_route: Route):
+    """(The viewer websocket relays msgpack to Viser; its filtering is tested in tests/viewer.)"""
+    ws_route = api_ws_route
     client = stream_client
     before = client.get("/api/v1/supervision", headers=AUTH).json()["workphase"]
     sent = [0]
