@@ -753,6 +753,10 @@ class SupervisionStatePublic(ResponseModel):
     reason: str | None
     message: str
     speed: float
+    """Speed factor asked for."""
+    realtime_factor: float | None = None
+    """Simulated seconds per wall second achieved during the puncture (below ``speed`` when
+    the machine cannot keep up); None before the puncture of the current run."""
     history_length: int | None = None
     last_record: dict[str, Any] | None = None
     history: list[dict[str, Any]] | None = None

@@ -33,7 +33,7 @@ Threads and timing:
   published on every tick (>= 60 Hz of wall time) and IMMEDIATELY on every workphase change.
   A command wakes the sleeping worker at once (abort latency is one control step plus the
   publish, not a tick). When the machine cannot keep up with the speed factor, the simulation
-  falls behind instead of bursting (``errors`` then carries ``realtime_factor``);
+  falls behind instead of bursting (``SessionState.realtime_factor`` says how fast it runs);
 * one audit writer thread: workphase changes are queued by the worker and written by it, so the
   control loop never waits on SQLite; commands are written before their call returns.
 
@@ -225,7 +225,10 @@ class SessionState:
             items of ``ppsr simulate --json``).
         reason: Why the run faulted or was aborted, else None.
         message: The last human-readable event.
-        speed: Wall-clock speed factor of the puncture.
+        speed: Wall-clock speed factor of the puncture (asked for).
+        realtime_factor: Simulated seconds per wall second actually achieved over the last
+            half second of the puncture (below ``speed`` when the machine cannot keep up);
+            None before the puncture of the current run.
     """
 
     seq: int
@@ -247,6 +250,7 @@ class SessionState:
     reason: str | None = None
     message: str = ""
     speed: float = 1.0
+    realtime_factor: float | None = None
 
     @classmethod
     def initial(cls, q: Iterable[float], tip: Iterable[float], gains: Gains) -> SessionState:
@@ -291,6 +295,7 @@ class SessionState:
             "reason": self.reason,
             "message": self.message,
             "speed": self.speed,
+            "realtime_factor": self.realtime_factor,
         }
         if history:
             out["history"] = _thaw(self.history)
@@ -318,6 +323,7 @@ class SessionState:
             "plan_id": self.plan_id,
             "run_id": self.run_id,
             "reason": self.reason,
+            "realtime_factor": self.realtime_factor,
         }
 
     @cached_property
@@ -849,6 +855,7 @@ class SupervisionSession:
                 history=(),
                 errors=MappingProxyType({}),
                 speed=speed,
+                realtime_factor=None,
                 gains=_freeze(self._gains.to_dict()),
                 t_s=0.0,
                 **_pose_at_start(plan),
@@ -1194,6 +1201,7 @@ class SupervisionSession:
         phase = puncture.phase
         sim_target = puncture.t_s
         next_tick = time.perf_counter() + period
+        pace_wall, pace_sim, pace = time.perf_counter(), puncture.t_s, float(speed)
         while True:
             if run.wake.is_set():
                 run.wake.clear()
@@ -1222,7 +1230,11 @@ class SupervisionSession:
             # Behind schedule: catch up by at most one tick's worth, else fall behind (a slow
             # machine slows the puncture down; it never bursts through it).
             sim_target = min(sim_target, puncture.t_s + period * speed)
-            self._publish(**tracker.snapshot())
+            now = time.perf_counter()
+            if now - pace_wall >= _PACE_WINDOW_S:
+                pace = (puncture.t_s - pace_sim) / (now - pace_wall)
+                pace_wall, pace_sim = now, puncture.t_s
+            self._publish(realtime_factor=pace, **tracker.snapshot())
             now = time.perf_counter()
             if now < next_tick:
                 run.wake.wait(next_tick - now)
@@ -1271,6 +1283,8 @@ class SupervisionSession:
 
 #: Least idle time per tick of the paced puncture when it runs behind schedule [s].
 _MIN_IDLE_S = 0.001
+#: Window over which ``realtime_factor`` is measured [s of wall time].
+_PACE_WINDOW_S = 0.5
 
 _MESSAGES = {
     "waiting_trigger": "waiting for the breathing wave peak (trigger)",

@@ -130,6 +130,10 @@ def test_full_run_to_done(session: SupervisionSession, store) -> None:
     gaps = np.diff([s.wall_time_s for s in puncture])
     assert np.median(gaps) <= 1 / 60, np.median(gaps)
     assert all(b.t_s >= a.t_s for a, b in zip(puncture, puncture[1:], strict=False))
+    # The achieved pace is reported (speed 20 asked; this machine reaches a few x real time).
+    paces = [s.realtime_factor for s in puncture[len(puncture) // 2 :]]
+    assert all(p is not None and 0.5 < p < 20 * 1.25 for p in paces)
+    assert states[0].realtime_factor is None  # learning
     for s in puncture[::10]:
         d = s.to_dict()
         assert all(np.isfinite(d["q"])) and len(d["q"]) == 7
