@@ -8,9 +8,14 @@ Prints a table and writes ``bench/results/latest.json``:
 * ``clinical``: the clinical scenario learned once (20 iterations), then phase 2 with regular
   breathing and with ``IrregularBreathing(seed)`` for ``--seeds`` seeds under the paper's
   fixed-timer synchronizer (the baseline): tip-to-focus p50 / p95 / max;
-* ``speed``: ``ppsr bench`` (ILC vs bare pinocchio loop, pinocchio vs roboticstoolbox).
+* ``speed``: ``ppsr bench`` (ILC vs bare pinocchio loop, pinocchio vs roboticstoolbox);
+* ``server``: against the real app on loopback — ``POST /plans`` latency (paper, p50/p99),
+  abort latency (abort request -> first ``retracting`` stream frame, p99 over >= 50 aborts),
+  the dashboard's CPU at 30 Hz with one browser, and a 30 s load run (20 REST clients +
+  2 stream clients), each from its module in ``bench/``.
 
-Usage: ``python -m bench.run [--seeds 20] [--repeats 3] [--rtb-steps 200] [--quick]``.
+Usage: ``python -m bench.run [--seeds 20] [--repeats 3] [--rtb-steps 200] [--quick]
+[--no-server]``.
 """
 
 from __future__ import annotations
@@ -105,6 +110,69 @@ def _clinical(iterations: int, seeds: int) -> dict[str, Any]:
     }
 
 
+def _server(quick: bool) -> dict[str, Any]:
+    """Run the server-side benchmarks; one that fails is reported with its error, not hidden."""
+    import importlib
+
+    parts: list[tuple[str, str, dict[str, Any]]] = [
+        ("api_latency", "bench.api_latency", {"requests": 10 if quick else 40}),
+        ("abort_latency", "bench.abort_latency", {"n": 10 if quick else 60}),
+        ("viewer_cpu", "bench.viewer_cpu", {"duration_s": 3.0 if quick else 8.0}),
+        ("load", "bench.load", {"duration_s": 8.0 if quick else 30.0}),
+    ]
+    out: dict[str, Any] = {}
+    for key, module_name, kwargs in parts:
+        print(f"server: {key} ...", file=sys.stderr)
+        try:
+            module = importlib.import_module(module_name)
+            out[key] = module.run(**kwargs)
+        except Exception as exc:  # reported in the table and the JSON
+            out[key] = {"error": f"{type(exc).__name__}: {exc}"}
+    return out
+
+
+def _server_rows(srv: dict[str, Any]) -> list[tuple[str, str, str]]:
+    def fig(part: str, fmt: str, *keys: str) -> str:
+        d = srv.get(part, {})
+        if "error" in d:
+            return "error: " + str(d["error"])[:60]
+        try:
+            return fmt.format(*(d[k] for k in keys))
+        except (KeyError, TypeError, ValueError):
+            return "n/a"
+
+    return [
+        (
+            "POST /plans (paper) p50 / p99",
+            fig("api_latency", "{:.0f} / {:.0f} ms", "p50_ms", "p99_ms"),
+            "",
+        ),
+        (
+            "abort -> first retracting frame p50 / p99",
+            fig("abort_latency", "{:.1f} / {:.1f} ms", "p50_ms", "p99_ms"),
+            "p99 <= 20 ms",
+        ),
+        ("aborts measured", fig("abort_latency", "{}", "aborts"), ">= 50"),
+        (
+            "viewer CPU at 30 Hz, 1 browser",
+            fig("viewer_cpu", "{:.1f} % of a core", "cpu_percent_one_core"),
+            "<= 25 %",
+        ),
+        ("viewer frames pushed", fig("viewer_cpu", "{:.1f} /s", "frames_per_s"), "30"),
+        (
+            "load: REST requests, errors",
+            fig("load", "{} req, {} errors", "requests", "errors"),
+            "0 errors",
+        ),
+        ("load: REST latency p50 / p99", fig("load", "{:.0f} / {:.0f} ms", "p50_ms", "p99_ms"), ""),
+        (
+            "load: stream rate per client (min)",
+            fig("load", "{:.1f} frames/s", "stream_min_hz"),
+            ">= 30",
+        ),
+    ]
+
+
 def _table(out: dict[str, Any]) -> None:
     from rich.console import Console
     from rich.table import Table
@@ -155,6 +223,8 @@ def _table(out: dict[str, Any]) -> None:
         ("pin_step_us", f"{s['pin_step_us']:.1f}", ""),
         ("rtb_step_us", f"{s['rtb_step_us']:.0f}" if s["rtb_step_us"] else str(s["rtb_error"]), ""),
     ]
+    if "server" in out:
+        rows += _server_rows(out["server"])
     for r in rows:
         summary.add_row(*r)
     c.print(summary)
@@ -167,6 +237,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--rtb-steps", type=int, default=200)
     ap.add_argument("--quick", action="store_true", help="5 seeds, 1 repeat, 30 rtb steps")
+    ap.add_argument("--no-server", action="store_true", help="skip the server benchmarks")
     ap.add_argument("--out", default=str(RESULTS / "latest.json"))
     args = ap.parse_args(argv)
     if args.quick:
@@ -187,6 +258,8 @@ def main(argv: list[str] | None = None) -> int:
         out["speed"] = speed_benchmark(
             repeats=args.repeats, rtb_steps=args.rtb_steps, urdf_dir=RESULTS
         )
+    if not args.no_server:
+        out["server"] = _server(args.quick)
     out["wall_s"] = time.perf_counter() - t0
     path = Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)
