@@ -759,7 +759,7 @@ class SupervisionSession:
         """
         try:
             return self._start(plan_id, actor, iterations, speed, breathing, seed, gains)
-        except (InvalidInputError, NotFoundError, WorkphaseConflictError) as exc:
+        except (PPSRError, NotFoundError) as exc:
             self._audit_refusal("supervision.start", actor, exc, plan_id=str(plan_id)[:64])
             raise
 
@@ -796,7 +796,8 @@ class SupervisionSession:
             )
         if not isinstance(plan_id, str) or not plan_id:
             raise InvalidInputError("plan_id must be a non-empty string", field="plan_id")
-        new_gains = self._gains if gains is None else _apply_gains(self._gains, gains)
+        if gains is not None:
+            _apply_gains(self._gains, gains)  # validate before the (slow) plan lookup
         self._check_startable()
         try:
             plan, spec = self._plans.get(plan_id)
@@ -808,9 +809,15 @@ class SupervisionSession:
             before = self._check_startable()
             previous = self._run
             if previous is not None and previous.thread is not None:
-                previous.thread.join(self._join_timeout_s)
+                previous.thread.join(self._join_timeout_s)  # it has ended; let it return
+                if previous.thread.is_alive():
+                    raise WorkphaseConflictError(
+                        "the previous run is still stopping; try again in a moment",
+                        workphase=before.value,
+                        allowed=sorted(w.value for w in STARTABLE),
+                    )
             if gains is not None:
-                self._gains = new_gains
+                self._gains = _apply_gains(self._gains, gains)
             run = _Run(
                 run_id=uuid.uuid4().hex,
                 plan_id=plan_id,
