@@ -78,6 +78,8 @@ from server.store import NotFoundError
 __all__ = [
     "ABORTABLE",
     "AbortSignal",
+    "LEARNED_PATH_MAX_POINTS",
+    "LearnedPath",
     "MOVING",
     "STARTABLE",
     "PlanProviderLike",
@@ -198,6 +200,78 @@ def _finite_errors(errors: Mapping[str, Any]) -> MappingProxyType:
 
 
 _ZERO3 = (0.0, 0.0, 0.0)
+#: Bound on the points of :attr:`LearnedPath.tip_path` (the last iteration, strided).
+LEARNED_PATH_MAX_POINTS = 1000
+
+
+@dataclass(frozen=True)
+class LearnedPath:
+    """The tip path the ILC learned in a run: FK of the last iteration's joints.
+
+    Published once per run, after learning, as :attr:`SupervisionSession.learned_path` (not
+    inside every :class:`SessionState`: it is large and never changes during the run).
+
+    Attributes:
+        run_id: The run that learned it.
+        plan_id: The plan it was learned over.
+        iterations: Learning iterations run.
+        t_s: Sample instants of the kept points, shape (M,) [s] (read-only).
+        tip_path: Needle tip of the last iteration at those instants, shape (M, 3) [m],
+            robot frame (read-only), M <= :data:`LEARNED_PATH_MAX_POINTS`; the first and
+            the last sample are always kept.
+    """
+
+    run_id: str
+    plan_id: str
+    iterations: int
+    t_s: np.ndarray
+    tip_path: np.ndarray
+
+    @classmethod
+    def from_learning(
+        cls,
+        run_id: str,
+        plan_id: str,
+        learned: Any,
+        model: Any,
+        *,
+        max_points: int = LEARNED_PATH_MAX_POINTS,
+    ) -> LearnedPath:
+        """Forward kinematics of ``learned.q`` (N, 7), strided to at most ``max_points``.
+
+        Args:
+            run_id: The run's id.
+            plan_id: The plan's id.
+            learned: A ``LearningResult`` (``t`` (N,), ``q`` (N, 7), ``iterations``).
+            model: The pinocchio model of the robot (``robot.model``).
+            max_points: Bound on the kept points, >= 2.
+
+        Raises:
+            InvalidInputError: ``learned.q`` is not (N, 7) with N >= 2, or not finite.
+        """
+        from ppsr_core.control.kinematics import BatchFrameFK
+
+        if isinstance(max_points, bool) or not isinstance(max_points, int) or max_points < 2:
+            raise InvalidInputError(f"max_points must be an int >= 2, got {max_points!r}")
+        q = np.asarray(learned.q, dtype=np.float64)
+        t = np.asarray(learned.t, dtype=np.float64).reshape(-1)
+        if q.ndim != 2 or q.shape[1] != 7 or q.shape[0] < 2 or t.shape != (q.shape[0],):
+            raise InvalidInputError(
+                f"learned q must be (N, 7) with N >= 2 matching t, got {q.shape} / {t.shape}"
+            )
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(t))):
+            raise InvalidInputError("learned q and t must be finite")
+        n = q.shape[0]
+        stride = max(1, math.ceil((n - 1) / (max_points - 1)))
+        idx = np.arange(0, n, stride)
+        if idx[-1] != n - 1:
+            idx = np.append(idx[: max_points - 1], n - 1)
+        tip = BatchFrameFK(model, "needle_tip").positions(q[idx])
+        t_kept = t[idx].copy()
+        tip = np.array(tip, dtype=np.float64)
+        t_kept.setflags(write=False)
+        tip.setflags(write=False)
+        return cls(str(run_id), str(plan_id), int(learned.iterations), t_kept, tip)
 
 
 @dataclass(frozen=True)
@@ -596,6 +670,7 @@ class SupervisionSession:
         self._subs: tuple[Subscription, ...] = ()
         self._subs_lock = threading.Lock()
         self._run: _Run | None = None
+        self._learned_path: LearnedPath | None = None
         self._closed = False
         self._audit = _AuditWriter(store)
 
@@ -612,6 +687,16 @@ class SupervisionSession:
     def state(self) -> SessionState:
         """The latest snapshot (lock-free: one attribute read of an immutable object)."""
         return self._state
+
+    @property
+    def learned_path(self) -> LearnedPath | None:
+        """The learned tip path of the latest run that finished learning, or None.
+
+        Replaced atomically once per run, after learning and before the run arms (so a
+        snapshot in ``armed`` or later finds its run's path here); compare its ``run_id`` with
+        :attr:`SessionState.run_id`. Lock-free, read-only arrays.
+        """
+        return self._learned_path
 
     @property
     def gains(self) -> Gains:
@@ -1172,6 +1257,14 @@ class SupervisionSession:
         if run.closing or run.abort_actor is not None:  # asked while the last iteration ended
             self._end_on_cancel(run, "learning")
             return
+        model = getattr(run.robot, "model", None)
+        if model is not None:
+            try:
+                self._learned_path = LearnedPath.from_learning(
+                    run.run_id, run.plan_id, learned, model
+                )
+            except PPSRError as exc:  # the path is for display; the run goes on without it
+                logger.warning("run %s: learned path not published: %s", run.run_id, exc)
         puncture = PunctureRun(
             run.plan,
             learned,

@@ -15,6 +15,10 @@
   and sends only the GUI values that changed. The session never waits on the viewer: the
   render thread only reads snapshots, and Viser queues outgoing messages per client (a slow
   or vanished browser only delays its own websocket).
+* the learned tip path: published once per run by the session
+  (``session.learned_path``, keyed by ``run_id``, not inside the snapshots); the render thread
+  draws it when it belongs to the snapshot's run and was not drawn yet, and hides the previous
+  run's path when a new run starts.
 * notifications (every browser): trigger (insertion starts), done, abort, fault, read from
   the workphase sequence of consecutive snapshots.
 
@@ -146,6 +150,7 @@ class Dashboard:
         self._last: Any = None
         self._plan_id: str | None = None
         self._run_id: str | None = None
+        self._learned_run_id: str | None = None
         self._notified: set[str] = set()
         # Until a run draws its own plan: the newest stored plan (camera on its puncture site).
         stored = [v for v in self.controls.choices.values() if not v.startswith(SCENARIO_PREFIX)]
@@ -235,6 +240,10 @@ class Dashboard:
         if state.run_id != self._run_id:
             self._run_id = state.run_id
             self.scene.clear_trail()
+            if self._learned_run_id is not None:
+                self._learned_run_id = None
+                self.scene.clear_learned_path()
+        self._show_learned(state.run_id)
         frame = self._frame(state)
         if frame is not None:
             self.scene.update(frame)
@@ -243,6 +252,18 @@ class Dashboard:
         if isinstance(state.gains, Mapping):
             self.gains.update(state.gains)
         self.plots.update(tuple(state.history or ()), state.run_id)
+
+    def _show_learned(self, run_id: str | None) -> None:
+        if run_id is None or run_id == self._learned_run_id:
+            return
+        learned = getattr(self._session, "learned_path", None)
+        if learned is None or learned.run_id != run_id:
+            return
+        self._learned_run_id = run_id
+        try:
+            self.scene.set_learned_path(learned.tip_path)
+        except InvalidInputError as exc:
+            _log.warning("viewer: learned path of run %s not drawn: %s", run_id, exc)
 
     def _frame(self, state: Any) -> SceneFrame | None:
         errors = {

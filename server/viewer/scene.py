@@ -489,6 +489,11 @@ class SupervisionScene:
             learned.points = _segments(path)
             learned.visible = True
 
+    def clear_learned_path(self) -> None:
+        """Hide the learned tip path (a new run has not learned yet)."""
+        with self._lock:
+            self._nodes[f"{ROOT}/paths/learned"].visible = False
+
     def clear_trail(self) -> None:
         """Forget the actual tip trail (e.g. at the start of a run)."""
         with self._lock:

@@ -498,9 +498,11 @@ def test_browser_and_rest_client_drive_and_see_the_same_session(stack):
         )
         assert rest.get("/supervision").json()["reason"] == "aborted by bob during learning"
     stack.session.flush_audit()
-    assert [(e.actor, e.action) for e in audit(stack, "supervision.start")] == [
-        ("viewer:alice", "supervision.start")
-    ]
+    starts = audit(stack, "supervision.start")
+    assert [e.actor for e in starts if "refused" not in e.details] == ["viewer:alice"]
+    # The session audits refused commands too: bob's REST start and alice's second click.
+    refused = [(e.actor, e.details["refused"]) for e in starts if "refused" in e.details]
+    assert refused == [("bob", "workphase_conflict"), ("viewer:alice", "workphase_conflict")]
     assert [e.actor for e in audit(stack, "supervision.abort")] == ["bob"]
 
 
@@ -561,7 +563,10 @@ def test_invalid_gain_is_rejected_shown_and_reverted(stack):
     assert "refused" in g.status.content and "q_filter_order" in g.status.content
     assert g.inputs["q_filter_order"][0].value == 2
     stack.session.flush_audit()
-    assert audit(stack, "supervision.gains") == []  # nothing reached the session
+    # Nothing was applied; the session audited its refusals (the local check refuses first).
+    entries = audit(stack, "supervision.gains")
+    assert all(e.details.get("refused") == "invalid_input" for e in entries), entries
+    assert all(e.actor == "viewer:alice" for e in entries)
 
 
 def test_gains_changed_over_rest_show_in_every_browser(stack):
@@ -759,3 +764,69 @@ def test_viewer_cpu_benchmark_measures_a_connected_browser():
     assert result["frames_per_s"] > 10.0  # the playback changes every tick: ~30 pushes/s
     assert result["client_frames_per_s"] > 5.0  # frames reached the browser through the proxy
     assert all(math.isfinite(v) for v in result.values() if isinstance(v, float))
+
+
+def test_learned_path_is_published_once_per_run_and_drawn(stack):
+    d = stack.dashboard
+    learned_node = d.scene.nodes["/ppsr/paths/learned"]
+    stack.render()
+    assert stack.session.learned_path is None and not learned_node.visible
+    plan, _ = stack.plans.get(stack.fast_plan_id)
+    stack.session.start(stack.fast_plan_id, "rest-client", iterations=3, speed=20.0)
+    state = stack.settle(lambda s: s.workphase not in ("idle", "learning"), timeout_s=20.0)
+    assert state.workphase in ("armed", "waiting_trigger", "inserting", "holding", "done"), (
+        state.workphase,
+        state.reason,
+    )
+    path = stack.session.learned_path
+    assert path is not None and path.run_id == state.run_id and path.iterations == 3
+    assert path.tip_path.shape[1] == 3 and 2 <= len(path.tip_path) <= 1000
+    assert not path.tip_path.flags.writeable and not path.t_s.flags.writeable
+    assert path.t_s[0] == plan.t[0] and path.t_s[-1] == plan.t[-1]
+    # It is the tip of the learned motion: within the last iteration's max tip error of the
+    # planned path at the same instants (and not simply the plan: the error is not zero).
+    idx = np.searchsorted(plan.t, path.t_s)
+    np.testing.assert_allclose(plan.t[idx], path.t_s)
+    deviation_mm = 1e3 * np.linalg.norm(path.tip_path - plan.tip_d[idx], axis=1)
+    tip_error_max_mm = state.history[-1]["tip_error_max_mm"]
+    assert 0.0 < deviation_mm.max() <= tip_error_max_mm + 1e-6
+    # The render thread drew it, as given.
+    assert learned_node.visible
+    drawn = np.asarray(learned_node.points, dtype=float)
+    np.testing.assert_allclose(drawn[:, 0], path.tip_path[:-1], atol=1e-6)
+    np.testing.assert_allclose(drawn[-1, 1], path.tip_path[-1], atol=1e-6)
+    stack.session.abort("tester")
+    assert stack.session.wait_for(lambda s: s.workphase in ("aborted", "done"), 10.0)
+    # A new run hides the previous run's path until it has learned its own.
+    stack.session.start(stack.plan_id, "rest-client", iterations=LONG_LEARNING)
+    stack.settle(lambda s: s.workphase == "learning" and s.run_id != path.run_id)
+    assert not learned_node.visible
+    stack.session.abort("tester")
+
+
+def test_learned_path_strides_to_the_bound_and_keeps_both_ends(robot):
+    from types import SimpleNamespace
+
+    from server.session import LearnedPath
+
+    n = 2503
+    t = np.arange(n) * 0.004
+    q = np.tile(np.asarray(robot.q_home, dtype=float), (n, 1))
+    q[:, 0] += np.linspace(0.0, 0.3, n)
+    q[:, 6] = np.linspace(0.0, 0.05, n)
+    learned = SimpleNamespace(t=t, q=q, iterations=4)
+    path = LearnedPath.from_learning("r", "p", learned, robot.model, max_points=1000)
+    assert len(path.tip_path) <= 1000 and path.t_s[0] == t[0] and path.t_s[-1] == t[-1]
+    for k in (0, len(path.t_s) // 2, -1):
+        i = int(round(path.t_s[k] / 0.004))
+        np.testing.assert_allclose(path.tip_path[k], robot.tip_position(q[i]), atol=1e-9)
+    with pytest.raises(InvalidInputError):
+        LearnedPath.from_learning(
+            "r", "p", SimpleNamespace(t=t, q=q[:, :6], iterations=1), robot.model
+        )
+    q_bad = q.copy()
+    q_bad[5, 2] = np.nan
+    with pytest.raises(InvalidInputError):
+        LearnedPath.from_learning(
+            "r", "p", SimpleNamespace(t=t, q=q_bad, iterations=1), robot.model
+        )
