@@ -6,7 +6,8 @@ Workphases::
     any of armed/waiting_trigger/inserting/holding --abort--> retracting -> aborted
     waiting_trigger --sensor loss / no trigger--> fault
     inserting/holding --sensor loss (inserting only) / joint limit--> retracting -> fault
-    any --non-finite state--> fault (immediately: nothing sensible can be commanded)
+    any --non-finite state, or a runaway far past the limits--> fault (immediately: nothing
+        sensible can be commanded)
 
 The patient keeps breathing (regular, or ``IrregularBreathing``), the laser samples the skin
 height, the :class:`~ppsr_core.control.synchronizer.Synchronizer` phase-locks the arm and
@@ -51,6 +52,10 @@ WORKPHASES: tuple[str, ...] = (
     "fault",
 )
 FINAL_PHASES = frozenset({"done", "aborted", "fault"})
+#: A state this far past the joint limits [rad] / the stroke ends [m] is a runaway (fault at
+#: once, like a non-finite state): no end stop lets a joint get there.
+RUNAWAY_MARGIN_RAD = 1.0
+RUNAWAY_MARGIN_M = 0.05
 
 
 @dataclass(frozen=True)
@@ -249,7 +254,13 @@ class PunctureRun:
         # never past the planned depth (standoff + the largest skin-to-focus distance of the
         # plan, 1 mm of servo margin) nor the stroke
         planned = float(plan.spec.standoff_m) + float(np.max(plan.skin_to_focus_m))
-        self._depth_cap = min(max(planned, self.sync.max_depth_m) + 1e-3, float(robot.stroke_m))
+        # (the plan's, not the learned path's: a learned D' deeper than planned must not raise
+        # the cap)
+        self._depth_cap = min(planned + 1e-3, float(robot.stroke_m))
+        # far past the limits (beyond any end stop): the loop has run away
+        runaway = np.array([RUNAWAY_MARGIN_RAD] * 6 + [RUNAWAY_MARGIN_M])
+        self._lo_runaway = np.asarray(robot.lower, dtype=float) - runaway
+        self._hi_runaway = np.asarray(robot.upper, dtype=float) + runaway
         self._tip_fid = robot.model.getFrameId("needle_tip")
         self._fk_data = robot.model.createData()
         self._trace: dict[str, list[Any]] = {
@@ -456,7 +467,10 @@ class PunctureRun:
         # planned depth and the stroke, speeds within the limits
         elif self.phase not in ("inserting", "holding") or tr is None or tr < self.sync.delay_s:
             ref[6] = vref[6] = aref[6] = 0.0
-        ref[6] = min(max(ref[6], 0.0), self._depth_cap)
+        if not 0.0 < ref[6] < self._depth_cap:
+            # clamped: hold there (a velocity reference would keep the PD pushing past the cap)
+            ref[6] = min(max(ref[6], 0.0), self._depth_cap)
+            vref[6] = aref[6] = 0.0
         step_max = self._vmax * self.dt_s
         delta = ref - self._q_ref_prev
         if (np.abs(delta) > step_max).any():
@@ -471,6 +485,12 @@ class PunctureRun:
         self.steps += 1
         if not (np.isfinite(q).all() and np.isfinite(v).all()):
             self.fault_reason = "non_finite"
+            self.phase = "fault"
+            return
+        if (q < self._lo_runaway).any() or (q > self._hi_runaway).any():
+            # an unstable loop (e.g. gains too high for this control period): stop at once and
+            # keep the last plausible state rather than simulate a carriage metres away
+            self.fault_reason = "runaway"
             self.phase = "fault"
             return
         self.q, self.v = q, v
