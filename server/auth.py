@@ -4,6 +4,14 @@ Every endpoint except ``GET /api/v1/health``, ``/openapi.json`` and ``/docs`` re
 ``Authorization: Bearer <token>``. Comparison is constant-time: the presented token is hashed and
 compared with :func:`hmac.compare_digest` against every known token's hash, without stopping at
 the first match, so neither the length nor the position of a match leaks through timing.
+
+Where the check runs: :class:`BearerAuthMiddleware` (pure ASGI, in front of the router) refuses
+an HTTP request under ``/api/v1`` with 401 before its body is read, so an unauthenticated
+client never reaches body decoding or validation (a malformed body gets 401, not 400/422). It
+stores the resolved name in ``scope["state"]`` (:data:`ACTOR_STATE_KEY`), where the route
+dependency :func:`server.api.deps.get_actor` finds it; the dependency still checks the header
+itself when the middleware is absent. Websockets are passed through: the stream route
+authenticates its handshake itself (header or ``?token=``, close 1008).
 """
 
 from __future__ import annotations
@@ -13,7 +21,9 @@ import hmac
 from collections.abc import Mapping
 
 from fastapi import HTTPException, status
+from fastapi.responses import JSONResponse
 from pydantic import SecretStr
+from starlette.types import ASGIApp, Receive, Scope, Send
 
 #: The header sent with every 401, as RFC 6750 asks.
 WWW_AUTHENTICATE = {"WWW-Authenticate": "Bearer"}
@@ -97,3 +107,88 @@ def authenticate(registry: TokenRegistry, authorization: str | None) -> str:
     if name is None:
         raise unauthorized("invalid bearer token")
     return name
+
+
+# --- the middleware ---------------------------------------------------------------------------
+
+#: Key of the resolved token name in ``scope["state"]`` (``request.state``).
+ACTOR_STATE_KEY = "ppsr_actor"
+
+
+def route_path(scope: Scope) -> str:
+    """The path the router dispatches on: ``scope["path"]`` less ``scope["root_path"]``.
+
+    Mirrors Starlette's routing (``starlette._utils.get_route_path``, private), so the
+    middleware judges the same path the router will match.
+    """
+    path: str = scope["path"]
+    root: str = scope.get("root_path", "")
+    if not root or not path.startswith(root):
+        return path
+    if path == root:
+        return ""
+    return path[len(root) :] if path[len(root)] == "/" else path
+
+
+class BearerAuthMiddleware:
+    """Pure ASGI middleware: 401 for HTTP requests under ``prefix`` without a known token.
+
+    The check reads only the ``Authorization`` header: the body is not received before the
+    401 is sent (``Connection: close``: whatever body the client sent is never read). The 401
+    has the body :func:`unauthorized` gives the route dependency,
+    ``{"detail": {"code": "unauthorized", "message", "details": {}}}``, and
+    ``WWW-Authenticate: Bearer``. An accepted request carries the token's name in
+    ``scope["state"][ACTOR_STATE_KEY]``. Websocket and lifespan scopes pass through untouched.
+
+    Args:
+        app: The wrapped application.
+        tokens: The app's token registry.
+        prefix: Protected path prefix (the path itself and everything below it).
+        public: Paths under ``prefix`` that need no token, whatever the method (the health
+            probe: its one route is ``GET``, so another method gets routing's 405).
+    """
+
+    def __init__(
+        self,
+        app: ASGIApp,
+        *,
+        tokens: TokenRegistry,
+        prefix: str = "/api/v1",
+        public: frozenset[str] = frozenset({"/api/v1/health"}),
+    ) -> None:
+        self.app = app
+        self.tokens = tokens
+        self.prefix = prefix.rstrip("/")
+        self.public = frozenset(public)
+
+    def _protected(self, scope: Scope) -> bool:
+        path = route_path(scope)
+        if path in self.public:
+            return False
+        # The raw path too: never let a root_path mismatch route a request around the check.
+        under = self.prefix + "/"
+        return any(p == self.prefix or p.startswith(under) for p in (path, scope["path"]))
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or not self._protected(scope):
+            await self.app(scope, receive, send)
+            return
+        header = None
+        for name, value in scope.get("headers", ()):
+            if name == b"authorization":
+                header = value.decode("latin-1")
+                break
+        try:
+            actor = authenticate(self.tokens, header)
+        except HTTPException as exc:
+            response = JSONResponse(
+                {"detail": exc.detail},
+                status_code=exc.status_code,
+                headers={**(exc.headers or {}), "Connection": "close"},
+            )
+            await response(scope, receive, send)
+            return
+        state = dict(scope.get("state") or {})  # a copy: never write into shared state
+        state[ACTOR_STATE_KEY] = actor
+        scope["state"] = state
+        await self.app(scope, receive, send)

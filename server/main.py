@@ -28,7 +28,7 @@ from fastapi.middleware.cors import CORSMiddleware
 
 from ppsr_core import __version__
 from server.api.routes import audit, health, plans, registrations, simulations, supervision
-from server.auth import TokenRegistry
+from server.auth import BearerAuthMiddleware, TokenRegistry
 from server.config import Settings
 from server.errors import BodySizeLimitMiddleware, install_exception_handlers
 from server.plans import PlanProvider, ensure_demo_plan
@@ -147,8 +147,10 @@ def create_app(
         app.state.viewer = ViewerRuntime(host="127.0.0.1", port=0, label="PPSR supervision")
         mount_viewer(app, app.state.viewer, tokens.resolve)
 
-    # Added last = outermost: CORS headers also go on 413 answers.
+    # Added last = outermost: CORS, then the token check, then the size limit, then routing.
+    # Both checks run before any body is read; CORS headers also go on 401 and 413 answers.
     app.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    app.add_middleware(BearerAuthMiddleware, tokens=tokens, prefix=API_PREFIX)
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,

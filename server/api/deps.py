@@ -11,7 +11,7 @@ from typing import Annotated
 from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from server.auth import TokenRegistry, authenticate
+from server.auth import ACTOR_STATE_KEY, TokenRegistry, authenticate
 from server.config import Settings
 from server.store import Store
 
@@ -42,7 +42,14 @@ def get_actor(
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)],
 ) -> str:
     """Name of the token in ``Authorization: Bearer``; 401 (``WWW-Authenticate: Bearer``)
-    when it is missing or unknown."""
+    when it is missing or unknown.
+
+    The name :class:`~server.auth.BearerAuthMiddleware` resolved is taken as is; without the
+    middleware (an app assembled differently) the header is checked here.
+    """
+    actor = (request.scope.get("state") or {}).get(ACTOR_STATE_KEY)
+    if isinstance(actor, str) and actor:
+        return actor
     header = None if credentials is None else f"Bearer {credentials.credentials}"
     return authenticate(get_tokens(request), header)
 

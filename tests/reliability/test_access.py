@@ -115,11 +115,6 @@ def test_wrong_viewer_cookie_is_refused(client: TestClient, cookie_route: Route)
     assert r.status_code == 401, r.text[:200]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="server bug reported to the lead: FastAPI decodes the JSON body before the bearer "
-    "dependency runs, so an unauthenticated malformed body gets 422/400 instead of 401",
-)
 def test_token_is_checked_before_the_body_is_parsed(client: TestClient, body_route: Route):
     for body in (b"{not json", b"[" * 5000 + b"]" * 5000):
         r = client.request(

@@ -2,11 +2,23 @@
 
 from __future__ import annotations
 
+import asyncio
+import json
+from typing import Any
+
 import pytest
+from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from pydantic import SecretStr, ValidationError
 
-from server.auth import TokenRegistry, authenticate, bearer_token
+from server.api.deps import ActorDep
+from server.auth import (
+    ACTOR_STATE_KEY,
+    BearerAuthMiddleware,
+    TokenRegistry,
+    authenticate,
+    bearer_token,
+)
 from server.config import Settings, is_loopback_host, parse_named_tokens
 from server.main import create_app
 
@@ -91,6 +103,168 @@ def test_named_tokens_are_accepted(
     assert start["action"] == "server.start"
     assert start["details"]["token_names"] == ["operator", "alice"]
     assert alice_token not in str(start) and token not in str(start)
+
+
+# --- the middleware: the token is checked before the body is read ---------------------------
+
+
+def _asgi_request(
+    app: Any, method: str, path: str, headers: dict[str, str], body: bytes = b"", **scope_kw: Any
+) -> tuple[int, dict[str, str], bytes, int]:
+    """One HTTP request straight through the ASGI interface (no lifespan).
+
+    Returns status, headers (lower-case names), body and how many times the app called
+    ``receive`` (0: the body was never read).
+    """
+    calls = 0
+    sent: list[dict[str, Any]] = []
+
+    async def receive() -> dict[str, Any]:
+        nonlocal calls
+        calls += 1
+        return {"type": "http.request", "body": body, "more_body": False}
+
+    async def send(message: dict[str, Any]) -> None:
+        sent.append(message)
+
+    scope = {
+        "type": "http",
+        "asgi": {"version": "3.0"},
+        "http_version": "1.1",
+        "method": method,
+        "scheme": "http",
+        "path": path,
+        "raw_path": path.encode(),
+        "root_path": "",
+        "query_string": b"",
+        "headers": [(k.lower().encode(), v.encode()) for k, v in headers.items()],
+        "client": ("127.0.0.1", 50000),
+        "server": ("testserver", 80),
+        **scope_kw,
+    }
+    asyncio.run(app(scope, receive, send))
+    start = next(m for m in sent if m["type"] == "http.response.start")
+    out_headers = {k.decode().lower(): v.decode() for k, v in start["headers"]}
+    payload = b"".join(m.get("body", b"") for m in sent if m["type"] == "http.response.body")
+    return start["status"], out_headers, payload, calls
+
+
+def _body_operations(app) -> list[tuple[str, str]]:
+    ops = []
+    for path, item in app.openapi()["paths"].items():
+        for method, spec in item.items():
+            if "requestBody" in spec:
+                ops.append((method.upper(), path.replace("{registration_id}", "0" * 32)))
+    return ops
+
+
+def test_401_is_sent_without_reading_the_body(app) -> None:
+    ops = _body_operations(app)
+    assert ("POST", "/api/v1/plans") in ops and ("PATCH", "/api/v1/supervision/gains") in ops
+    for method, path in ops:
+        for headers in ({}, {"Authorization": "Bearer wrong-token-value"}):
+            headers = {**headers, "Content-Type": "application/json", "Content-Length": "9"}
+            status, out, payload, reads = _asgi_request(app, method, path, headers, b"{not json")
+            assert status == 401, (method, path, headers, payload)
+            assert reads == 0, f"{method} {path}: the body was read before the 401"
+            assert out["www-authenticate"] == "Bearer"
+            assert out["connection"] == "close"  # the unread body never desyncs the connection
+            detail = json.loads(payload)["detail"]
+            assert detail["code"] == "unauthorized" and detail["details"] == {}
+            assert ("missing" in detail["message"]) == ("Authorization" not in headers)
+
+
+def test_malformed_body_with_the_token_is_parsed_and_refused(client: TestClient, auth) -> None:
+    """Control for the test above: with the token the body is read (400/422, not 401)."""
+    for body in (b"{not json", b"[" * 5000 + b"]" * 5000):
+        for method, path in (("POST", "/api/v1/plans"), ("POST", "/api/v1/registrations")):
+            r = client.request(
+                method, path, content=body, headers={**auth, "Content-Type": "application/json"}
+            )
+            assert r.status_code in (400, 422), (path, r.status_code, r.text[:200])
+        r = client.post("/api/v1/plans", content=body, headers={"Content-Type": "application/json"})
+        assert r.status_code == 401 and r.json()["detail"]["code"] == "unauthorized"
+
+
+def test_middleware_refuses_unknown_api_paths_and_keeps_public_ones(app) -> None:
+    """Everything under /api/v1 is checked (an unknown path is 401, not 404: the route table
+    is not probed without a token); the health probe, the docs and the viewer are not."""
+    for method, path in (
+        ("GET", "/api/v1/no-such-route"),
+        ("GET", "/api/v1"),
+        ("GET", "/api/v1/"),
+        ("OPTIONS", "/api/v1/plans"),
+        ("GET", "/api/v1/health/"),
+    ):
+        status, out, _, _ = _asgi_request(app, method, path, {})
+        assert status == 401, (method, path, status)
+        assert out["www-authenticate"] == "Bearer"
+    status, _, _, _ = _asgi_request(app, "DELETE", "/api/v1/health", {})
+    assert status == 405  # the public path: routing answers the wrong method
+    status, _, payload, _ = _asgi_request(app, "GET", "/openapi.json", {})
+    assert status == 200 and json.loads(payload)["openapi"]
+    status, _, _, _ = _asgi_request(app, "GET", "/api/no-such", {})
+    assert status == 404  # outside /api/v1: routing answers
+
+
+def test_middleware_judges_the_path_the_router_matches(app, auth) -> None:
+    """Behind a proxy (``root_path``) the protected prefix is found after the root path."""
+    with TestClient(app, root_path="/ppsr") as c:
+        assert c.get("/ppsr/api/v1/health").status_code == 200
+        r = c.get("/ppsr/api/v1/audit")
+        assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"
+        assert c.get("/ppsr/api/v1/audit", headers=auth).status_code == 200
+
+
+def test_resolved_name_is_in_the_request_state_and_not_shared() -> None:
+    reg = TokenRegistry({"operator": "main-secret-1", "alice": "alice-secret-1"})
+    seen: list[Any] = []
+
+    async def echo(scope, receive, send) -> None:
+        seen.append(scope["state"].get(ACTOR_STATE_KEY))
+        await send({"type": "http.response.start", "status": 204, "headers": []})
+        await send({"type": "http.response.body", "body": b""})
+
+    mw = BearerAuthMiddleware(echo, tokens=reg)
+    shared: dict[str, Any] = {"from_lifespan": 1}
+    for secret in ("main-secret-1", "alice-secret-1"):
+        headers = {"Authorization": f"Bearer {secret}"}
+        status, *_ = _asgi_request(mw, "GET", "/api/v1/audit", headers, state=shared)
+        assert status == 204
+    status, *_ = _asgi_request(mw, "GET", "/api/v1/health", {}, state=shared)
+    assert status == 204
+    assert seen == ["operator", "alice", None]
+    assert shared == {"from_lifespan": 1}  # the per-request copy is written, not this dict
+
+
+def test_get_actor_checks_the_header_without_the_middleware() -> None:
+    """The dependency alone still authenticates (an app assembled without the middleware)."""
+    bare = FastAPI()
+    bare.state.tokens = TokenRegistry({"operator": "main-secret-1"})
+
+    @bare.get("/who")
+    def who(actor: ActorDep) -> dict[str, str]:
+        return {"actor": actor}
+
+    with TestClient(bare) as c:
+        assert c.get("/who", headers={"Authorization": "Bearer main-secret-1"}).json() == {
+            "actor": "operator"
+        }
+        r = c.get("/who", headers={"Authorization": "Bearer main-secret-2"})
+        assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"
+
+
+def test_health_documents_what_the_size_limit_answers(app) -> None:
+    """The public probe sits behind the body-size limit too: 400 and 413 happen, and are
+    documented."""
+    status, _, payload, _ = _asgi_request(app, "GET", "/api/v1/health", {"Content-Length": "x"})
+    assert status == 400 and json.loads(payload)["detail"]["code"] == "bad_request"
+    big = str(10 * 1024 * 1024)
+    status, _, payload, reads = _asgi_request(app, "GET", "/api/v1/health", {"Content-Length": big})
+    assert status == 413 and reads == 0
+    assert json.loads(payload)["detail"]["code"] == "body_too_large"
+    responses = app.openapi()["paths"]["/api/v1/health"]["get"]["responses"]
+    assert {"200", "400", "413", "503"} <= set(responses)
 
 
 # --- settings -------------------------------------------------------------------------------
