@@ -2,19 +2,30 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from fastapi import APIRouter, Response, status
 
 from ppsr_core import __version__
 from server.api.deps import StoreDep
-from server.schemas import HealthPublic
+from server.schemas import ErrorBody, HealthPublic
 
 router = APIRouter(tags=["health"])
+
+#: What the body-size middleware (in front of every route, this public one too) can answer.
+SIZE_LIMIT_RESPONSES: dict[int | str, dict[str, Any]] = {
+    400: {"model": ErrorBody, "description": "A Content-Length header that is not a number."},
+    413: {"model": ErrorBody, "description": "A request body over the size limit."},
+}
 
 
 @router.get(
     "/health",
     response_model=HealthPublic,
-    responses={503: {"model": HealthPublic, "description": "The store does not answer."}},
+    responses={
+        **SIZE_LIMIT_RESPONSES,
+        503: {"model": HealthPublic, "description": "The store does not answer."},
+    },
 )
 def health(store: StoreDep, response: Response) -> HealthPublic:
     """Server status, version and whether the SQLite store answers. No token needed."""
