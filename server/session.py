@@ -21,6 +21,15 @@ that says so. Interlocks (needle never before trigger + delay, never past the pl
 the stroke, speed limits, sensor loss -> fault) live in the core run; the session surfaces them
 (workphase ``fault`` with ``reason``).
 
+A crash: a run in flight when the process dies (SIGKILL, power loss) cannot record its own end.
+The next session on the same store finds it in the audit log (the last
+``supervision.workphase`` entry is not idle/aborted/done/fault, and no
+``supervision.recovered`` entry follows it) and appends ``supervision.recovered`` (actor
+``system``, before = that last workphase, after = ``failed``, details: the run and plan ids,
+the last audited simulated time and depth, whether the needle may still be inserted) before it
+writes anything else; :func:`record_interrupted_run`, :attr:`SupervisionSession.recovered`. The
+new process starts idle and its first message names the interrupted run.
+
 Threads and timing:
 
 * caller threads (route workers, GUI callbacks) run :meth:`SupervisionSession.start`,
@@ -83,10 +92,12 @@ __all__ = [
     "MOVING",
     "STARTABLE",
     "PlanProviderLike",
+    "RECOVERED_ACTION",
     "SessionState",
     "Subscription",
     "SupervisionSession",
     "Workphase",
+    "record_interrupted_run",
 ]
 
 logger = logging.getLogger("ppsr.session")
@@ -672,6 +683,9 @@ class SupervisionSession:
         self._run: _Run | None = None
         self._learned_path: LearnedPath | None = None
         self._closed = False
+        #: The ``supervision.recovered`` entry written at start-up for a run a crash
+        #: interrupted (:func:`record_interrupted_run`), else None.
+        self.recovered = record_interrupted_run(store, actor=self._system)
         self._audit = _AuditWriter(store)
 
         q0 = np.asarray(getattr(robot, "q_home", np.zeros(7)), dtype=float)
@@ -680,6 +694,13 @@ class SupervisionSession:
         except Exception:  # a robot without FK still gets a session
             tip0 = np.zeros(3)
         self._state = SessionState.initial(q0, tip0, self._gains)
+        if self.recovered is not None:
+            d = self.recovered.details
+            self._state = dataclasses.replace(
+                self._state,
+                message=f"idle: the previous run {d.get('run_id')} was interrupted in "
+                f"{d.get('last_workphase')} (the server stopped); see the audit log",
+            )
 
     # --- reading ------------------------------------------------------------------------------
 
@@ -1465,6 +1486,73 @@ class _PunctureView:
             "depth_m": float(q[6]),
             "errors": _finite_errors(errors),
         }
+
+
+# --- crash recovery -------------------------------------------------------------------------
+
+#: Audit action of a supervision run found interrupted at start-up.
+RECOVERED_ACTION = "supervision.recovered"
+_ENDED = frozenset({Workphase.IDLE.value, *(w.value for w in _FINAL)})
+_NEEDLE_OUT = frozenset(
+    {Workphase.INSERTING.value, Workphase.HOLDING.value, Workphase.RETRACTING.value}
+)
+
+
+def record_interrupted_run(store: Any, actor: str = "system") -> Any:
+    """Record, once, a supervision run that the previous process left in flight.
+
+    Reads the audit log newest first: when the latest ``supervision.workphase`` entry is not
+    idle/aborted/done/fault and no ``supervision.recovered`` entry came after it, the run never
+    recorded its end (the process died), and a ``supervision.recovered`` entry is appended:
+    before = that workphase, after = ``failed``, details ``run_id``, ``plan_id``,
+    ``last_workphase``, ``last_t_s``, ``last_depth_m`` (as audited at that last change: the
+    depth at the crash itself is unknown), ``needle_may_be_inserted``, ``last_entry_id``,
+    ``reason``. Entries still queued in the audit writer when the process died are lost, so
+    the last workphase may lag the real one by a few milliseconds.
+
+    Args:
+        store: The :class:`~server.store.Store` (``list_audit``, ``append_audit``).
+        actor: Actor of the entry.
+
+    Returns:
+        The appended ``AuditEntry``, or None (nothing was interrupted, or the log could not be
+        read: logged, never raised, so a damaged log never stops the server from starting).
+    """
+    try:
+        offset = 0
+        while True:
+            page = store.list_audit(action="supervision", limit=200, offset=offset)
+            for entry in page.items:
+                if entry.action == RECOVERED_ACTION:
+                    return None
+                if entry.action != "supervision.workphase":
+                    continue
+                if entry.after in _ENDED:
+                    return None
+                details = entry.details or {}
+                return store.append_audit(
+                    actor=actor,
+                    action=RECOVERED_ACTION,
+                    before=entry.after,
+                    after="failed",
+                    details={
+                        "run_id": details.get("run_id"),
+                        "plan_id": details.get("plan_id"),
+                        "last_workphase": entry.after,
+                        "last_t_s": details.get("t_s"),
+                        "last_depth_m": details.get("depth_m"),
+                        "needle_may_be_inserted": entry.after in _NEEDLE_OUT,
+                        "last_entry_id": entry.id,
+                        "last_at": entry.at,
+                        "reason": "server restarted while the supervision run was in flight",
+                    },
+                )
+            offset += len(page.items)
+            if not page.items or offset >= page.total:
+                return None
+    except Exception:
+        logger.exception("could not check the audit log for an interrupted supervision run")
+        return None
 
 
 # --- helpers --------------------------------------------------------------------------------
