@@ -135,7 +135,7 @@ def _browser_gate(request: pytest.FixtureRequest) -> None:
         require_chromium()
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def browser() -> Iterator[Browser]:
     path = require_chromium()
     from playwright.sync_api import sync_playwright
@@ -254,7 +254,7 @@ def _start(argv: list[str], log_path: Path) -> LiveServer:
         raise
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def live_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
     """The real ``ppsr serve --port 0`` on a fresh data dir, healthy, stopped at the end."""
     root = tmp_path_factory.mktemp("browser-serve")
@@ -286,7 +286,7 @@ class _ForeignHandler(BaseHTTPRequestHandler):
         return
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def foreign_origin() -> Iterator[str]:
     """``http://127.0.0.1:<other port>``: serves a tiny HTML page at every path."""
     httpd = ThreadingHTTPServer(("127.0.0.1", 0), _ForeignHandler)
