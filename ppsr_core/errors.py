@@ -58,6 +58,14 @@ class FiducialMatchError(RegistrationError):
     code = "fiducial_match_failed"
 
 
+class FiducialRangeError(FiducialMatchError, InvalidInputError):
+    """A fiducial coordinate beyond the accepted range (usually a unit error: millimetres
+    declared as metres), refused before any distance is computed: such a ball cannot be
+    matched to the marker's. Its code stays ``fiducial_match_failed`` (what a client already
+    handles for a unit error); ``details`` names the point (``name``, ``point``, ``axis``,
+    ``value_m``) and ``limit_m``."""
+
+
 class FREThresholdError(RegistrationError):
     """The fiducial registration error exceeds the threshold: wrong or moved marker.
 

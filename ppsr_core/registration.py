@@ -30,6 +30,7 @@ from scipy.spatial.distance import pdist, squareform
 from ppsr_core.errors import (
     DegenerateFiducialsError,
     FiducialMatchError,
+    FiducialRangeError,
     FREThresholdError,
     InvalidInputError,
 )
@@ -41,6 +42,7 @@ __all__ = [
     "DEFAULT_FLE_MM",
     "DEFAULT_FRE_THRESHOLD_MM",
     "DEFAULT_MATCH_TOLERANCE_MM",
+    "MAX_COORDINATE_M",
     "MAX_MATCH_POINTS",
     "UNITS",
     "Registration",
@@ -65,6 +67,11 @@ DEFAULT_MATCH_TOLERANCE_MM: float = 2.0
 
 #: Largest point count matched by trying every permutation (8! = 40320 candidates).
 MAX_MATCH_POINTS: int = 8
+
+#: Largest coordinate magnitude of a point [m], after unit conversion: a CT volume and the
+#: marker fit well inside; beyond it the input is a unit error, and near 1e154 m the distance
+#: arithmetic overflows.
+MAX_COORDINATE_M: float = 100.0
 
 #: Two points closer than this fraction of the configuration's largest extent are coincident.
 COINCIDENT_RTOL: float = 1e-2
@@ -116,8 +123,38 @@ def _as_float_array(value: Any, name: str) -> np.ndarray:
     return arr
 
 
-def _as_points(value: Any, name: str, scale: float = 1.0) -> np.ndarray:
-    """Validated ``(N, 3)`` float64 points, multiplied by ``scale`` (to metres)."""
+def _check_range(
+    points_m: np.ndarray, name: str, error: type[InvalidInputError] = InvalidInputError
+) -> None:
+    """Refuse a coordinate beyond :data:`MAX_COORDINATE_M` with ``error``, naming the point;
+    ``points_m`` finite, shape (3,) or (N, 3) [m]. Compares magnitudes only: no arithmetic to
+    overflow."""
+    magnitude = np.abs(points_m)
+    if np.all(magnitude <= MAX_COORDINATE_M):
+        return
+    flat = int(np.argmax(magnitude))
+    row, axis = divmod(flat, 3)
+    value = float(points_m.reshape(-1)[flat])
+    where = f"{name}[{row}]" if points_m.ndim == 2 else name
+    raise error(
+        f"{where} is out of range: {'xyz'[axis]} = {value:.6g} m, beyond the "
+        f"+-{MAX_COORDINATE_M:g} m accepted (wrong units?)",
+        name=name,
+        point=row if points_m.ndim == 2 else None,
+        axis=axis,
+        value_m=value,
+        limit_m=MAX_COORDINATE_M,
+    )
+
+
+def _as_points(
+    value: Any,
+    name: str,
+    scale: float = 1.0,
+    range_error: type[InvalidInputError] = InvalidInputError,
+) -> np.ndarray:
+    """Validated ``(N, 3)`` float64 points, multiplied by ``scale`` (to metres), every
+    coordinate within :data:`MAX_COORDINATE_M` (else ``range_error``)."""
     arr = _as_float_array(value, name)
     if arr.ndim != 2 or arr.shape[1] != 3:
         raise InvalidInputError(
@@ -125,7 +162,9 @@ def _as_points(value: Any, name: str, scale: float = 1.0) -> np.ndarray:
             name=name,
             shape=list(arr.shape),
         )
-    return arr * scale
+    out = arr * scale  # scale <= 1: cannot overflow
+    _check_range(out, name, range_error)
+    return out
 
 
 def _as_scalar(value: Any, name: str, *, allow_zero: bool) -> float:
@@ -240,7 +279,8 @@ def rigid_transform(src: Any, dst: Any) -> np.ndarray:
         Homogeneous transform mapping source into destination coordinates. Shape: (4, 4).
 
     Raises:
-        InvalidInputError: wrong shape or non-finite values.
+        InvalidInputError: wrong shape, non-finite values, a coordinate beyond
+            :data:`MAX_COORDINATE_M`.
         DegenerateFiducialsError: counts differ, fewer than 3 points, coincident or collinear.
     """
     src_a = _as_points(src, "src")
@@ -272,11 +312,13 @@ def match_fiducials(
 
     Raises:
         InvalidInputError: wrong shape, non-finite values, bad tolerance, or N too large.
+        FiducialRangeError: a coordinate beyond :data:`MAX_COORDINATE_M` (an
+            InvalidInputError too).
         DegenerateFiducialsError: counts differ or fewer than 3 points.
         FiducialMatchError: no assignment fits within tolerance, or two fit equally well.
     """
-    ct = _as_points(points_ct, "points_ct")
-    mdl = _as_points(model, "model")
+    ct = _as_points(points_ct, "points_ct", range_error=FiducialRangeError)
+    mdl = _as_points(model, "model", range_error=FiducialRangeError)
     tol = _as_scalar(tolerance_m, "tolerance_m", allow_zero=False)
     _check_same_count(ct, mdl, "points_ct", "model")
     return _match(ct, mdl, tol)
@@ -344,7 +386,8 @@ def predict_tre_mm(model_points: Any, target: Any, fle_mm: float) -> float | np.
         Predicted RMS TRE [mm]: a float for a (3,) target, else shape (M,).
 
     Raises:
-        InvalidInputError: wrong shapes, non-finite values, negative FLE.
+        InvalidInputError: wrong shapes, non-finite values, a coordinate beyond
+            :data:`MAX_COORDINATE_M`, negative FLE.
         DegenerateFiducialsError: fewer than 3, coincident or collinear fiducials.
     """
     pts = _as_points(model_points, "model_points")
@@ -358,6 +401,7 @@ def predict_tre_mm(model_points: Any, target: Any, fle_mm: float) -> float | np.
             name="target",
             shape=list(tgt.shape),
         )
+    _check_range(tgt, "target")
     tre = _tre_mm(pts, np.atleast_2d(tgt), fle)
     return float(tre[0]) if single else tre
 
@@ -475,6 +519,7 @@ class Registration:
         p = _as_float_array(points_ct, "points_ct")
         if p.shape != (3,) and (p.ndim != 2 or p.shape[1] != 3):
             raise InvalidInputError(f"points_ct must have shape (3,) or (M, 3); got {p.shape}")
+        _check_range(p, "points_ct")
         return p @ self.T_marker_ct[:3, :3].T + self.T_marker_ct[:3, 3]
 
     def tre_mm(self, target_ct: Any) -> float | np.ndarray:
@@ -542,6 +587,9 @@ def register(
 
     Raises:
         InvalidInputError: wrong shapes, non-finite values, unknown unit, bad thresholds.
+        FiducialRangeError: a coordinate beyond :data:`MAX_COORDINATE_M` after unit
+            conversion (an InvalidInputError too; the message names the point: typically
+            millimetres declared as metres).
         DegenerateFiducialsError: counts differ, fewer than 3, coincident or collinear balls.
         FiducialMatchError: the balls cannot be matched to the model unambiguously.
         FREThresholdError: FRE above ``fre_threshold_mm``; ``details`` holds ``fre_mm``,
@@ -551,11 +599,11 @@ def register(
     threshold = _as_scalar(fre_threshold_mm, "fre_threshold_mm", allow_zero=False)
     fle = _as_scalar(fle_mm, "fle_mm", allow_zero=True)
     tol_m = _as_scalar(match_tolerance_mm, "match_tolerance_mm", allow_zero=False) * 1e-3
-    ct = _as_points(fiducials_ct, "fiducials_ct", scale)
+    ct = _as_points(fiducials_ct, "fiducials_ct", scale, FiducialRangeError)
     if fiducials_marker is None:
         model = np.array(MARKER_BALLS_M, dtype=np.float64)
     else:
-        model = _as_points(fiducials_marker, "fiducials_marker", scale)
+        model = _as_points(fiducials_marker, "fiducials_marker", scale, FiducialRangeError)
     _check_same_count(ct, model, "fiducials_ct", "fiducials_marker")
     check_fiducial_configuration(ct, "fiducials_ct")
     check_fiducial_configuration(model, "fiducials_marker")

@@ -68,7 +68,7 @@ BAD_DOCUMENTS = [
     ("coincident", {"fiducials_ct": [[0, 0, 0], [0, 0, 0], [0.03, 0.01, 0], [0, 0.06, 0.02]]},
      "coincide"),
     ("unknown-unit", {"fiducials_ct": balls_ct_m().tolist(), "units": "cm"}, "unknown unit"),
-    ("wrong-units", {"fiducials_ct": (balls_ct_m() * 1e3).tolist()}, "do not match"),
+    ("wrong-units", {"fiducials_ct": (balls_ct_m() * 1e3).tolist()}, "out of range"),
     ("mirrored", {"fiducials_ct": (balls_ct_m() * [1, 1, -1]).tolist()}, "exceeds the threshold"),
     ("bad-fle", {"fiducials_ct": balls_ct_m().tolist(), "fle_mm": -1}, "fle_mm"),
 ]  # fmt: skip

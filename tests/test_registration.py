@@ -14,11 +14,13 @@ from scipy.spatial.transform import Rotation
 from ppsr_core.errors import (
     DegenerateFiducialsError,
     FiducialMatchError,
+    FiducialRangeError,
     FREThresholdError,
     InvalidInputError,
 )
 from ppsr_core.marker import MARKER_BALLS_M
 from ppsr_core.registration import (
+    MAX_COORDINATE_M,
     MAX_MATCH_POINTS,
     Registration,
     match_fiducials,
@@ -471,3 +473,45 @@ def test_T_robot_ct_composes_and_maps_ct_into_robot_frame():
         reg.T_robot_ct(np.diag([2.0, 1.0, 1.0, 1.0]))
     with pytest.raises(InvalidInputError):
         reg.T_robot_ct(np.eye(3))
+
+
+# --- coordinate range -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("units", "far"),
+    [("m", 100.001), ("m", 1e154), ("m", -1.7e308), ("mm", 100_001.0), ("mm", 1e300)],
+)
+def test_far_ball_is_refused_as_out_of_range_naming_it(units, far):
+    scale = 1e3 if units == "mm" else 1.0
+    balls = MARKER_BALLS_M[[2, 0, 3, 1]] * scale
+    balls[1, 2] = far
+    with pytest.raises(FiducialRangeError) as exc:
+        register(balls, units=units)
+    err = exc.value
+    assert isinstance(err, InvalidInputError) and err.code == "fiducial_match_failed"
+    assert err.message.startswith("fiducials_ct[1] is out of range: z = "), err.message
+    assert "inf" not in err.message and "nan" not in err.message
+    assert err.details["point"] == 1 and err.details["axis"] == 2
+    assert err.details["limit_m"] == MAX_COORDINATE_M == 100.0
+    assert err.details["value_m"] == pytest.approx(far / scale)
+    json.dumps(err.to_dict(), allow_nan=False)
+
+
+def test_far_model_and_points_are_refused_everywhere():
+    near = MARKER_BALLS_M + [0.0, 0.0, 99.9]  # in range: matched and fitted as usual
+    reg = register(near, near)
+    assert reg.fre_mm < 1e-6
+    far = MARKER_BALLS_M + [0.0, 0.0, 100.1]
+    with pytest.raises(
+        FiducialRangeError, match=r"fiducials_marker\[1\] is out of range: z = 100.133 m"
+    ):
+        register(MARKER_BALLS_M, far)
+    with pytest.raises(FiducialRangeError, match=r"points_ct\[1\]"):
+        match_fiducials(far, MARKER_BALLS_M)
+    with pytest.raises(InvalidInputError, match=r"src\[1\] is out of range"):
+        rigid_transform(far, MARKER_BALLS_M)
+    with pytest.raises(InvalidInputError, match="target is out of range: x = 1e\\+200 m"):
+        predict_tre_mm(MARKER_BALLS_M, [1e200, 0.0, 0.0], 0.25)
+    with pytest.raises(InvalidInputError, match="points_ct is out of range"):
+        reg.to_marker([0.0, -5e3, 0.0])

@@ -182,13 +182,6 @@ def test_any_magnitude_gives_a_typed_error_or_a_finite_result(balls, exponent) -
         assert "nan" not in out.message.lower()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="reported to the registration owner: register() has no coordinate bound, so balls at "
-    "|x| ~ 1e154 m and beyond overflow the distance computation and the refusal reads "
-    "'points coincide (... largest distance inf)' or 'a distance mismatch of inf mm' instead of "
-    "naming fiducials_ct as out of range",
-)
 def test_huge_coordinates_are_refused_as_out_of_range() -> None:
     balls = MARKER * 1.0
     for exponent in (160, 200, 250, 307):
