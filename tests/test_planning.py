@@ -487,3 +487,111 @@ def test_heartbeat_spec_fields():
     phys = spec.physiology()
     assert phys.heartbeat.rate_bpm == 96.0
     assert phys.skin_heartbeat_fraction == spec.skin_heartbeat_fraction
+
+
+# --- size and range bounds ---------------------------------------------------------------------
+
+
+def test_plan_length_and_rate_are_bounded():
+    from ppsr_core.planning.spec import CONTROL_RATE_RANGE_HZ, MAX_CYCLES, MAX_SAMPLES
+
+    assert (MAX_CYCLES, CONTROL_RATE_RANGE_HZ, MAX_SAMPLES) == (200, (50.0, 10_000.0), 2_000_001)
+    assert PlanSpec.scenario("paper", cycles=MAX_CYCLES).n_samples == 800_001
+    with pytest.raises(InvalidPlanError, match="cycles must be at most 200, got 202") as ei:
+        PlanSpec.scenario("paper", cycles=202)
+    assert ei.value.details["max_cycles"] == 200
+    with pytest.raises(InvalidPlanError, match=r"cycles must be at most 200, got ~2\^16609"):
+        PlanSpec.scenario("paper", cycles=10**5000)  # too many digits to print (or to JSON)
+    for rate in (49.9, 10_000.5, 20_000.0, 1e-300):
+        with pytest.raises(InvalidPlanError, match=r"control_rate_hz must be in \[50, 10000\]"):
+            PlanSpec.scenario("paper", control_rate_hz=rate)
+    # Too many samples is said as such (not "cycles must be at most 200"), whatever the cause.
+    for kw, shown in (
+        ({"cycles": 2 * 10**6}, "8000000001"),
+        ({"control_rate_hz": 1e300}, "8e+300"),
+        ({"control_rate_hz": 1e308}, "over 1e308"),  # overflows to inf: not printed as such
+    ):
+        with pytest.raises(InvalidPlanError) as ei:
+            PlanSpec.scenario("paper", **kw)
+        assert f"the plan would have {shown} control samples" in ei.value.message
+        json.dumps(ei.value.to_dict(), allow_nan=False)
+    assert PlanSpec.scenario("paper", control_rate_hz=10_000.0).n_samples == 80_001
+    # The sample cap binds before the cycle and rate caps do: 200 cycles of 4 s at 2.5 kHz fit
+    # exactly, at 5 kHz they do not.
+    assert PlanSpec.scenario("paper", cycles=200, control_rate_hz=2500.0).n_samples == MAX_SAMPLES
+    with pytest.raises(InvalidPlanError, match="4000001 control samples") as ei:
+        PlanSpec.scenario("paper", cycles=200, control_rate_hz=5000.0)
+    assert ei.value.details == {
+        "field": "cycles",
+        "n_samples": 4_000_001,
+        "max_samples": MAX_SAMPLES,
+    }
+
+
+def _paper_points(**changes) -> MotionPoints:
+    paper = PlanSpec.scenario("paper").points
+    return MotionPoints(**{f: changes.get(f, getattr(paper, f)) for f in POINT_FIELDS})
+
+
+def test_points_beyond_100_m_are_out_of_range():
+    from ppsr_core.planning.spec import MAX_COORDINATE_M
+
+    assert MAX_COORDINATE_M == 100.0
+    at_limit = _paper_points(focus_inhalation=np.array([0.3, -100.0, 0.1]))
+    assert PlanSpec(points=at_limit).points is at_limit  # validated, not planned
+    for bad in ([0.3, -100.001, 0.1], [1e300, 0.0, 0.0], [0.0, 0.0, -1.7e308]):
+        with pytest.raises(InvalidPlanError, match="points.focus_inhalation is out of range"):
+            PlanSpec(points=_paper_points(focus_inhalation=np.array(bad)))
+    with pytest.raises(InvalidPlanError) as ei:
+        PlanSpec(points=_paper_points(skin_marker_expiration=np.array([0.3, 0.2, 250.0])))
+    assert "z = 250 m" in ei.value.message and "wrong units?" in ei.value.message
+    assert ei.value.details["axis"] == 2 and ei.value.details["limit"] == 100.0
+
+
+def test_ct_points_are_bounded_after_unit_conversion():
+    paper = PlanSpec.scenario("paper").points
+    in_mm = MotionPoints(**{f: getattr(paper, f) * 1e3 for f in POINT_FIELDS})
+    spec = plan_spec_from_ct(in_mm, T_robot_ct=np.eye(4), units="mm")  # ~300 mm: accepted
+    np.testing.assert_allclose(spec.points.focus_expiration, paper.focus_expiration)
+    far = MotionPoints(
+        **{f: getattr(in_mm, f) for f in POINT_FIELDS if f != "focus_expiration"},
+        focus_expiration=np.array([0.0, 100_500.0, 0.0]),
+    )
+    with pytest.raises(InvalidPlanError, match="points_ct.focus_expiration is out of range") as ei:
+        plan_spec_from_ct(far, T_robot_ct=np.eye(4), units="mm")
+    assert "y = 100500 mm" in ei.value.message and ei.value.details["limit"] == 100_000.0
+    # CT points in range, mapped by a far translation: the robot-frame points are refused.
+    T = np.eye(4)
+    T[:3, 3] = [0.0, 0.0, 1e6]
+    with pytest.raises(InvalidPlanError, match="points.skin_marker_expiration is out of range"):
+        plan_spec_from_ct(paper, T_robot_ct=T)
+
+
+def test_plan_request_names_the_out_of_range_scan_point():
+    from ppsr_core.planning import spec_from_request
+
+    paper = PlanSpec.scenario("paper").points
+    scans = {
+        phase: {
+            "focus": (getattr(paper, f"focus_{phase}") * 1e3).tolist(),
+            "skin_marker": (getattr(paper, f"skin_marker_{phase}") * 1e3).tolist(),
+        }
+        for phase in ("expiration", "inhalation")
+    }
+    doc = {"frame": "robot", "units": "mm", "scans": scans}
+    assert spec_from_request(doc).points.focus_expiration == pytest.approx(paper.focus_expiration)
+    doc["units"] = "m"  # millimetres declared as metres: ~300 m
+    with pytest.raises(InvalidPlanError, match=r"scans\.expiration\.focus is out of range"):
+        spec_from_request(doc)
+    doc["units"] = "mm"
+    scans["inhalation"]["skin_marker"] = [0.0, 0.0, -2e5]
+    with pytest.raises(InvalidPlanError, match=r"scans\.inhalation\.skin_marker .* -200000 mm"):
+        spec_from_request(doc)
+
+
+def test_depth_beyond_stroke_message_stays_short(robot):
+    with pytest.raises(DepthBeyondStrokeError) as ei:
+        build_plan(PlanSpec.scenario("paper", standoff_m=1e300), robot)
+    msg = ei.value.message
+    assert "standoff 1e+303 mm" in msg and "stroke is 250.0 mm" in msg, msg
+    assert len(msg) < 150 and not any(len(w) > 12 for w in msg.split()), msg

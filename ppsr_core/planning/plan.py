@@ -47,6 +47,13 @@ MIN_DEPTH_M: float = 1e-3
 N_DIRECT_CHECKS: int = 6
 
 
+def _mm(length_m: float) -> str:
+    """A length [m] for a message, in mm: 0.1 mm resolution, or 3 significant digits when
+    it is absurdly large (a 1e300 m standoff must not print 300 digits)."""
+    mm = float(length_m) * 1e3
+    return f"{mm:.1f}" if abs(mm) < 1e6 else f"{mm:.3g}"
+
+
 def _ro(a: np.ndarray) -> np.ndarray:
     a = np.ascontiguousarray(a, dtype=float)
     a.setflags(write=False)
@@ -550,8 +557,8 @@ def build_plan(spec: PlanSpec, robot: Any = None) -> Plan:
     if p.max() > stroke:
         i = int(np.argmax(p))
         raise DepthBeyondStrokeError(
-            f"the needle must travel {p[i] * 1e3:.1f} mm (standoff {spec.standoff_m * 1e3:.1f} mm"
-            f" + depth {d[i] * 1e3:.1f} mm) but the stroke is {stroke * 1e3:.1f} mm",
+            f"the needle must travel {_mm(p[i])} mm (standoff {_mm(spec.standoff_m)} mm"
+            f" + depth {_mm(d[i])} mm) but the stroke is {_mm(stroke)} mm",
             required_m=float(p[i]),
             stroke_m=stroke,
             t_plan_s=float(t[i]),

@@ -9,7 +9,8 @@ Optional: ``breathing`` (``period_s``, ``exponent_n``/``exponent``, ``phase_rad`
 ``heartbeat`` (true/false/"human"/"pig"), ``rate_bpm``, ``amplitude_mm``,
 ``skin_heartbeat_fraction``, ``hysteresis_mm``), ``cycles``, ``standoff_m``,
 ``control_rate_hz``, ``trigger_delay_s``, ``insertion_cycles``, ``blend_s``, ``name``.
-Unknown keys, wrong shapes and non-finite values raise
+Unknown keys, wrong shapes, non-finite values and coordinates beyond
+:data:`~ppsr_core.planning.spec.MAX_COORDINATE_M` raise
 :class:`~ppsr_core.errors.InvalidInputError` (registration failures raise their own typed
 errors).
 """
@@ -23,7 +24,7 @@ import numpy as np
 
 from ppsr_core.errors import InvalidInputError
 from ppsr_core.physiology import BreathingModel, HeartbeatModel, MotionPoints
-from ppsr_core.planning.spec import PlanSpec, plan_spec_from_ct
+from ppsr_core.planning.spec import PlanSpec, check_coordinate_range, plan_spec_from_ct
 
 #: Keys accepted at the top level of a request.
 TOP_KEYS = {
@@ -202,6 +203,9 @@ def spec_from_request(doc: Any) -> PlanSpec:
     units = d.get("units", "m")
     if units not in ("m", "mm"):
         _fail(f"units must be 'm' or 'mm', got {units!r}")
+    for phase in ("expiration", "inhalation"):
+        for key in ("focus", "skin_marker"):
+            check_coordinate_range(f"scans.{phase}.{key}", pts[f"{key}_{phase}"], units=units)
 
     kw: dict[str, Any] = {}
     if "breathing" in d:

@@ -32,6 +32,54 @@ POINT_FIELDS: tuple[str, ...] = (
     "focus_inhalation",
 )
 
+#: Largest coordinate magnitude of a point, in any frame [m]: patient, CT and robot fit well
+#: inside; beyond it a point is a unit or transcription error (and 1e300 m overflows).
+MAX_COORDINATE_M: float = 100.0
+#: Largest plan length n [breathing cycles].
+MAX_CYCLES: int = 200
+#: Accepted control rates [Hz], both ends included.
+CONTROL_RATE_RANGE_HZ: tuple[float, float] = (50.0, 10_000.0)
+#: Largest number of control samples of a plan, both ends included (bounds memory and build
+#: time: ~0.5 GB of trajectories). The server accepts fewer (``server.plans.MAX_PLAN_SAMPLES``).
+MAX_SAMPLES: int = 2_000_001
+
+_UNIT_SCALE = {"m": 1.0, "mm": 1e-3}
+_AXES = "xyz"
+
+
+def _show_int(v: int) -> str:
+    """``v`` for a message: its digits, or its size when it has too many to print."""
+    return str(v) if abs(v) < 10**15 else f"{'-' if v < 0 else ''}~2^{v.bit_length() - 1}"
+
+
+def check_coordinate_range(name: str, point: Any, *, units: str = "m") -> None:
+    """Refuse a point with a coordinate beyond :data:`MAX_COORDINATE_M` (no arithmetic on it).
+
+    Args:
+        name: How to call the point in the message (``"scans.expiration.focus"``).
+        point: Finite coordinates, shape (3,) [``units``].
+        units: ``"m"`` or ``"mm"``: the limit is converted, the point is not.
+
+    Raises:
+        InvalidPlanError: A coordinate out of range (an InvalidInputError); ``details`` hold
+            ``axis``, ``value``, ``limit`` and ``units``.
+    """
+    limit = MAX_COORDINATE_M / _UNIT_SCALE[units]
+    a = np.asarray(point, dtype=float)
+    magnitude = np.abs(a)
+    if np.all(magnitude <= limit):
+        return
+    i = int(np.argmax(magnitude))
+    raise InvalidPlanError(
+        f"{name} is out of range: {_AXES[i]} = {a[i]:.6g} {units}, beyond the +-{limit:g} "
+        f"{units} accepted (wrong units?)",
+        field=name,
+        axis=i,
+        value=float(a[i]),
+        limit=limit,
+        units=units,
+    )
+
 
 def _finite_float(name: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
@@ -49,7 +97,7 @@ def _positive(name: str, value: Any) -> float:
     return f
 
 
-def _vec3(name: str, value: Any) -> np.ndarray:
+def _vec3(name: str, value: Any, *, units: str = "m") -> np.ndarray:
     try:
         a = np.array(value, dtype=float)
     except (TypeError, ValueError):
@@ -58,15 +106,17 @@ def _vec3(name: str, value: Any) -> np.ndarray:
         raise InvalidInputError(f"{name} must have shape (3,), got {a.shape}", field=name)
     if not np.all(np.isfinite(a)):
         raise InvalidInputError(f"{name} must be finite", field=name)
+    check_coordinate_range(name, a, units=units)
     return a
 
 
-def check_points(points: Any, *, what: str = "points") -> MotionPoints:
-    """Validate a MotionPoints (each field a finite (3,) array)."""
+def check_points(points: Any, *, what: str = "points", units: str = "m") -> MotionPoints:
+    """Validate a MotionPoints: each field a finite (3,) array, every coordinate within
+    :data:`MAX_COORDINATE_M` (``units``: the unit the points are in, ``"m"`` or ``"mm"``)."""
     if not isinstance(points, MotionPoints):
         raise InvalidInputError(f"{what} must be a MotionPoints, got {type(points).__name__}")
     for f in POINT_FIELDS:
-        _vec3(f"{what}.{f}", getattr(points, f))
+        _vec3(f"{what}.{f}", getattr(points, f), units=units)
     return points
 
 
@@ -117,10 +167,11 @@ class PlanSpec:
         points: M2 and focus at end of expiration / end of inhalation, robot frame [m].
         breathing: The Lujan breathing model; its ``period_s`` is T = t_robot.
         heartbeat: Cardiac component, or None (off).
-        cycles: n: the plan lasts n T; even and >= ``min_cycles``.
+        cycles: n: the plan lasts n T; even, >= ``min_cycles`` and <= :data:`MAX_CYCLES`.
         standoff_m: Distance from the guide exit to the skin point along the needle [m], > 0.
-        control_rate_hz: Rate of the desired trajectories (1 kHz default); n T rate must be
-            an integer number of samples.
+        control_rate_hz: Rate of the desired trajectories (1 kHz default), in
+            :data:`CONTROL_RATE_RANGE_HZ`; n T rate must be a whole number of samples, and
+            the plan at most :data:`MAX_SAMPLES` samples long.
         trigger_delay_s: T', the delay module z^-k after the trigger [s]; None -> T/2 (end
             of expiration). Stored resolved.
         insertion_cycles: Number of periods the insertion is spread over, from T'; None ->
@@ -184,15 +235,47 @@ class PlanSpec:
             raise InvalidPlanError(
                 f"min_cycles must be even and >= 2, got {self.min_cycles}", field="min_cycles"
             )
+        shown = _show_int(self.cycles)
         if self.cycles % 2 or self.cycles < self.min_cycles:
             raise InvalidPlanError(
-                f"cycles must be even and >= {self.min_cycles}, got {self.cycles}",
+                f"cycles must be even and >= {self.min_cycles}, got {shown}",
                 field="cycles",
-                value=self.cycles,
+                value=self.cycles if abs(self.cycles) < 10**15 else shown,
                 min_cycles=self.min_cycles,
             )
         set_(self, "standoff_m", _positive("standoff_m", self.standoff_m))
         rate = _positive("control_rate_hz", self.control_rate_hz)
+        lo_hz, hi_hz = CONTROL_RATE_RANGE_HZ
+        # The size first: a plan too long or too finely sampled is refused naming its size.
+        # (Python floats overflow to inf, never raise; past 2^63 cycles the cap below answers.)
+        if self.cycles < 2**63:
+            samples = float(self.cycles) * period * rate
+            if samples + 1.0 > MAX_SAMPLES:
+                n_samples: float = round(samples) + 1 if samples < 1e15 else samples
+                finite = math.isfinite(n_samples)
+                raise InvalidPlanError(
+                    f"the plan would have {f'{n_samples:.15g}' if finite else 'over 1e308'} "
+                    f"control samples ({shown} cycles of {period:g} s at {rate:.6g} Hz); at most "
+                    f"{MAX_SAMPLES}: fewer cycles or a lower control_rate_hz",
+                    field="control_rate_hz" if rate > hi_hz else "cycles",
+                    max_samples=MAX_SAMPLES,
+                    **({"n_samples": n_samples} if finite else {}),
+                )
+        if self.cycles > MAX_CYCLES:
+            raise InvalidPlanError(
+                f"cycles must be at most {MAX_CYCLES}, got {shown}",
+                field="cycles",
+                value=self.cycles if self.cycles < 10**15 else shown,
+                max_cycles=MAX_CYCLES,
+            )
+        if not lo_hz <= rate <= hi_hz:
+            raise InvalidPlanError(
+                f"control_rate_hz must be in [{lo_hz:g}, {hi_hz:g}] Hz, got {rate:.3g}",
+                field="control_rate_hz",
+                value=rate,
+                min_hz=lo_hz,
+                max_hz=hi_hz,
+            )
         set_(self, "control_rate_hz", rate)
         samples = self.cycles * period * rate
         if abs(samples - round(samples)) > 1e-6 * max(1.0, samples):
@@ -242,7 +325,10 @@ class PlanSpec:
         set_(self, "skin_heartbeat_fraction", ratio)
         ik_rate = _positive("ik_rate_hz", self.ik_rate_hz)
         if ik_rate > rate:
-            raise InvalidPlanError("ik_rate_hz must not exceed control_rate_hz", field="ik_rate_hz")
+            raise InvalidPlanError(
+                f"ik_rate_hz ({ik_rate:g} Hz) must not exceed control_rate_hz ({rate:g} Hz)",
+                field="ik_rate_hz",
+            )
         set_(self, "ik_rate_hz", ik_rate)
         for name in ("joint_acceleration_limit_rad_s2", "carriage_acceleration_limit_m_s2"):
             set_(self, name, _positive(name, getattr(self, name)))
@@ -334,9 +420,6 @@ class PlanSpec:
         return scenario(name, **overrides)
 
 
-_UNIT_SCALE = {"m": 1.0, "mm": 1e-3}
-
-
 def plan_spec_from_ct(
     points_ct: MotionPoints,
     *,
@@ -364,11 +447,12 @@ def plan_spec_from_ct(
         **spec_kwargs: Further PlanSpec fields (breathing, cycles, standoff_m, ...).
 
     Raises:
-        InvalidInputError: Unknown unit, both or neither transform source, bad shapes.
+        InvalidInputError: Unknown unit, both or neither transform source, bad shapes,
+            coordinates out of range (CT points, or the points mapped into the robot frame).
     """
     if units not in _UNIT_SCALE:
         raise InvalidInputError(f"units must be 'm' or 'mm', got {units!r}", units=units)
-    check_points(points_ct, what="points_ct")
+    check_points(points_ct, what="points_ct", units=units)
     scale = _UNIT_SCALE[units]
     pts_ct_m = MotionPoints(
         **{f: np.asarray(getattr(points_ct, f), dtype=float) * scale for f in POINT_FIELDS}

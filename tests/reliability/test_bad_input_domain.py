@@ -15,7 +15,6 @@ import warnings
 from typing import Any
 
 import numpy as np
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from reliability_support import MARKER, POINT_FIELDS, marker_in_ct_mm, rigid_poses, robot_request
@@ -311,24 +310,12 @@ def test_perturbed_geometry_plans_finitely_or_refuses_typed(where, delta) -> Non
             assert np.all(np.isfinite(arr))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="reported to the planning owner: PlanSpec accepts any even cycles count and any "
-    "control rate, so build_plan(cycles=10**12) raises MemoryError (28 PiB) instead of a typed "
-    "InvalidPlanError (the server refuses > 120001 samples, the core does not)",
-)
 def test_oversized_plan_is_refused_with_a_typed_error() -> None:
     err = _typed(lambda: build_plan(PlanSpec.scenario("paper", cycles=10**12)))
     assert isinstance(err, InvalidInputError), err
     assert "cycles" in err.message or "samples" in err.message
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="reported to the planning owner: a focus at 1e300 m is planned with overflowing "
-    "arithmetic (RuntimeWarning: overflow / invalid value in planning/profile.py) and refused "
-    "as reason='joint_limit'; PlanSpec should bound coordinates as the API does (|x| < 1e4 m)",
-)
 def test_huge_coordinates_are_refused_without_overflow() -> None:
     doc = robot_request()
     doc["scans"]["expiration"]["focus"] = [1e300, 0.0, 0.0]
