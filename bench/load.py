@@ -1,0 +1,487 @@
+"""Load on the real server (issue 6 §2): 20 REST clients polling and creating plans, plus 2
+supervision-stream clients, for ``duration_s`` seconds on loopback.
+
+What runs: ``ppsr serve`` in its own process (viewer on, as users run it) on a temporary data
+dir, and, in this process, one asyncio loop with
+
+* 20 REST clients, each its own keep-alive connection, each looping: a request, then
+  ``think_s`` of think time (a dashboard polling). The mix, drawn per request from a seeded
+  generator: ``GET /supervision`` (the rest), 20 % ``GET /plans?limit=10``, 15 %
+  ``GET /audit?limit=20``, 10 % ``GET /plans/{id}`` (a plan created earlier), 10 %
+  ``GET /supervision/gains``, ``plan_fraction`` (2.5 %) ``POST /plans`` (a short clinical
+  plan: IK, splines, feasibility and a store write, ~0.17 s of CPU in the server process on
+  every request: the dominant load; 5 % halves the puncture's pace on 2 loaded cores);
+* 2 websocket clients on ``/api/v1/supervision/stream``, stamping every frame on arrival;
+* one operator that keeps a supervised run going at speed 1 (start, wait for its end, start
+  again), so the streams carry a live puncture (~100 Hz) as well as learning/idle (~33 Hz).
+
+An error is any response with an unexpected status, any exception or timeout, a stream that
+ends early, or a ``Traceback`` / ``ERROR`` line in the server's stderr. Latencies are what the
+clients see (request sent -> response read), their own event loop included.
+
+Run: ``python -m bench.load [--duration 30]`` (prints JSON) or ``bench.load.run(duration_s=30)``
+(``make bench``). ``tests/reliability/test_load.py`` runs an 8 s version.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+_TOKEN = "bench-load-operator-token-0123456"
+_REPO = Path(__file__).resolve().parents[1]
+REST_CLIENTS = 20
+STREAM_CLIENTS = 2
+SHORT_PLAN = {
+    "scenario": "clinical",
+    "cycles": 2,
+    "breathing": {"period_s": 2.0, "heartbeat": False},
+}
+#: (kind, weight): the REST clients' request mix (``create_plan`` set by ``plan_fraction``,
+#: ``get_supervision`` takes the rest).
+MIX: tuple[tuple[str, float], ...] = (
+    ("get_supervision", 0.0),
+    ("list_plans", 0.20),
+    ("list_audit", 0.15),
+    ("get_plan", 0.10),
+    ("get_gains", 0.10),
+    ("create_plan", 0.0),
+)
+_FINAL = ("done", "aborted", "fault")
+
+
+class _Server:
+    """``ppsr serve --port 0`` in a subprocess (stderr kept in a file); stopped with SIGTERM."""
+
+    def __init__(self, data_dir: Path, viewer: bool) -> None:
+        env = {k: v for k, v in os.environ.items() if not k.startswith("PPSR_")}
+        if "PPSR_ASSETS_DIR" in os.environ:
+            env["PPSR_ASSETS_DIR"] = os.environ["PPSR_ASSETS_DIR"]
+        env.update(PPSR_TOKEN=_TOKEN, PPSR_VIEWER="1" if viewer else "0", PYTHONUNBUFFERED="1")
+        self.stderr_path = data_dir.parent / "server.stderr"
+        self._stderr = open(self.stderr_path, "w")  # noqa: SIM115 (closed in stop)
+        code = "import sys; from ppsr_core.cli import main; sys.exit(main())"
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", code, "serve", "--port", "0", "--data-dir", str(data_dir)]
+            + ["--log-level", "warning"],
+            stdout=subprocess.PIPE,
+            stderr=self._stderr,
+            text=True,
+            env=env,
+            cwd=_REPO,
+        )
+        self.url = ""
+        deadline = time.monotonic() + 90
+        assert self.proc.stdout is not None
+        while not self.url:
+            line = self.proc.stdout.readline()
+            if not line or time.monotonic() > deadline:
+                self.stop()
+                raise RuntimeError(f"ppsr serve did not start: {self.stderr_text()[-2000:]}")
+            if m := re.search(r"API docs at (http://127\.0\.0\.1:\d+)/docs", line):
+                self.url = m.group(1)
+
+    def stderr_text(self) -> str:
+        if not self._stderr.closed:
+            self._stderr.flush()
+        return self.stderr_path.read_text(errors="replace")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=10)
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+        self._stderr.close()
+
+
+@dataclass
+class _Tally:
+    """What the clients saw."""
+
+    requests: list[tuple[str, float, float]] = field(default_factory=list)  # kind, t, latency
+    errors: list[str] = field(default_factory=list)
+    plan_ids: list[str] = field(default_factory=list)
+    #: per stream client: (arrival perf_counter, arrival time.time(), seq, workphase, run_id,
+    #: depth_m, t_s, wall_time_s) per state frame
+    streams: list[list[tuple]] = field(default_factory=list)
+    stream_errors: list[str] = field(default_factory=list)
+    runs: list[str] = field(default_factory=list)  # final workphase of each supervised run
+    abort_ms: list[float] = field(default_factory=list)  # abort request -> retracting frame
+
+
+def _weights(plan_fraction: float) -> tuple[list[str], Any]:
+    import numpy as np
+
+    kinds = [k for k, _ in MIX]
+    w = np.array([plan_fraction if k == "create_plan" else w for k, w in MIX])
+    w[kinds.index("get_supervision")] = max(1.0 - w.sum(), 0.0)
+    return kinds, w / w.sum()
+
+
+async def _rest_client(
+    index: int,
+    base: str,
+    deadline: float,
+    think_s: float,
+    tally: _Tally,
+    seed: int,
+    plan_fraction: float,
+) -> None:
+    import httpx
+    import numpy as np
+
+    rng = np.random.default_rng([seed, index])
+    kinds, weights = _weights(plan_fraction)
+    headers = {"Authorization": f"Bearer {_TOKEN}"}
+    async with httpx.AsyncClient(base_url=base, headers=headers, timeout=30.0) as client:
+        while time.perf_counter() < deadline:
+            kind = kinds[int(rng.choice(len(kinds), p=weights))]
+            if kind == "get_plan" and not tally.plan_ids:
+                kind = "list_plans"
+            method, path, body, expect = "GET", "", None, 200
+            if kind == "get_supervision":
+                path = "/api/v1/supervision"
+            elif kind == "list_plans":
+                path = "/api/v1/plans?limit=10"
+            elif kind == "list_audit":
+                path = "/api/v1/audit?limit=20"
+            elif kind == "get_plan":
+                path = f"/api/v1/plans/{tally.plan_ids[int(rng.integers(len(tally.plan_ids)))]}"
+            elif kind == "get_gains":
+                path = "/api/v1/supervision/gains"
+            else:
+                method, path, body, expect = "POST", "/api/v1/plans", SHORT_PLAN, 201
+            t0 = time.perf_counter()
+            try:
+                r = await client.request(method, path, json=body)
+                payload = r.json()
+            except Exception as exc:  # a timeout or a dropped connection is an error
+                tally.errors.append(f"{kind}: {type(exc).__name__}: {exc}")
+                continue
+            latency = time.perf_counter() - t0
+            tally.requests.append((kind, t0, latency))
+            if r.status_code != expect:
+                tally.errors.append(f"{kind}: HTTP {r.status_code}: {str(payload)[:200]}")
+            elif kind == "create_plan":
+                tally.plan_ids.append(payload["id"])
+            await asyncio.sleep(think_s)
+
+
+async def _stream_client(url: str, deadline: float, frames: list, tally: _Tally) -> None:
+    from websockets.asyncio.client import connect
+
+    headers = {"Authorization": f"Bearer {_TOKEN}"}
+    try:
+        async with connect(url, additional_headers=headers, max_size=2**22) as ws:
+            while time.perf_counter() < deadline:
+                try:
+                    message = await asyncio.wait_for(ws.recv(), timeout=1.0)
+                except TimeoutError:
+                    tally.stream_errors.append("no frame for 1 s")
+                    continue
+                stamp, wall = time.perf_counter(), time.time()
+                f = json.loads(message)
+                if f.get("type") == "state":
+                    frames.append(
+                        (
+                            stamp,
+                            wall,
+                            int(f["seq"]),
+                            f["workphase"],
+                            f["run_id"],
+                            float(f["depth_m"]),
+                            float(f["t_s"]),
+                            float(f["wall_time_s"]),
+                        )
+                    )
+    except Exception as exc:
+        tally.stream_errors.append(f"stream ended: {type(exc).__name__}: {exc}")
+
+
+async def _operator(
+    base: str, plan_id: str, deadline: float, tally: _Tally, frames: list[tuple]
+) -> None:
+    """Keeps a supervised run going at speed 1 until the deadline: start, wait (on the first
+    stream client's frames) until the needle is out, abort, time the abort to the first
+    ``retracting`` frame, wait for ``aborted``, start again."""
+    import httpx
+
+    async def first(pred, since: int, until: float) -> int | None:
+        i = since
+        while time.perf_counter() < until:
+            while i < len(frames):
+                if pred(frames[i]):
+                    return i
+                i += 1
+            await asyncio.sleep(0.002)
+        return None
+
+    async def cycle(client: Any) -> None:
+        since = len(frames)
+        r = await client.post(
+            "/api/v1/supervision/start",
+            json={"plan_id": plan_id, "iterations": 2, "speed": 1.0},
+        )
+        if r.status_code != 202:
+            tally.errors.append(f"supervision start: HTTP {r.status_code}: {r.text[:200]}")
+            await asyncio.sleep(0.5)
+            return
+        rid = r.json()["run_id"]
+        i = await first(
+            lambda f: f[4] == rid and (f[3] in _FINAL or (f[3] == "inserting" and f[5] > 1e-3)),
+            since,
+            deadline,
+        )
+        if i is None:  # the window closed first
+            await client.post("/api/v1/supervision/abort")
+            return
+        if frames[i][3] in _FINAL:  # ended before the needle was out (a fault?)
+            tally.runs.append(frames[i][3])
+            return
+        t0 = time.perf_counter()
+        r = await client.post("/api/v1/supervision/abort")
+        if r.status_code != 200 or r.json()["action"] != "retract":
+            tally.errors.append(f"supervision abort: HTTP {r.status_code}: {r.text[:200]}")
+        j = await first(lambda f: f[4] == rid and f[3] != "inserting", i, t0 + 30.0)
+        if j is None or frames[j][3] != "retracting":
+            tally.errors.append(f"no retracting frame after the abort of run {rid}")
+        else:
+            tally.abort_ms.append(1e3 * (frames[j][0] - t0))
+        k = await first(lambda f: f[4] == rid and f[3] in _FINAL, i, t0 + 60.0)
+        tally.runs.append(frames[k][3] if k is not None else "no_end")
+
+    headers = {"Authorization": f"Bearer {_TOKEN}"}
+    async with httpx.AsyncClient(base_url=base, headers=headers, timeout=30.0) as client:
+        while time.perf_counter() < deadline:
+            try:
+                await cycle(client)
+            except (httpx.HTTPError, ValueError, KeyError) as exc:
+                tally.errors.append(f"operator: {type(exc).__name__}: {exc}")
+                await asyncio.sleep(0.5)
+
+
+async def _drive(
+    base: str, plan_id: str, duration_s: float, think_s: float, seed: int, plan_fraction: float
+) -> Any:
+    tally = _Tally(plan_ids=[plan_id])
+    ws_url = base.replace("http://", "ws://") + "/api/v1/supervision/stream"
+    start = time.perf_counter()
+    deadline = start + duration_s
+    tally.streams = [[] for _ in range(STREAM_CLIENTS)]
+    tasks = [_stream_client(ws_url, deadline, frames, tally) for frames in tally.streams]
+    tasks.append(_operator(base, plan_id, deadline, tally, tally.streams[0]))
+    tasks += [
+        _rest_client(i, base, deadline, think_s, tally, seed, plan_fraction)
+        for i in range(REST_CLIENTS)
+    ]
+    await asyncio.gather(*tasks)
+    return tally, start, time.perf_counter()
+
+
+def _stream_figures(frames: list[tuple], start: float, end: float) -> dict:
+    """Frame rate at the client (every frame, idle resends included), the server's own publish
+    rate and pace during the puncture, and how late frames arrive."""
+    import numpy as np
+
+    if len(frames) < 2:
+        return {"frames": len(frames), "frames_per_s": 0.0, "min_1s_frames": 0}
+    t = np.array([f[0] for f in frames])
+    seq = np.array([f[2] for f in frames])
+    window = t[(t >= start + 1.0) & (t <= end)]  # the first second: connecting, first frame
+    span = max(end - (start + 1.0), 1e-9)
+    bins = np.floor(window - (start + 1.0)).astype(int)
+    full = int(np.floor(span))
+    per_s = np.bincount(bins[bins < full], minlength=full) if full else np.zeros(0, int)
+    # each snapshot once (its first arrival): delivery delay, and the puncture's publish rate
+    # and pace (simulated s per wall s; the run asks for 1.0) from the server's own stamps
+    fresh = [f for i, f in enumerate(frames) if i == 0 or f[2] != frames[i - 1][2]]
+    delay_ms = 1e3 * np.array([f[1] - f[7] for f in fresh])
+    moving = ("waiting_trigger", "inserting", "holding", "retracting")
+    punct = [f for f in fresh if f[3] in moving]
+    pace = publish_hz = None
+    if len(punct) > 2:
+        wall = np.array([f[7] for f in punct])
+        sim = np.array([f[6] for f in punct])
+        run = np.array([f[4] for f in punct])
+        same = (run[1:] == run[:-1]) & (np.diff(wall) < 0.5)
+        if same.any() and np.diff(wall)[same].sum() > 0:
+            pace = float(np.diff(sim)[same].sum() / np.diff(wall)[same].sum())
+            publish_hz = float(same.sum() / np.diff(wall)[same].sum())
+    return {
+        "frames": len(frames),
+        "frames_per_s": float(window.size / span),
+        "min_1s_frames": int(per_s.min()) if per_s.size else 0,
+        "max_gap_ms": float(1e3 * np.diff(t).max()),
+        "seq_nondecreasing": bool(np.all(np.diff(seq) >= 0)),  # idle resends repeat a seq
+        "delivery_delay_ms": {
+            "p50": float(np.percentile(delay_ms, 50)),
+            "p99": float(np.percentile(delay_ms, 99)),
+        },
+        "puncture_publish_hz": publish_hz,
+        "puncture_pace": pace,
+    }
+
+
+def run(
+    duration_s: float = 30.0,
+    think_s: float = 0.05,
+    viewer: bool = True,
+    seed: int = 0,
+    plan_fraction: float = 0.025,
+) -> dict[str, Any]:
+    """Load the real server for ``duration_s`` seconds and report what held.
+
+    Args:
+        duration_s: Length of the load phase [s] (the server start is not counted).
+        think_s: Pause of each REST client between two requests [s].
+        viewer: Run the server with the viewer and its dashboard (as ``ppsr serve`` does).
+        seed: Seed of the request mix.
+        plan_fraction: Share of the REST requests that create a plan.
+
+    Returns:
+        ``{"name": "load", "duration_s", "rest_clients", "stream_clients", "think_s",
+        "plan_fraction", "requests", "requests_per_s", "errors", "error_samples",
+        "latency_ms" {p50, p95, p99, max}, "latency_ms_by_kind" {kind: {n, p50, p99}},
+        "plans_created", "streams" [{frames, frames_per_s, min_1s_frames, max_gap_ms,
+        seq_nondecreasing, delivery_delay_ms {p50, p99}, puncture_publish_hz,
+        puncture_pace}], "stream_errors", "supervised_runs" {final workphase: count},
+        "abort_to_retracting_ms" [...], "server_errors", "server_cpu_per_s",
+        "client_cpu_per_s", "machine_busy_cores", "machine_cores", "viewer", "wall_s"}``.
+    """
+    import httpx
+    import numpy as np
+
+    if not duration_s > 0:
+        raise ValueError("duration_s must be > 0")
+    if not 0.0 <= plan_fraction <= 0.5:
+        raise ValueError("plan_fraction must lie in [0, 0.5]")
+    t_start = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="ppsr-bench-load-") as tmp:
+        server = _Server(Path(tmp) / "data", viewer)
+        try:
+            headers = {"Authorization": f"Bearer {_TOKEN}"}
+            with httpx.Client(base_url=server.url, headers=headers, timeout=60.0) as client:
+                _wait_healthy(client)
+                r = client.post("/api/v1/plans", json=SHORT_PLAN)
+                r.raise_for_status()
+                plan_id = r.json()["id"]
+            cpu0 = (_proc_cpu_s(server.proc.pid), time.process_time(), _machine_busy())
+            tally, start, end = asyncio.run(
+                _drive(server.url, plan_id, duration_s, think_s, seed, plan_fraction)
+            )
+            cpu1 = (_proc_cpu_s(server.proc.pid), time.process_time(), _machine_busy())
+        finally:
+            server.stop()
+            stderr = server.stderr_text()
+    lat = 1e3 * np.array([x[2] for x in tally.requests]) if tally.requests else np.zeros(1)
+    by_kind: dict[str, dict[str, float]] = {}
+    for kind, _ in MIX:
+        ks = 1e3 * np.array([x[2] for x in tally.requests if x[0] == kind])
+        if ks.size:
+            by_kind[kind] = {
+                "n": int(ks.size),
+                "p50": float(np.percentile(ks, 50)),
+                "p99": float(np.percentile(ks, 99)),
+            }
+    server_errors = [line for line in stderr.splitlines() if "Traceback" in line or "ERROR" in line]
+    runs: dict[str, int] = {}
+    for final in tally.runs:
+        runs[final] = runs.get(final, 0) + 1
+    return {
+        "name": "load",
+        "duration_s": float(end - start),
+        "rest_clients": REST_CLIENTS,
+        "stream_clients": STREAM_CLIENTS,
+        "think_s": think_s,
+        "plan_fraction": plan_fraction,
+        "requests": len(tally.requests),
+        "requests_per_s": len(tally.requests) / (end - start),
+        "errors": len(tally.errors),
+        "error_samples": tally.errors[:5],
+        "latency_ms": {
+            "p50": float(np.percentile(lat, 50)),
+            "p95": float(np.percentile(lat, 95)),
+            "p99": float(np.percentile(lat, 99)),
+            "max": float(lat.max()),
+        },
+        "latency_ms_by_kind": by_kind,
+        "plans_created": len(tally.plan_ids) - 1,
+        "streams": [_stream_figures(frames, start, end) for frames in tally.streams],
+        "stream_errors": tally.stream_errors[:5],
+        "supervised_runs": runs,
+        "abort_to_retracting_ms": [round(x, 1) for x in tally.abort_ms],
+        "server_errors": server_errors[:5],
+        # CPU seconds per second of load: the server process, this (client) process, and the
+        # whole machine (all cores; 2.0 = both of 2 cores busy), to tell a saturated server
+        # from one starved by other processes
+        "server_cpu_per_s": (cpu1[0] - cpu0[0]) / (end - start),
+        "client_cpu_per_s": (cpu1[1] - cpu0[1]) / (end - start),
+        "machine_busy_cores": (cpu1[2] - cpu0[2]) / (end - start),
+        "machine_cores": os.cpu_count(),
+        "viewer": viewer,
+        "wall_s": time.perf_counter() - t_start,
+    }
+
+
+def _proc_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process so far (Linux /proc; 0 elsewhere)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return 0.0
+    fields = stat[stat.rindex(")") + 2 :].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _machine_busy() -> float:
+    """Busy CPU seconds of the whole machine so far, all cores (Linux /proc/stat; 0 elsewhere)."""
+    try:
+        first = Path("/proc/stat").read_text().splitlines()[0].split()
+    except OSError:
+        return 0.0
+    ticks = [int(x) for x in first[1:]]
+    idle = ticks[3] + (ticks[4] if len(ticks) > 4 else 0)  # idle + iowait
+    return (sum(ticks[:8]) - idle) / os.sysconf("SC_CLK_TCK")
+
+
+def _wait_healthy(client: Any) -> None:
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        try:
+            if client.get("/api/v1/health").status_code == 200:
+                return
+        except Exception:
+            pass
+        time.sleep(0.05)
+    raise RuntimeError("the bench server never became healthy")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=30.0, help="load phase [s]")
+    parser.add_argument("--think", type=float, default=0.05, help="client think time [s]")
+    parser.add_argument("--plans", type=float, default=0.025, help="share creating plans")
+    parser.add_argument("--no-viewer", action="store_true")
+    args = parser.parse_args(argv)
+    report = run(args.duration, args.think, not args.no_viewer, plan_fraction=args.plans)
+    print(json.dumps(report, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

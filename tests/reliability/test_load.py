@@ -1,0 +1,52 @@
+"""Load (issue 6 §2), the short version of ``bench/load.py`` (``make bench`` runs 30 s).
+
+8 s against the real ``ppsr serve`` on loopback: 20 REST clients polling (supervision state,
+plan and audit listings, a plan, the gains) and creating plans, 2 supervision-stream clients,
+and an operator keeping a supervised run going (start, abort once the needle is out, restart).
+Asserts no error of any kind (unexpected status, exception or timeout, a stream that stalls for
+a second or ends, a Traceback/ERROR in the server's stderr) and a stream rate of at least 30
+frames/s at each client. The figures are printed (``-s``) for the report.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(180)]
+
+REPO = Path(__file__).resolve().parents[2]
+DURATION_S = 8.0
+MIN_STREAM_HZ = 30.0
+
+
+def _bench_load():
+    """``bench/load.py`` by path (``bench`` is not an installed package)."""
+    spec = importlib.util.spec_from_file_location("_ppsr_bench_load", REPO / "bench" / "load.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_20_rest_clients_and_2_streams_without_errors() -> None:
+    load = _bench_load()
+    report = load.run(duration_s=DURATION_S)
+    print("\nload figures: " + json.dumps(report, sort_keys=True))
+    assert report["duration_s"] >= DURATION_S
+    assert report["errors"] == 0, report["error_samples"]
+    assert report["server_errors"] == [], report["server_errors"]
+    assert report["stream_errors"] == [], report["stream_errors"]
+    # every client got answers all along, plans were created, the operator ran the session
+    assert report["requests"] >= report["rest_clients"] * 5
+    by_kind = report["latency_ms_by_kind"]
+    assert {"get_supervision", "list_plans", "create_plan"} <= set(by_kind)
+    assert report["plans_created"] >= 1
+    for stream in report["streams"]:
+        assert stream["frames_per_s"] >= MIN_STREAM_HZ, stream
+        assert stream["seq_nondecreasing"], stream
