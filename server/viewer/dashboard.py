@@ -291,7 +291,7 @@ class Dashboard:
             return
         try:
             plan, spec = self._plans.get(plan_id)
-            self.scene.set_plan(plan.tip_d, spec.points)
+            self.scene.set_plan(plan.tip_d, spec.points, plan.q_d[0])
         except (KeyError, PPSRError) as exc:
             _log.warning("viewer: plan %s not drawn: %s", plan_id, exc)
             return
@@ -310,7 +310,7 @@ class Dashboard:
             return False
         try:
             plan, spec = self._plans.get(plan_id)
-            self.scene.set_plan(plan.tip_d, spec.points)
+            self.scene.set_plan(plan.tip_d, spec.points, plan.q_d[0])
         except (KeyError, PPSRError) as exc:
             _log.warning("viewer: plan %s not previewed: %s", plan_id, exc)
             return False

@@ -298,7 +298,8 @@ class SupervisionScene:
 
     Args:
         server: The ``viser.ViserServer`` (from :class:`~server.viewer.runtime.ViewerRuntime`).
-        robot: A ``PPSRRobot`` (only ``.model`` is used; the scene keeps its own ``pin.Data``,
+        robot: A ``PPSRRobot`` (``.model``, and ``.q_home`` when present: the pose drawn first;
+            the scene keeps its own ``pin.Data``,
             so it never shares kinematic state with the simulation thread).
         urdf_path: URDF whose visuals are drawn (default ``ppsr_core.assets.urdf_path()``).
         trail_max_points: Bound on the actual tip trail length (points).
@@ -358,10 +359,11 @@ class SupervisionScene:
         self._skin_rotation = np.eye(3)
         self.last_frame: SceneFrame | None = None
         self._build()
-        q0 = pin.neutral(self._model)
+        q_home = getattr(robot, "q_home", None)
+        q0 = pin.neutral(self._model) if q_home is None else _vec("robot.q_home", q_home, 7)
         self._forward(q0)
         self._pose_robot(self._link_fids)
-        self._aim_camera(self._data.oMf[self._tip_fid].translation.copy(), None)
+        self._aim_camera(self._data.oMf[self._tip_fid].translation.copy())
 
     # --- public ------------------------------------------------------------------------------
 
@@ -426,11 +428,11 @@ class SupervisionScene:
                     trail.visible = True
             self.last_frame = frame
 
-    def set_plan(self, tip_path: Any, points: Any) -> None:
+    def set_plan(self, tip_path: Any, points: Any, q_start: Any = None) -> None:
         """Draw the static parts of a plan: the planned tip path and the four CT positions.
 
-        Also orients the skin patch (its normal along the M2 breathing motion) and aims the
-        initial camera at the puncture site.
+        Also orients the skin patch (its normal along the M2 breathing motion, turned to point
+        up) and aims the initial camera at the puncture site with the robot in view.
 
         Args:
             tip_path: Planned tip positions, shape (N, 3) [m] (e.g. ``Plan.tip_d``; decimated
@@ -443,6 +445,7 @@ class SupervisionScene:
             InvalidInputError: Bad shapes or non-finite values.
         """
         path = _decimate(_points("tip_path", tip_path))
+        q_cam = None if q_start is None else _vec("q_start", q_start, 7)
         ct = {}
         for name in CT_POINT_NAMES:
             if not hasattr(points, name):
@@ -454,6 +457,8 @@ class SupervisionScene:
             np.linalg.norm(ct["focus_inhalation"] - ct["focus_expiration"])
         )
         normal = motion / np.linalg.norm(motion) if amplitude_mm > 1e-3 else np.array([0, 0, 1.0])
+        if normal[2] < 0.0:  # the breathing axis, oriented away from the floor (skin dome up)
+            normal = -normal
         with self._lock, self._server.atomic():
             n = self._nodes
             planned = n[f"{ROOT}/paths/planned"]
@@ -475,7 +480,9 @@ class SupervisionScene:
             n[f"{ROOT}/patient/skin_marker"].position = ct["skin_marker_expiration"]
             n[f"{ROOT}/patient/focus"].position = ct["focus_expiration"]
             site = 0.5 * (ct["skin_marker_expiration"] + ct["focus_expiration"])
-            self._aim_camera(site, normal)
+            self._aim_camera(
+                site, np.concatenate([np.array(list(ct.values())), path]), q_robot=q_cam
+            )
 
     def set_learned_path(self, tip_path: Any) -> None:
         """Draw the tip path the ILC has learned so far, shape (N, 3) [m].
@@ -518,6 +525,8 @@ class SupervisionScene:
 
     def _build(self) -> None:
         scene = self._server.scene
+        # No shadow maps: under software GL (SwiftShader) they made every frame take seconds.
+        scene.configure_default_lights(enabled=True, cast_shadow=False)
         for group in ("", "/robot", "/needle", "/patient", "/ct", "/paths"):
             self._add(ROOT + group, scene.add_frame(ROOT + group, show_axes=False))
         self._add(
@@ -542,6 +551,8 @@ class SupervisionScene:
             pose = {
                 "wxyz": _wxyz(visual.T_link_visual[:3, :3]),
                 "position": visual.T_link_visual[:3, 3],
+                "cast_shadow": False,
+                "receive_shadow": False,
             }
             self._add(name, self._add_visual(name, visual, pose))
         self._add(
@@ -695,16 +706,46 @@ class SupervisionScene:
             node.wxyz = _wxyz(placement.rotation)
             node.position = placement.translation
 
-    def _aim_camera(self, site: np.ndarray, normal: np.ndarray | None) -> None:
-        """Initial camera for new browsers: looking at ``site`` from the side and above."""
-        horizontal = np.array([site[0], site[1], 0.0])
-        if np.linalg.norm(horizontal) < 1e-6:
-            horizontal = np.array([1.0, 0.0, 0.0])
-        horizontal /= np.linalg.norm(horizontal)
-        side = np.cross([0.0, 0.0, 1.0], horizontal)
-        up = np.array([0.0, 0.0, 1.0]) if normal is None else np.asarray(normal, dtype=float)
-        offset = 0.55 * side + 0.35 * up + 0.25 * horizontal
+    def _robot_points(self, q: np.ndarray | None = None) -> np.ndarray:
+        """Origins of the robot's link frames, shape (L, 3) [m]: at ``q`` (7,), else at the
+        last FK."""
+        data = self._data
+        if q is not None:
+            data = self._model.createData()
+            pin.framesForwardKinematics(self._model, data, q)
+        return np.array([data.oMf[fid].translation for fid in self._link_fids.values()])
+
+    def _aim_camera(
+        self,
+        site: np.ndarray,
+        site_points: np.ndarray | None = None,
+        q_robot: np.ndarray | None = None,
+    ) -> None:
+        """Initial camera for new browsers: the puncture site AND the robot in view.
+
+        Looks from the patient side (the far side of ``site`` from the robot base), a little
+        to the side and above, at the centre of the box holding the site points and every
+        robot link origin, from far enough that a sphere around them fits the field of view.
+        """
+        points = [np.asarray(site, dtype=float).reshape(1, 3), self._robot_points(q_robot)]
+        if site_points is not None:
+            points.append(np.asarray(site_points, dtype=float).reshape(-1, 3))
+        cloud = np.concatenate(points)
+        lo, hi = cloud.min(axis=0), cloud.max(axis=0)
+        centre = 0.5 * (lo + hi)
+        centre = 0.6 * centre + 0.4 * np.asarray(site, dtype=float)  # bias toward the site
+        radius = float(np.linalg.norm(cloud - centre, axis=1).max()) + 0.04
+        base = self._data.oMf[self._link_fids[self._links[0]]].translation
+        away = np.array([site[0] - base[0], site[1] - base[1], 0.0])
+        if np.linalg.norm(away) < 1e-6:
+            away = np.array([1.0, 0.0, 0.0])
+        away /= np.linalg.norm(away)
+        side = np.cross([0.0, 0.0, 1.0], away)
+        direction = 0.85 * away + 0.45 * side + 0.3 * np.array([0.0, 0.0, 1.0])
+        direction /= np.linalg.norm(direction)
         camera = self._server.initial_camera
-        camera.look_at = tuple(float(v) for v in site)
-        camera.position = tuple(float(v) for v in site + offset)
+        half_fov = 0.5 * float(camera.fov)
+        distance = 1.7 * radius / math.tan(half_fov)  # link origins: the meshes stick out
+        camera.look_at = tuple(float(v) for v in centre)
+        camera.position = tuple(float(v) for v in centre + distance * direction)
         camera.up = (0.0, 0.0, 1.0)

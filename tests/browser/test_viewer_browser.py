@@ -5,9 +5,9 @@ and WebGL rendering of the robot. Artifacts in ``tests/artifacts/`` (gitignored)
 ``viewer.png`` (the dashboard as the operator sees it), ``viewer_scene.png`` (panel folded,
 the image the robot check reads) and ``viewer_metrics.json`` (seconds per stage).
 
-Software GL is slow here (every frame of the shadowed scene takes seconds on two shared
-cores), so the tests share one loaded page and the rendering test runs first: once the scene
-has faded in, the DOM checks of the others are quick.
+Software GL is slow here (a frame can take seconds on two shared cores), so the tests share
+one loaded page and the rendering test runs first: once the scene has faded in, the DOM
+checks of the others are quick.
 """
 
 from __future__ import annotations
@@ -75,11 +75,7 @@ def _solid_fraction(png: bytes, exclude: list[dict[str, float]]) -> float:
 def test_webgl_renders_the_robot(viewer: LoadedViewer) -> None:
     page = viewer.page
     steps = _Steps(viewer.timings_s)
-    # The idle camera (aimed at the needle tip) crops the robot: zoom out once, as an operator
-    # would, while the environment map still loads (its fade-in frames then draw this view).
-    page.mouse.move(VIEWPORT["width"] * 0.4, VIEWPORT["height"] * 0.6)
-    page.mouse.wheel(0, 1200)
-    steps.mark("zoom")
+    # The idle camera frames the robot and the needle tip (no zoom needed).
     wait_for_render(page)
     render_s = steps.mark("render")
     # Viser logs its WebGL probe: "WebGL support: true, renderer: ANGLE (... SwiftShader ...)".
@@ -140,8 +136,9 @@ def _look_at_the_scene(page, viewer: LoadedViewer, renderer: str, render_s: floa
     )
     fraction = _solid_fraction(png, boxes)
     viewer.timings_s["solid_fraction"] = fraction
-    # Measured at the idle camera: the UR5 (partly in view) ~1.3 %, the whole UR5 ~1.4 %; the
-    # robot behind the unfolded panel ~0.3 % (slivers); an empty scene (grid, labels) ~0.
+    # Measured at the idle camera (the whole UR5 in view, shadows off): see solid_fraction in
+    # viewer_metrics.json; the robot behind the unfolded panel ~0.3 % (slivers); an empty
+    # scene (grid, labels) ~0.
     assert fraction > 0.008, (
         f"only {fraction:.4f} of the view is a solid shape: is the robot drawn? (renderer "
         f"{renderer}, fade-in took {render_s:.1f} s; see {ARTIFACTS_DIR / 'viewer_scene.png'})"

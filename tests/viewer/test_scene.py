@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -200,12 +202,48 @@ def test_set_plan_draws_static_parts_and_aims_camera(scene, runtime, robot):
     # Skin normal = M2 breathing direction (+z here): local z of the patch maps to it.
     skin = _world_pose(scene.nodes[SKIN_NODE])
     np.testing.assert_allclose(skin[:3, 2], [0.0, 0.0, 1.0], atol=1e-9)
-    camera = runtime.server.initial_camera
-    np.testing.assert_allclose(camera.look_at, [0.46, 0.10, 0.175], atol=1e-9)
-    assert np.linalg.norm(camera.position - camera.look_at) > 0.3
+    _assert_camera_frames(runtime, robot, points, None)
 
     scene.set_learned_path(path + [0.0, 0.0, 0.001])
     assert scene.nodes["/ppsr/paths/learned"].visible
+
+
+def _assert_camera_frames(runtime, robot, points, q_start) -> None:
+    """The initial camera is above the floor, on the patient side, and sees the site and
+    every robot link origin (at ``q_start``, else at q_home) inside its field of view."""
+    camera = runtime.server.initial_camera
+    position, look_at = np.array(camera.position), np.array(camera.look_at)
+    assert tuple(camera.up) == (0.0, 0.0, 1.0)
+    assert position[2] > look_at[2] > 0.0  # slightly above, looking down on the site
+    site = 0.5 * (np.array(points.skin_marker_expiration) + np.array(points.focus_expiration))
+    q = np.asarray(robot.q_home if q_start is None else q_start, dtype=float)
+    base = robot.frame_pose(q, "base_link")[:3, 3]
+    # Patient side: the camera is farther from the robot base (horizontally) than the site.
+    assert np.linalg.norm((position - base)[:2]) > np.linalg.norm((site - base)[:2]) + 0.1
+    axis = (look_at - position) / np.linalg.norm(look_at - position)
+    half_fov = 0.5 * float(camera.fov)
+    links = ("base_link", "shoulder_link", "forearm_link", "wrist_3_link", "actuator_housing")
+    for target in [site, *(robot.frame_pose(q, link)[:3, 3] for link in links)]:
+        ray = (target - position) / np.linalg.norm(target - position)
+        assert math.acos(np.clip(ray @ axis, -1.0, 1.0)) < 0.8 * half_fov, target
+
+
+def test_breathing_downwards_still_puts_the_camera_and_the_skin_up(scene, runtime, robot):
+    # The paper scenario: M2 moves DOWN on inhalation (z 0.30 -> 0.185).
+    points = MotionPoints(
+        skin_marker_expiration=[0.25, 0.26, 0.30],
+        skin_marker_inhalation=[0.26, 0.27, 0.185],
+        focus_expiration=[0.30, 0.305, 0.20],
+        focus_inhalation=[0.20, 0.20, 0.10],
+    )
+    q_start = np.array([-1.8053, -1.5045, 1.4612, -0.7599, -1.2285, 2.09, 0.0])
+    path = np.linspace([0.274, 0.287, 0.205], [0.2, 0.2, 0.1], 300)
+    scene.set_plan(path, points, q_start)
+    skin = _world_pose(scene.nodes[SKIN_NODE])
+    motion = np.subtract(points.skin_marker_inhalation, points.skin_marker_expiration)
+    np.testing.assert_allclose(skin[:3, 2], -motion / np.linalg.norm(motion), atol=1e-9)
+    assert skin[2, 2] > 0.9  # the skin dome faces up
+    _assert_camera_frames(runtime, robot, points, q_start)
 
 
 def test_bad_input_is_a_typed_error(scene, robot):
