@@ -1,0 +1,126 @@
+"""Render ``bench/results/latest.json`` as the README's results table (Markdown).
+
+Usage: ``python -m bench.report [PATH]`` prints the table; the README section "Results" is
+pasted from it after every ``make bench``, so the README never shows a figure that was not
+measured.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from bench.run import RESULTS
+
+
+def _f(value: Any, fmt: str) -> str:
+    if value is None:
+        return "n/a"
+    try:
+        return fmt.format(value)
+    except (TypeError, ValueError):
+        return str(value)
+
+
+def _part(srv: dict[str, Any], key: str) -> dict[str, Any]:
+    d = srv.get(key) or {}
+    return {} if "error" in d else d
+
+
+def rows(d: dict[str, Any]) -> list[tuple[str, str, str]]:
+    """(figure, measured, target) rows from a ``make bench`` result."""
+    p, cl, s = d["paper"], d["clinical"], d["speed"]
+    irr = cl["irregular"]
+    out = [
+        (
+            "paper, 20 iterations: tip error max, last iteration",
+            _f(p["tip_error_max_mm_last"], "{:.2e} mm"),
+            "<= 0.05 mm (aim 0.01)",
+        ),
+        (
+            "paper, 20 iterations: actuator error max, last iteration",
+            _f(p["actuator_error_max_mm_last"], "{:.2e} mm"),
+            "<= 0.05 mm (aim 0.01)",
+        ),
+        ("paper: tip error fall, iteration 1 -> 20", _f(p["tip_fall"], "{:.0f}x"), ">= 10x"),
+        (
+            "paper: tip to focus at the end of insertion (regular)",
+            _f(p["tip_to_focus_mm_regular"], "{:.2e} mm"),
+            "",
+        ),
+        (
+            "clinical: tip to focus, regular breathing",
+            _f(cl["tip_to_focus_mm_regular"], "{:.3f} mm"),
+            "",
+        ),
+        (
+            f"clinical, irregular breathing, {irr['completed']}/{irr['seeds']} seeds, "
+            "fixed-timer synchronizer: tip to focus p50 / p95",
+            f"{_f(irr['p50_mm'], '{:.2f}')} / {_f(irr['p95_mm'], '{:.2f}')} mm",
+            "baseline",
+        ),
+        (
+            "speed: ilc_wall_s / bare_wall_s (160,000 steps)",
+            f"{_f(s['ilc_wall_s'], '{:.2f}')} / {_f(s['bare_wall_s'], '{:.2f}')} s",
+            "",
+        ),
+        ("speed: ratio (wall; CPU)", f"{s['ratio']:.2f}; {s['ratio_cpu']:.2f}", "<= 1.5"),
+        (
+            "speed: pin_step_us vs rtb_step_us (roboticstoolbox-python)",
+            f"{_f(s['pin_step_us'], '{:.1f}')} vs {_f(s['rtb_step_us'], '{:.0f}')} us",
+            "",
+        ),
+    ]
+    srv = d.get("server") or {}
+    api, ab = _part(srv, "api_latency"), _part(srv, "abort_latency")
+    vc, ld = _part(srv, "viewer_cpu"), _part(srv, "load")
+    if srv:
+        out += [
+            (
+                "POST /plans (paper) p50 / p99",
+                f"{_f(api.get('p50_ms'), '{:.0f}')} / {_f(api.get('p99_ms'), '{:.0f}')} ms",
+                "",
+            ),
+            (
+                f"abort -> first retracting frame, p50 / p99 over {ab.get('aborts', 'n/a')}",
+                f"{_f(ab.get('p50_ms'), '{:.1f}')} / {_f(ab.get('p99_ms'), '{:.1f}')} ms",
+                "p99 <= 20 ms",
+            ),
+            (
+                "viewer CPU at 30 Hz, one browser",
+                _f(vc.get("cpu_percent_one_core"), "{:.1f} % of a core"),
+                "<= 25 %",
+            ),
+        ]
+        if ld:
+            out.append(
+                (
+                    f"load: 20 REST clients + 2 streams, {_f(ld.get('duration_s'), '{:.0f}')} s",
+                    ", ".join(
+                        f"{k} {_f(v, '{:.4g}')}"
+                        for k, v in ld.items()
+                        if isinstance(v, int | float) and k != "duration_s"
+                    )[:200],
+                    "0 errors, streams >= 30 Hz",
+                )
+            )
+    return out
+
+
+def markdown(d: dict[str, Any]) -> str:
+    lines = ["| figure | measured | target |", "| --- | --- | --- |"]
+    lines += [f"| {a} | {b} | {c} |" for a, b, c in rows(d)]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    path = Path(args[0]) if args else RESULTS / "latest.json"
+    print(markdown(json.loads(path.read_text(encoding="utf-8"))))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
