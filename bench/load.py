@@ -182,17 +182,21 @@ async def _rest_client(
             await asyncio.sleep(think_s)
 
 
-async def _stream_client(url: str, deadline: float, frames: list, tally: _Tally) -> None:
+async def _stream_client(
+    url: str, deadline: float, stop: asyncio.Event, frames: list, tally: _Tally
+) -> None:
+    """Reads frames until ``stop`` (set once every other client is done)."""
     from websockets.asyncio.client import connect
 
     headers = {"Authorization": f"Bearer {_TOKEN}"}
     try:
         async with connect(url, additional_headers=headers, max_size=2**22) as ws:
-            while time.perf_counter() < deadline:
+            while not stop.is_set():
                 try:
                     message = await asyncio.wait_for(ws.recv(), timeout=1.0)
                 except TimeoutError:
-                    tally.stream_errors.append("no frame for 1 s")
+                    if time.perf_counter() < deadline:
+                        tally.stream_errors.append("no frame for 1 s")
                     continue
                 stamp, wall = time.perf_counter(), time.time()
                 f = json.loads(message)
@@ -257,12 +261,13 @@ async def _operator(
         r = await client.post("/api/v1/supervision/abort")
         if r.status_code != 200 or r.json()["action"] != "retract":
             tally.errors.append(f"supervision abort: HTTP {r.status_code}: {r.text[:200]}")
-        j = await first(lambda f: f[4] == rid and f[3] != "inserting", i, t0 + 30.0)
+        until = min(t0 + 30.0, deadline + 15.0)
+        j = await first(lambda f: f[4] == rid and f[3] != "inserting", i, until)
         if j is None or frames[j][3] != "retracting":
             tally.errors.append(f"no retracting frame after the abort of run {rid}")
         else:
             tally.abort_ms.append(1e3 * (frames[j][0] - t0))
-        k = await first(lambda f: f[4] == rid and f[3] in _FINAL, i, t0 + 60.0)
+        k = await first(lambda f: f[4] == rid and f[3] in _FINAL, i, until)
         tally.runs.append(frames[k][3] if k is not None else "no_end")
 
     headers = {"Authorization": f"Bearer {_TOKEN}"}
@@ -283,14 +288,20 @@ async def _drive(
     start = time.perf_counter()
     deadline = start + duration_s
     tally.streams = [[] for _ in range(STREAM_CLIENTS)]
-    tasks = [_stream_client(ws_url, deadline, frames, tally) for frames in tally.streams]
-    tasks.append(_operator(base, plan_id, deadline, tally, tally.streams[0]))
-    tasks += [
+    stop = asyncio.Event()
+    streams = [
+        asyncio.create_task(_stream_client(ws_url, deadline, stop, frames, tally))
+        for frames in tally.streams
+    ]
+    others = [_operator(base, plan_id, deadline, tally, tally.streams[0])]
+    others += [
         _rest_client(i, base, deadline, think_s, tally, seed, plan_fraction)
         for i in range(REST_CLIENTS)
     ]
-    await asyncio.gather(*tasks)
-    return tally, start, time.perf_counter()
+    await asyncio.gather(*others)
+    stop.set()
+    await asyncio.gather(*streams)
+    return tally, start, deadline
 
 
 def _stream_figures(frames: list[tuple], start: float, end: float) -> dict:
@@ -381,10 +392,12 @@ def run(
                 r.raise_for_status()
                 plan_id = r.json()["id"]
             cpu0 = (_proc_cpu_s(server.proc.pid), time.process_time(), _machine_busy())
+            t_drive = time.perf_counter()
             tally, start, end = asyncio.run(
                 _drive(server.url, plan_id, duration_s, think_s, seed, plan_fraction)
             )
             cpu1 = (_proc_cpu_s(server.proc.pid), time.process_time(), _machine_busy())
+            t_drive = time.perf_counter() - t_drive
         finally:
             server.stop()
             stderr = server.stderr_text()
@@ -429,9 +442,9 @@ def run(
         # CPU seconds per second of load: the server process, this (client) process, and the
         # whole machine (all cores; 2.0 = both of 2 cores busy), to tell a saturated server
         # from one starved by other processes
-        "server_cpu_per_s": (cpu1[0] - cpu0[0]) / (end - start),
-        "client_cpu_per_s": (cpu1[1] - cpu0[1]) / (end - start),
-        "machine_busy_cores": (cpu1[2] - cpu0[2]) / (end - start),
+        "server_cpu_per_s": (cpu1[0] - cpu0[0]) / t_drive,
+        "client_cpu_per_s": (cpu1[1] - cpu0[1]) / t_drive,
+        "machine_busy_cores": (cpu1[2] - cpu0[2]) / t_drive,
         "machine_cores": os.cpu_count(),
         "viewer": viewer,
         "wall_s": time.perf_counter() - t_start,
