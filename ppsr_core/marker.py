@@ -25,7 +25,12 @@ MARKER_BALLS_M.setflags(write=False)
 BALL_RADIUS_M: float = 0.005
 
 #: Names of the ball frames in the URDF, in model order.
-BALL_FRAME_NAMES: tuple[str, ...] = ("marker_ball_1", "marker_ball_2", "marker_ball_3", "marker_ball_4")
+BALL_FRAME_NAMES: tuple[str, ...] = (
+    "marker_ball_1",
+    "marker_ball_2",
+    "marker_ball_3",
+    "marker_ball_4",
+)
 
 
 def marker_balls() -> np.ndarray:
