@@ -95,15 +95,20 @@ def rows(d: dict[str, Any]) -> list[tuple[str, str, str]]:
             ),
         ]
         if ld:
+            lat = ld.get("latency_ms") or {}
+            streams = ld.get("streams") or []
+            aborts = ld.get("abort_to_retracting_ms") or []
             out.append(
                 (
-                    f"load: 20 REST clients + 2 streams, {_f(ld.get('duration_s'), '{:.0f}')} s",
-                    ", ".join(
-                        f"{k} {_f(v, '{:.4g}')}"
-                        for k, v in ld.items()
-                        if isinstance(v, int | float) and k != "duration_s"
-                    )[:200],
-                    "0 errors, streams >= 30 Hz",
+                    f"load: {ld.get('rest_clients')} REST clients + {ld.get('stream_clients')} "
+                    f"streams, {_f(ld.get('duration_s'), '{:.0f}')} s",
+                    f"{ld.get('requests')} requests ({_f(ld.get('requests_per_s'), '{:.0f}')}/s), "
+                    f"{ld.get('errors')} errors; latency p50 {_f(lat.get('p50'), '{:.0f}')} / "
+                    f"p99 {_f(lat.get('p99'), '{:.0f}')} ms; streams "
+                    + " and ".join(f"{st['frames_per_s']:.1f}" for st in streams)
+                    + " frames/s"
+                    + (f"; abort under load {max(aborts):.0f} ms" if aborts else ""),
+                    "0 errors, streams >= 30 /s",
                 )
             )
     return out

@@ -164,13 +164,23 @@ def _server_rows(srv: dict[str, Any]) -> list[tuple[str, str, str]]:
             fig("load", "{} req, {} errors", "requests", "errors"),
             "0 errors",
         ),
-        ("load: REST latency p50 / p99", fig("load", "{:.0f} / {:.0f} ms", "p50_ms", "p99_ms"), ""),
-        (
-            "load: stream rate per client (min)",
-            fig("load", "{:.1f} frames/s", "stream_min_hz"),
-            ">= 30",
-        ),
+        ("load: REST latency p50 / p99", _load_latency(srv.get("load", {})), ""),
+        ("load: stream rate per client (min)", _load_stream(srv.get("load", {})), ">= 30 /s"),
     ]
+
+
+def _load_latency(d: dict[str, Any]) -> str:
+    lat = d.get("latency_ms") or {}
+    if "p50" not in lat:
+        return "n/a"
+    return f"{lat['p50']:.0f} / {lat['p99']:.0f} ms"
+
+
+def _load_stream(d: dict[str, Any]) -> str:
+    streams = d.get("streams") or []
+    if not streams:
+        return "n/a"
+    return f"{min(st['frames_per_s'] for st in streams):.1f} frames/s"
 
 
 def _table(out: dict[str, Any]) -> None:
