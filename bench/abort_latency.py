@@ -19,66 +19,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import re
-import subprocess
-import sys
 import tempfile
 import threading
 import time
 from pathlib import Path
 from typing import Any
 
+from bench._serve import SHORT_PLAN, ServeProcess
+
 _TOKEN = "bench-abort-latency-token-0123"
 MIN_ABORTS = 50
 TARGET_P99_MS = 20.0
-SHORT_PLAN = {
-    "scenario": "clinical",
-    "cycles": 2,
-    "breathing": {"period_s": 2.0, "heartbeat": False},
-}
-_REPO = Path(__file__).resolve().parents[1]
-
-
-class _Server:
-    """``ppsr serve --port 0`` in a subprocess; stopped with SIGTERM (graceful)."""
-
-    def __init__(self, data_dir: Path, viewer: bool) -> None:
-        env = {k: v for k, v in os.environ.items() if not k.startswith("PPSR_")}
-        if "PPSR_ASSETS_DIR" in os.environ:
-            env["PPSR_ASSETS_DIR"] = os.environ["PPSR_ASSETS_DIR"]
-        env.update(PPSR_TOKEN=_TOKEN, PPSR_VIEWER="1" if viewer else "0", PYTHONUNBUFFERED="1")
-        code = "import sys; from ppsr_core.cli import main; sys.exit(main())"
-        self.proc = subprocess.Popen(
-            [sys.executable, "-c", code, "serve", "--port", "0", "--data-dir", str(data_dir)]
-            + ["--log-level", "warning"],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
-            text=True,
-            env=env,
-            cwd=_REPO,
-        )
-        self.url = ""
-        deadline = time.monotonic() + 90
-        assert self.proc.stdout is not None
-        while not self.url:
-            line = self.proc.stdout.readline()
-            if not line or time.monotonic() > deadline:
-                self.stop()
-                raise RuntimeError("ppsr serve did not start")
-            if m := re.search(r"API docs at (http://127\.0\.0\.1:\d+)/docs", line):
-                self.url = m.group(1)
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
-        if self.proc.stdout is not None:
-            self.proc.stdout.close()
 
 
 class _Stream(threading.Thread):
@@ -148,7 +99,7 @@ def run(n: int = MIN_ABORTS, speed: float = 20.0, viewer: bool = True) -> dict[s
         raise ValueError("n must be >= 1")
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="ppsr-bench-abort-") as tmp:
-        server = _Server(Path(tmp) / "data", viewer)
+        server = ServeProcess(Path(tmp) / "data", _TOKEN, viewer=viewer)
         stream = None
         try:
             headers = {"Authorization": f"Bearer {_TOKEN}"}

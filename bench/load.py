@@ -29,24 +29,17 @@ import argparse
 import asyncio
 import json
 import os
-import re
-import subprocess
-import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from bench._serve import SHORT_PLAN, ServeProcess
+
 _TOKEN = "bench-load-operator-token-0123456"
-_REPO = Path(__file__).resolve().parents[1]
 REST_CLIENTS = 20
 STREAM_CLIENTS = 2
-SHORT_PLAN = {
-    "scenario": "clinical",
-    "cycles": 2,
-    "breathing": {"period_s": 2.0, "heartbeat": False},
-}
 #: (kind, weight): the REST clients' request mix (``create_plan`` set by ``plan_fraction``,
 #: ``get_supervision`` takes the rest).
 MIX: tuple[tuple[str, float], ...] = (
@@ -58,55 +51,6 @@ MIX: tuple[tuple[str, float], ...] = (
     ("create_plan", 0.0),
 )
 _FINAL = ("done", "aborted", "fault")
-
-
-class _Server:
-    """``ppsr serve --port 0`` in a subprocess (stderr kept in a file); stopped with SIGTERM."""
-
-    def __init__(self, data_dir: Path, viewer: bool) -> None:
-        env = {k: v for k, v in os.environ.items() if not k.startswith("PPSR_")}
-        if "PPSR_ASSETS_DIR" in os.environ:
-            env["PPSR_ASSETS_DIR"] = os.environ["PPSR_ASSETS_DIR"]
-        env.update(PPSR_TOKEN=_TOKEN, PPSR_VIEWER="1" if viewer else "0", PYTHONUNBUFFERED="1")
-        self.stderr_path = data_dir.parent / "server.stderr"
-        self._stderr = open(self.stderr_path, "w")  # noqa: SIM115 (closed in stop)
-        code = "import sys; from ppsr_core.cli import main; sys.exit(main())"
-        self.proc = subprocess.Popen(
-            [sys.executable, "-c", code, "serve", "--port", "0", "--data-dir", str(data_dir)]
-            + ["--log-level", "warning"],
-            stdout=subprocess.PIPE,
-            stderr=self._stderr,
-            text=True,
-            env=env,
-            cwd=_REPO,
-        )
-        self.url = ""
-        deadline = time.monotonic() + 90
-        assert self.proc.stdout is not None
-        while not self.url:
-            line = self.proc.stdout.readline()
-            if not line or time.monotonic() > deadline:
-                self.stop()
-                raise RuntimeError(f"ppsr serve did not start: {self.stderr_text()[-2000:]}")
-            if m := re.search(r"API docs at (http://127\.0\.0\.1:\d+)/docs", line):
-                self.url = m.group(1)
-
-    def stderr_text(self) -> str:
-        if not self._stderr.closed:
-            self._stderr.flush()
-        return self.stderr_path.read_text(errors="replace")
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
-        if self.proc.stdout is not None:
-            self.proc.stdout.close()
-        self._stderr.close()
 
 
 @dataclass
@@ -383,7 +327,7 @@ def run(
         raise ValueError("plan_fraction must lie in [0, 0.5]")
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="ppsr-bench-load-") as tmp:
-        server = _Server(Path(tmp) / "data", viewer)
+        server = ServeProcess(Path(tmp) / "data", _TOKEN, viewer=viewer)
         try:
             headers = {"Authorization": f"Bearer {_TOKEN}"}
             with httpx.Client(base_url=server.url, headers=headers, timeout=60.0) as client:
