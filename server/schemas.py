@@ -15,6 +15,7 @@ Error bodies (see ``server/errors.py``):
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -55,6 +56,16 @@ class ResponseModel(BaseModel):
     """Base of every response body."""
 
     model_config = ConfigDict(extra="forbid")
+
+
+def _page_fields(page: Page[Any], convert: Callable[[Any], Any]) -> dict[str, Any]:
+    """The fields of a ``*Page`` response from a store page, each item through ``convert``."""
+    return {
+        "items": [convert(item) for item in page.items],
+        "total": page.total,
+        "limit": page.limit,
+        "offset": page.offset,
+    }
 
 
 def _check_points_m(
@@ -207,12 +218,7 @@ class RegistrationPage(ResponseModel):
 
     @classmethod
     def from_page(cls, page: Page[RegistrationRecord]) -> RegistrationPage:
-        return cls(
-            items=[RegistrationPublic.from_record(r) for r in page.items],
-            total=page.total,
-            limit=page.limit,
-            offset=page.offset,
-        )
+        return cls(**_page_fields(page, RegistrationPublic.from_record))
 
 
 # --- audit --------------------------------------------------------------------------------
@@ -252,12 +258,7 @@ class AuditPage(ResponseModel):
 
     @classmethod
     def from_page(cls, page: Page[AuditEntry]) -> AuditPage:
-        return cls(
-            items=[AuditEntryPublic.from_entry(e) for e in page.items],
-            total=page.total,
-            limit=page.limit,
-            offset=page.offset,
-        )
+        return cls(**_page_fields(page, AuditEntryPublic.from_entry))
 
 
 # --- documented error responses (for the routes' ``responses=``) -------------------------
@@ -457,12 +458,7 @@ class PlanPage(ResponseModel):
 
     @classmethod
     def from_page(cls, page: Page[PlanRecord]) -> PlanPage:
-        return cls(
-            items=[PlanPublic.from_record(r) for r in page.items],
-            total=page.total,
-            limit=page.limit,
-            offset=page.offset,
-        )
+        return cls(**_page_fields(page, PlanPublic.from_record))
 
 
 class PlanTrajectory(ResponseModel):
@@ -586,12 +582,7 @@ class SimulationPage(ResponseModel):
 
     @classmethod
     def from_page(cls, page: Page[SimulationRecord]) -> SimulationPage:
-        return cls(
-            items=[SimulationPublic.from_record(r) for r in page.items],
-            total=page.total,
-            limit=page.limit,
-            offset=page.offset,
-        )
+        return cls(**_page_fields(page, SimulationPublic.from_record))
 
 
 # --- supervision --------------------------------------------------------------------------
