@@ -120,9 +120,66 @@ def loop(u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return g, dg, d2g
 
 
+class BreathingWaveforms:
+    """The :class:`Breathing` waveforms and event times, from two primitives of the subclass.
+
+    A subclass implements ``_eval(t, order, waveform)`` (``waveform`` is ``"fraction"`` or
+    ``"lateral"``, ``order`` 0, 1 or 2: the value and its analytic time derivatives) and
+    ``_events(offset, t_start, t_end)`` (the times at ``offset`` cycles past each end of
+    expiration); this mixin gives the named methods both breathing models share.
+    """
+
+    def _eval(self, t: ArrayOrFloat, order: int, waveform: str) -> ArrayOrFloat:
+        raise NotImplementedError
+
+    def _events(self, offset: float, t_start: float, t_end: float) -> np.ndarray:
+        raise NotImplementedError
+
+    # -- fraction of inhalation ---------------------------------------------------------------
+
+    def fraction(self, t: ArrayOrFloat) -> ArrayOrFloat:
+        """Fraction of inhalation s(t) (0 at end of expiration, 1 at end of inhalation)."""
+        return self._eval(t, 0, "fraction")
+
+    def fraction_dot(self, t: ArrayOrFloat) -> ArrayOrFloat:
+        """ds/dt [1/s], analytic; shape of ``t``."""
+        return self._eval(t, 1, "fraction")
+
+    def fraction_ddot(self, t: ArrayOrFloat) -> ArrayOrFloat:
+        """d2s/dt2 [1/s^2], analytic; shape of ``t``."""
+        return self._eval(t, 2, "fraction")
+
+    # -- hysteresis waveform --------------------------------------------------------------------
+
+    def lateral(self, t: ArrayOrFloat) -> ArrayOrFloat:
+        """Hysteresis waveform: positive mid-inhalation, negative mid-expiration, 0 at turns."""
+        return self._eval(t, 0, "lateral")
+
+    def lateral_dot(self, t: ArrayOrFloat) -> ArrayOrFloat:
+        """d(lateral)/dt [1/s]."""
+        return self._eval(t, 1, "lateral")
+
+    def lateral_ddot(self, t: ArrayOrFloat) -> ArrayOrFloat:
+        """d2(lateral)/dt2 [1/s^2]."""
+        return self._eval(t, 2, "lateral")
+
+    # -- ground-truth event times ---------------------------------------------------------------
+
+    def cycle_starts(self, t_start: float, t_end: float) -> np.ndarray:
+        """Ends of expiration (s = 0) in ``[t_start, t_end]``. Shape: (K,) [s]."""
+        return self._events(0.0, t_start, t_end)
+
+    def inhalation_peaks(self, t_start: float, t_end: float) -> np.ndarray:
+        """Ends of inhalation in ``[t_start, t_end]``. Shape: (K,) [s]."""
+        return self._events(0.5, t_start, t_end)
+
+
 @dataclass(frozen=True)
-class BreathingModel:
+class BreathingModel(BreathingWaveforms):
     """Regular (periodic) breathing, Lujan model, as the fraction of inhalation s(t).
+
+    s(t) = sin^{2n}(pi t/T - phi) in [0, 1]; the hysteresis waveform is sin^3(2u) in [-1, 1]
+    (+1 at t = T/4, -1 at 3T/4).
 
     Args:
         period_s: Breathing period T [s], in PERIOD_RANGE_S.
@@ -165,34 +222,6 @@ class BreathingModel:
         parts = lujan(u, self.exponent_n) if waveform == "fraction" else loop(u)
         return _checks.out(parts[order] * self.omega_rad_s**order, scalar)
 
-    # -- fraction of inhalation ---------------------------------------------------------------
-
-    def fraction(self, t: ArrayOrFloat) -> ArrayOrFloat:
-        """s(t) = sin^{2n}(pi t/T - phi) in [0, 1]; shape of ``t``."""
-        return self._eval(t, 0, "fraction")
-
-    def fraction_dot(self, t: ArrayOrFloat) -> ArrayOrFloat:
-        """ds/dt [1/s], analytic; shape of ``t``."""
-        return self._eval(t, 1, "fraction")
-
-    def fraction_ddot(self, t: ArrayOrFloat) -> ArrayOrFloat:
-        """d2s/dt2 [1/s^2], analytic; shape of ``t``."""
-        return self._eval(t, 2, "fraction")
-
-    # -- hysteresis waveform --------------------------------------------------------------------
-
-    def lateral(self, t: ArrayOrFloat) -> ArrayOrFloat:
-        """Hysteresis waveform sin^3(2u) in [-1, 1]: +1 at t = T/4, -1 at 3T/4, 0 at turns."""
-        return self._eval(t, 0, "lateral")
-
-    def lateral_dot(self, t: ArrayOrFloat) -> ArrayOrFloat:
-        """d(lateral)/dt [1/s]."""
-        return self._eval(t, 1, "lateral")
-
-    def lateral_ddot(self, t: ArrayOrFloat) -> ArrayOrFloat:
-        """d2(lateral)/dt2 [1/s^2]."""
-        return self._eval(t, 2, "lateral")
-
     # -- baseline (none for regular breathing) ----------------------------------------------
 
     def baseline(self, t: ArrayOrFloat) -> ArrayOrFloat:
@@ -217,11 +246,3 @@ class BreathingModel:
         k0 = math.ceil((t0 - first) / self.period_s - 1e-12)
         k1 = math.floor((t1 - first) / self.period_s + 1e-12)
         return first + self.period_s * np.arange(k0, k1 + 1, dtype=np.float64)
-
-    def cycle_starts(self, t_start: float, t_end: float) -> np.ndarray:
-        """Ends of expiration (s = 0) in ``[t_start, t_end]``. Shape: (K,) [s]."""
-        return self._events(0.0, t_start, t_end)
-
-    def inhalation_peaks(self, t_start: float, t_end: float) -> np.ndarray:
-        """Ends of inhalation (s = 1) in ``[t_start, t_end]``. Shape: (K,) [s]."""
-        return self._events(0.5, t_start, t_end)

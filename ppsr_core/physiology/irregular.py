@@ -32,6 +32,7 @@ from ppsr_core.physiology.breathing import (
     EXPONENT_RANGE,
     PERIOD_RANGE_S,
     ArrayOrFloat,
+    BreathingWaveforms,
     loop,
     lujan,
 )
@@ -53,7 +54,7 @@ def _lognormal_unit_mean(rng: np.random.Generator, cv: float, size: int) -> np.n
 
 
 @dataclass(frozen=True, eq=False)
-class IrregularBreathing:
+class IrregularBreathing(BreathingWaveforms):
     """Seeded breathing with cycle-to-cycle variation of period and depth, and drift.
 
     Args:
@@ -70,6 +71,10 @@ class IrregularBreathing:
         cycle_periods_s: T_k. Shape: (K,) [s], read-only.
         cycle_amplitudes: A_k. Shape: (K,), read-only.
         inhalation_peaks_s: Ends of inhalation t_k + T_k / 2 (ground truth). Shape: (K,) [s].
+
+    ``cycle_starts(t0, t1)`` and ``inhalation_peaks(t0, t1)`` continue with nominal cycles
+    outside the random span; ``fraction`` may exceed 1 on deep breaths, and its second
+    derivative is continuous at the joins for n >= 2.
 
     Raises:
         InvalidInputError: a negative seed or CV, a non-finite or out-of-range parameter.
@@ -157,30 +162,6 @@ class IrregularBreathing:
 
     # -- the Breathing interface ------------------------------------------------------------------
 
-    def fraction(self, t: ArrayOrFloat) -> ArrayOrFloat:
-        """s(t) = A_k sin^{2n}(pi (t - t_k) / T_k), >= 0 (above 1 on deep breaths)."""
-        return self._eval(t, 0, "fraction")
-
-    def fraction_dot(self, t: ArrayOrFloat) -> ArrayOrFloat:
-        """ds/dt [1/s], analytic."""
-        return self._eval(t, 1, "fraction")
-
-    def fraction_ddot(self, t: ArrayOrFloat) -> ArrayOrFloat:
-        """d2s/dt2 [1/s^2], analytic (continuous at the joins for n >= 2)."""
-        return self._eval(t, 2, "fraction")
-
-    def lateral(self, t: ArrayOrFloat) -> ArrayOrFloat:
-        """Hysteresis waveform A_k sin^3(2u): +A_k mid-inhalation, -A_k mid-expiration."""
-        return self._eval(t, 0, "lateral")
-
-    def lateral_dot(self, t: ArrayOrFloat) -> ArrayOrFloat:
-        """d(lateral)/dt [1/s]."""
-        return self._eval(t, 1, "lateral")
-
-    def lateral_ddot(self, t: ArrayOrFloat) -> ArrayOrFloat:
-        """d2(lateral)/dt2 [1/s^2]."""
-        return self._eval(t, 2, "lateral")
-
     def baseline(self, t: ArrayOrFloat) -> ArrayOrFloat:
         """Baseline drift ``drift_m_per_s * t`` [m]."""
         arr, scalar = _checks.times(t)
@@ -208,11 +189,3 @@ class IrregularBreathing:
         after = end + offset * T + T * np.arange(n_after)
         events = np.concatenate((before[before < 0.0], inner, after))
         return events[(events >= t0 - 1e-12) & (events <= t1 + 1e-12)]
-
-    def cycle_starts(self, t_start: float, t_end: float) -> np.ndarray:
-        """Ends of expiration in ``[t_start, t_end]`` (nominal ones outside). Shape: (K,) [s]."""
-        return self._events(0.0, t_start, t_end)
-
-    def inhalation_peaks(self, t_start: float, t_end: float) -> np.ndarray:
-        """Ends of inhalation in ``[t_start, t_end]`` (nominal ones outside). Shape: (K,) [s]."""
-        return self._events(0.5, t_start, t_end)
