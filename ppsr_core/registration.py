@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.distance import pdist, squareform
 
+from ppsr_core._arrays import readonly_copy as _readonly
 from ppsr_core.errors import (
     DegenerateFiducialsError,
     FiducialMatchError,
@@ -441,12 +442,6 @@ def _invert_rigid(T: np.ndarray) -> np.ndarray:
     inv[:3, :3] = T[:3, :3].T
     inv[:3, 3] = -T[:3, :3].T @ T[:3, 3]
     return inv
-
-
-def _readonly(arr: np.ndarray) -> np.ndarray:
-    out = np.array(arr, dtype=np.float64, copy=True)
-    out.setflags(write=False)
-    return out
 
 
 # --- the registration result -----------------------------------------------------------------

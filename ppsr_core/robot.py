@@ -41,6 +41,7 @@ import pinocchio as pin
 from scipy.linalg.lapack import dposv as _dposv
 from scipy.linalg.lapack import dsyevd as _dsyevd
 
+from ppsr_core._arrays import readonly_copy as _readonly
 from ppsr_core.errors import InvalidInputError, UnreachableError
 from ppsr_core.marker import BALL_FRAME_NAMES
 
@@ -78,12 +79,6 @@ FRAME_NAMES: tuple[str, ...] = (
 #: elbow-up branch over the whole breathing cycle. Shape: (7,) [rad x6, m]. Read-only.
 Q_HOME: np.ndarray = np.array([-1.38, -1.82, 1.40, -1.03, -1.49, 2.09, 0.0])
 Q_HOME.setflags(write=False)
-
-
-def _readonly(a: np.ndarray) -> np.ndarray:
-    a = np.array(a, dtype=np.float64, copy=True)
-    a.setflags(write=False)
-    return a
 
 
 def _as_vector(x: object, n: int, name: str) -> np.ndarray:

@@ -38,6 +38,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.signal import butter, filtfilt
 
+from ppsr_core._arrays import readonly_copy as _ro
 from ppsr_core.control.gains import Gains
 from ppsr_core.control.kinematics import BatchFrameFK
 from ppsr_core.control.plant import Plant, PlantConfig
@@ -186,12 +187,6 @@ class LearningResult:
             "expected_actuator_position_m": float(qd[6]),
             "actuator_error_m": float(qd[6] - q[6]),
         }
-
-
-def _ro(a: np.ndarray) -> np.ndarray:
-    out = np.array(a, dtype=float, copy=True)
-    out.setflags(write=False)
-    return out
 
 
 class _FusedLoop:
