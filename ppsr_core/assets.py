@@ -31,3 +31,9 @@ def urdf_path() -> Path:
 def meshes_dir() -> Path:
     """Folder of the meshes referenced by the URDF, ``<assets>/meshes``."""
     return assets_dir() / "meshes"
+
+
+def traces_dir() -> Path:
+    """Folder of the recorded breathing traces shipped with the dashboard,
+    ``<assets>/traces`` (``t_s,displacement_mm`` CSV files)."""
+    return assets_dir() / "traces"

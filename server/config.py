@@ -106,6 +106,10 @@ class Settings(BaseSettings):
     """Allowed browser origins, comma-separated in ``PPSR_CORS_ORIGINS``. Empty: CORS off."""
     max_body_bytes: int = Field(default=1024 * 1024, ge=1024, le=64 * 1024 * 1024)
     """Largest accepted request body [bytes]; larger ones get 413."""
+    max_trace_body_bytes: int = Field(default=16 * 1024 * 1024, ge=1024, le=64 * 1024 * 1024)
+    """Largest body of the two routes that take a recorded breathing trace
+    (``POST /plans/{id}/simulations``, ``POST /supervision/start``) [bytes]: a trace of
+    200,000 samples per array at full float precision is about 10 MB of JSON."""
     stream_hz: float = Field(default=30.0, ge=1.0, le=200.0)
     """Frame rate of the supervision stream [Hz]."""
     viewer: bool = True

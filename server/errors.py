@@ -20,6 +20,8 @@ from __future__ import annotations
 import json
 import logging
 import math
+import re
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -191,17 +193,36 @@ class BodySizeLimitMiddleware:
     Args:
         app: The wrapped application.
         max_body_bytes: Largest accepted body [bytes].
+        large_bodies: ``(method, path regex, limit bytes)`` of the routes allowed a larger
+            body (those that take a recorded breathing trace); the regex must match the
+            whole path.
     """
 
-    def __init__(self, app: ASGIApp, max_body_bytes: int) -> None:
+    def __init__(
+        self,
+        app: ASGIApp,
+        max_body_bytes: int,
+        large_bodies: Sequence[tuple[str, str, int]] = (),
+    ) -> None:
         self.app = app
         self.max_body_bytes = int(max_body_bytes)
+        self._large = [
+            (method.upper(), re.compile(pattern), max(int(limit), self.max_body_bytes))
+            for method, pattern, limit in large_bodies
+        ]
+
+    def limit_for(self, method: str, path: str) -> int:
+        """The body limit of a request [bytes]."""
+        for m, pattern, limit in self._large:
+            if m == method and pattern.fullmatch(path):
+                return limit
+        return self.max_body_bytes
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        limit = self.max_body_bytes
+        limit = self.limit_for(str(scope.get("method", "")), str(scope.get("path", "")))
         for name, value in scope.get("headers", ()):
             if name == b"content-length":
                 try:

@@ -149,7 +149,15 @@ def create_app(
 
     # Added last = outermost: CORS, then the token check, then the size limit, then routing.
     # Both checks run before any body is read; CORS headers also go on 401 and 413 answers.
-    app.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    trace_routes = [
+        ("POST", rf"{API_PREFIX}/plans/[^/]+/simulations", settings.max_trace_body_bytes),
+        ("POST", rf"{API_PREFIX}/supervision/start", settings.max_trace_body_bytes),
+    ]
+    app.add_middleware(
+        BodySizeLimitMiddleware,
+        max_body_bytes=settings.max_body_bytes,
+        large_bodies=trace_routes,
+    )
     app.add_middleware(BearerAuthMiddleware, tokens=tokens, prefix=API_PREFIX)
     if settings.cors_origins:
         app.add_middleware(

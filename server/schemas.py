@@ -487,6 +487,91 @@ class PlanTrajectory(ResponseModel):
     """(M, 3) focus (lesion) [m]."""
 
 
+# --- puncture inputs: synchronizer, breathing trace ---------------------------------------
+
+SynchronizerName = Literal["adaptive", "fixed"]
+"""The puncture's synchronizer (``ppsr_core.control.simulation.SYNCHRONIZERS``, checked by a
+test): ``adaptive`` (default) or ``fixed`` (the paper's baseline)."""
+BreathingName = Literal["regular", "irregular", "trace"]
+"""Breathing of the patient during the puncture (``ppsr_core.control.simulation.BREATHING_KINDS``,
+checked by a test)."""
+
+#: Most samples per array of a ``breathing_trace`` (``ppsr_core.physiology.trace``'s limit,
+#: checked by a test; refused here so a huge body stops at validation).
+MAX_TRACE_SAMPLES = 200_000
+#: Bound on a trace value here (|x| < 1e6 s or mm); the core refuses implausible ones.
+_MAX_TRACE_VALUE = 1.0e6
+
+TraceFloat = Annotated[float, Field(allow_inf_nan=False, gt=-_MAX_TRACE_VALUE, lt=_MAX_TRACE_VALUE)]
+TraceArray = Annotated[list[TraceFloat], Field(min_length=2, max_length=MAX_TRACE_SAMPLES)]
+
+
+class BreathingTraceCreate(RequestModel):
+    """A recorded breathing trace: skin displacement along the breathing axis over time (what
+    ``ppsr simulate --breathing-trace FILE.csv`` reads from a ``t_s,displacement_mm`` CSV).
+
+    Both arrays have the same length (at most :data:`MAX_TRACE_SAMPLES`); ``t_s`` strictly
+    increasing [s]. The core (``BreathingTrace.from_arrays``) refuses a trace that is too
+    short, flat, has too few breaths or implausible values (422 ``invalid_input`` naming
+    the problem).
+    """
+
+    t_s: TraceArray
+    displacement_mm: TraceArray
+
+    @model_validator(mode="after")
+    def _check_lengths(self) -> BreathingTraceCreate:
+        if len(self.t_s) != len(self.displacement_mm):
+            raise ValueError(
+                f"breathing_trace.t_s has {len(self.t_s)} samples but "
+                f"breathing_trace.displacement_mm has {len(self.displacement_mm)}; "
+                "they must have the same length"
+            )
+        return self
+
+
+class _PunctureInputs(RequestModel):
+    """The fields that choose the patient and the synchronizer of a puncture (shared by
+    :class:`SimulationCreate` and :class:`SupervisionStart`)."""
+
+    breathing: BreathingName | None = None
+    """``regular``: the plan's breathing model; ``irregular``: seeded cycle-to-cycle variation;
+    ``trace``: the recorded ``breathing_trace`` (implied when one is given). Default: ``trace``
+    with a ``breathing_trace``, else ``regular``."""
+    breathing_trace: BreathingTraceCreate | None = None
+    """A recorded breathing trace replayed during the puncture (implies ``breathing: trace``)."""
+    synchronizer: SynchronizerName = "adaptive"
+    """``adaptive`` (default) or ``fixed`` (the paper's baseline)."""
+
+    @model_validator(mode="after")
+    def _resolve_breathing(self) -> _PunctureInputs:
+        if self.breathing_trace is not None:
+            if self.breathing not in (None, "trace"):
+                raise ValueError(
+                    f"breathing {self.breathing!r} cannot be combined with breathing_trace "
+                    '(a trace means breathing "trace")'
+                )
+            self.breathing = "trace"
+        elif self.breathing == "trace":
+            raise ValueError('breathing "trace" needs a breathing_trace')
+        elif self.breathing is None:
+            self.breathing = "regular"
+        return self
+
+    def trace(self) -> Any:
+        """The ``BreathingTrace`` of ``breathing_trace`` (None without one).
+
+        Raises:
+            BreathingTraceError: The core refuses the trace (422, ``details.field`` =
+                ``breathing_trace``).
+        """
+        if self.breathing_trace is None:
+            return None
+        from server.traces import trace_from_arrays
+
+        return trace_from_arrays(self.breathing_trace.t_s, self.breathing_trace.displacement_mm)
+
+
 # --- simulations --------------------------------------------------------------------------
 
 #: Bounds of ``iterations`` in ``POST /plans/{id}/simulations``.
@@ -496,20 +581,21 @@ GainValue = FiniteFloat | Annotated[list[FiniteFloat], Field(min_length=1, max_l
 """A gain: a number, or one value per arm joint (6)."""
 
 
-class SimulationCreate(RequestModel):
+class SimulationCreate(_PunctureInputs):
     """Body of ``POST /plans/{id}/simulations``: learn the plan by dual-channel ILC, then run the
     synchronized puncture, headless (as ``ppsr simulate``).
 
     ``gains``: overrides of the paper defaults by name (``arm_kp``, ``actuator_kp``,
     ``arm_ilc_kp``, ...; see ``Gains.limits()``); unknown names or out-of-range values give 422.
-    ``breathing``: ``"regular"`` (the plan's model) or ``"irregular"`` (seeded period and
-    depth variation, drift) during the puncture. ``seed``: of the irregular breathing and the
-    sensor noise.
+    ``breathing``: ``"regular"`` (the plan's model), ``"irregular"`` (seeded period and
+    depth variation, drift) or ``"trace"`` (the recorded ``breathing_trace``) during the
+    puncture. ``synchronizer``: ``"adaptive"`` (default) or ``"fixed"``. ``seed``: of the
+    irregular breathing and the sensor noise. The stored ``request`` keeps a summary of the
+    trace (``server.traces.trace_summary``), not its samples.
     """
 
     iterations: Annotated[int, Field(ge=MIN_SIM_ITERATIONS, le=MAX_SIM_ITERATIONS)] = 20
     gains: Annotated[dict[str, GainValue], Field(max_length=32)] | None = None
-    breathing: Literal["regular", "irregular"] = "regular"
     seed: Annotated[int, Field(ge=0, le=2**31 - 1)] = 0
 
 
@@ -598,6 +684,7 @@ WorkphaseName = Literal[
     "retracting",
     "aborted",
     "done",
+    "deferred",
     "fault",
 ]
 
@@ -650,15 +737,14 @@ def _gains_patch_model() -> type[RequestModel]:
 GainsPatch = _gains_patch_model()
 
 
-class SupervisionStart(RequestModel):
+class SupervisionStart(_PunctureInputs):
     """``POST /supervision/start``: learn over a stored plan, then run the synchronized
-    puncture paced to wall-clock time (``speed`` 2 = twice real time)."""
+    puncture paced to wall-clock time (``speed`` 2 = twice real time). ``breathing``,
+    ``breathing_trace`` and ``synchronizer`` as in ``POST /plans/{id}/simulations``."""
 
     plan_id: Annotated[str, Field(min_length=1, max_length=64)]
     iterations: Annotated[int, Field(ge=1, le=200)] = 20
     speed: Annotated[float, Field(allow_inf_nan=False, ge=0.1, le=20.0)] = 1.0
-    breathing: Literal["regular", "irregular"] = "regular"
-    """``regular``: the plan's breathing model; ``irregular``: seeded cycle-to-cycle variation."""
     seed: Annotated[int, Field(ge=0, le=2**31 - 1)] = 0
     gains: dict[str, GainValue | GainVector] | None = Field(default=None, max_length=32)
     """Gain overrides for this run and the next ones (validated by ``Gains.replace``)."""
@@ -674,8 +760,11 @@ class SupervisionStartPublic(ResponseModel):
     to: WorkphaseName
     iterations: int
     speed: float
-    breathing: Literal["regular", "irregular"]
+    breathing: BreathingName
     seed: int
+    synchronizer: SynchronizerName | None = None
+    breathing_trace: dict[str, Any] | None = None
+    """Summary of the trace (``n_samples``, ``duration_s``, ``sha256``, ...) when one is used."""
     plan_feasible: bool
     """False when the plan failed a feasibility check (the run's interlocks still apply)."""
     message: str
@@ -738,8 +827,8 @@ class SupervisionStatePublic(ResponseModel):
     focus: list[float]
     depth_m: float
     errors: dict[str, Any]
-    """``tip_to_focus_mm``, ``actuator_error_mm``, ``tip_error_mm``, ``joint_error_rad``, ...
-    (whatever is meaningful in the workphase)."""
+    """``tip_to_focus_mm``, ``actuator_error_mm``, ``tip_error_mm``, ``joint_error_rad``,
+    ``m2_axis_error_mm``, ... (whatever is meaningful in the workphase)."""
     gains: dict[str, Any]
     reason: str | None
     message: str
@@ -748,6 +837,14 @@ class SupervisionStatePublic(ResponseModel):
     realtime_factor: float | None = None
     """Simulated seconds per wall second achieved during the puncture (below ``speed`` when
     the machine cannot keep up); None before the puncture of the current run."""
+    synchronizer: SynchronizerName | None = None
+    """The synchronizer of the current/last run (None before any run)."""
+    sync_state: str | None = None
+    """The synchronizer's state during the puncture (e.g. locking, tracking), else None."""
+    breathing_fraction: float | None = None
+    """Where the patient is in the breathing cycle as the synchronizer estimates it, else None."""
+    period_estimate_s: float | None = None
+    """The synchronizer's estimate of the breathing period [s], else None."""
     history_length: int | None = None
     last_record: dict[str, Any] | None = None
     history: list[dict[str, Any]] | None = None

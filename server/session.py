@@ -9,10 +9,13 @@ Workphases (:class:`Workphase`)::
 
     idle ──start──> learning ──> armed ──> waiting_trigger ──> inserting ──> holding ──> done
                        │            └──────────────┴──────abort─────┴───────────┘
-                       │                                   │
+                       │                           │       │
+                       │              deferred <───┘       │
                        └──abort──> aborted <── retracting <┘        (any) ──> fault (reason)
 
-``start`` is accepted in idle, aborted, done and fault (a new run), refused otherwise with
+``deferred``: the synchronizer found no moment to insert safely in the time allowed; the needle
+never moved. ``start`` is accepted in idle, aborted, done, deferred and fault (a new run),
+refused otherwise with
 :class:`~ppsr_core.errors.WorkphaseConflictError`. ``abort`` is accepted in every workphase:
 during learning it cancels the learning (-> aborted); from armed to holding the core
 ``PunctureRun`` retracts the needle to zero depth at its safe speed while the arm keeps tracking
@@ -76,6 +79,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from ppsr_core.control.gains import Gains
+from ppsr_core.control.simulation import BREATHING_KINDS
+from ppsr_core.control.simulation import SYNCHRONIZERS as _CORE_SYNCHRONIZERS
 from ppsr_core.errors import (
     CancelledError,
     InvalidInputError,
@@ -83,6 +88,7 @@ from ppsr_core.errors import (
     WorkphaseConflictError,
 )
 from server.store import NotFoundError
+from server.traces import summary_of
 
 __all__ = [
     "ABORTABLE",
@@ -93,6 +99,7 @@ __all__ = [
     "STARTABLE",
     "PlanProviderLike",
     "RECOVERED_ACTION",
+    "SYNCHRONIZERS",
     "SessionState",
     "Subscription",
     "SupervisionSession",
@@ -115,12 +122,13 @@ class Workphase(enum.StrEnum):
     RETRACTING = "retracting"
     ABORTED = "aborted"
     DONE = "done"
+    DEFERRED = "deferred"
     FAULT = "fault"
 
 
 #: Workphases in which ``start`` is accepted.
 STARTABLE: frozenset[Workphase] = frozenset(
-    {Workphase.IDLE, Workphase.ABORTED, Workphase.DONE, Workphase.FAULT}
+    {Workphase.IDLE, Workphase.ABORTED, Workphase.DONE, Workphase.DEFERRED, Workphase.FAULT}
 )
 #: Workphases in which something moves (the dashboard enables Abort in these).
 MOVING: frozenset[Workphase] = frozenset(
@@ -140,9 +148,12 @@ _PUNCTURE_ABORTABLE = frozenset(
     {Workphase.ARMED, Workphase.WAITING_TRIGGER, Workphase.INSERTING, Workphase.HOLDING}
 )
 #: Workphases a run ends in (its worker thread then exits).
-_FINAL = frozenset({Workphase.ABORTED, Workphase.DONE, Workphase.FAULT})
+_FINAL = frozenset({Workphase.ABORTED, Workphase.DONE, Workphase.DEFERRED, Workphase.FAULT})
 
-BREATHING_MODES: tuple[str, ...] = ("regular", "irregular")
+#: Breathing of the patient during the puncture (``"trace"``: a recorded ``BreathingTrace``).
+BREATHING_MODES: tuple[str, ...] = BREATHING_KINDS
+#: The puncture's synchronizers; the first is the default.
+SYNCHRONIZERS: tuple[str, ...] = _CORE_SYNCHRONIZERS
 SPEED_RANGE: tuple[float, float] = (0.1, 20.0)
 ITERATIONS_RANGE: tuple[int, int] = (1, 200)
 MAX_SEED = 2**31 - 1
@@ -314,6 +325,13 @@ class SessionState:
         realtime_factor: Simulated seconds per wall second actually achieved over the last
             half second of the puncture (below ``speed`` when the machine cannot keep up);
             None before the puncture of the current run.
+        synchronizer: The synchronizer of the current/last run (``SYNCHRONIZERS``), or None.
+        sync_state: The synchronizer's state during the puncture (``PunctureRun.status()``),
+            else None.
+        breathing_fraction: The synchronizer's estimate of where the patient is in the
+            breathing cycle, else None (finite only).
+        period_estimate_s: The synchronizer's estimate of the breathing period [s], else None
+            (finite only).
     """
 
     seq: int
@@ -336,6 +354,10 @@ class SessionState:
     message: str = ""
     speed: float = 1.0
     realtime_factor: float | None = None
+    synchronizer: str | None = None
+    sync_state: str | None = None
+    breathing_fraction: float | None = None
+    period_estimate_s: float | None = None
 
     @classmethod
     def initial(cls, q: Iterable[float], tip: Iterable[float], gains: Gains) -> SessionState:
@@ -381,6 +403,10 @@ class SessionState:
             "message": self.message,
             "speed": self.speed,
             "realtime_factor": self.realtime_factor,
+            "synchronizer": self.synchronizer,
+            "sync_state": self.sync_state,
+            "breathing_fraction": self.breathing_fraction,
+            "period_estimate_s": self.period_estimate_s,
         }
         if history:
             out["history"] = _thaw(self.history)
@@ -409,6 +435,9 @@ class SessionState:
             "run_id": self.run_id,
             "reason": self.reason,
             "realtime_factor": self.realtime_factor,
+            "sync_state": self.sync_state,
+            "breathing_fraction": self.breathing_fraction,
+            "period_estimate_s": self.period_estimate_s,
         }
 
     @cached_property
@@ -598,6 +627,9 @@ class _Run:
     breathing: str
     seed: int
     robot: Any
+    synchronizer: str = SYNCHRONIZERS[0]
+    trace: Any = None
+    """The recorded ``BreathingTrace`` of ``breathing == "trace"``, else None."""
     cancel: threading.Event = field(default_factory=threading.Event)
     wake: threading.Event = field(default_factory=threading.Event)
     finished: threading.Event = field(default_factory=threading.Event)
@@ -840,9 +872,11 @@ class SupervisionSession:
         *,
         iterations: int = 20,
         speed: float = 1.0,
-        breathing: str = "regular",
+        breathing: str | None = None,
         seed: int = 0,
         gains: Mapping[str, Any] | None = None,
+        synchronizer: str = SYNCHRONIZERS[0],
+        breathing_trace: Any = None,
     ) -> dict[str, Any]:
         """Start a run: learning over the plan, then the synchronized puncture.
 
@@ -851,12 +885,18 @@ class SupervisionSession:
             actor: Who asks (token name; ``"viewer:<name>"`` from the dashboard).
             iterations: Learning iterations, 1..200.
             speed: Wall-clock speed factor of the puncture, 0.1..20 (2 = twice real time).
-            breathing: ``"regular"`` (the plan's model) or ``"irregular"`` (seeded).
+            breathing: ``"regular"`` (the plan's model), ``"irregular"`` (seeded) or
+                ``"trace"`` (``breathing_trace``); None: ``"trace"`` with a trace, else
+                ``"regular"``.
             seed: Seed of the irregular breathing and the sensor noise, >= 0.
             gains: Gain overrides for this and later runs (validated by ``Gains.replace``).
+            synchronizer: One of :data:`SYNCHRONIZERS` (``"adaptive"``, ``"fixed"``).
+            breathing_trace: A ``ppsr_core.physiology.BreathingTrace`` replayed during the
+                puncture (implies ``breathing="trace"``), or None.
 
         Returns:
-            ``{"action": "start", "run_id", "plan_id", "from", "to", ...}``.
+            ``{"action": "start", "run_id", "plan_id", "from", "to", ..., "synchronizer",
+            "breathing_trace"}`` (the trace as its summary, ``server.traces.trace_summary``).
 
         Raises:
             InvalidInputError: Bad arguments or gains (422).
@@ -864,7 +904,11 @@ class SupervisionSession:
             WorkphaseConflictError: The workphase does not allow a start (409).
         """
         try:
-            return self._start(plan_id, actor, iterations, speed, breathing, seed, gains)
+            breathing, trace = _check_breathing(breathing, breathing_trace)
+            synchronizer = _check_synchronizer(synchronizer)
+            return self._start(
+                plan_id, actor, iterations, speed, breathing, seed, gains, synchronizer, trace
+            )
         except (PPSRError, NotFoundError) as exc:
             self._audit_refusal("supervision.start", actor, exc, plan_id=str(plan_id)[:64])
             raise
@@ -890,16 +934,12 @@ class SupervisionSession:
         breathing: str,
         seed: int,
         gains: Mapping[str, Any] | None,
+        synchronizer: str,
+        trace: Any,
     ) -> dict[str, Any]:
         iterations = _check_int("iterations", iterations, *ITERATIONS_RANGE)
         seed = _check_int("seed", seed, 0, MAX_SEED)
         speed = _check_speed(speed)
-        if breathing not in BREATHING_MODES:
-            raise InvalidInputError(
-                f"breathing must be one of {', '.join(BREATHING_MODES)}, got {breathing!r}",
-                field="breathing",
-                allowed=list(BREATHING_MODES),
-            )
         if not isinstance(plan_id, str) or not plan_id:
             raise InvalidInputError("plan_id must be a non-empty string", field="plan_id")
         if gains is not None:
@@ -935,9 +975,12 @@ class SupervisionSession:
                 breathing=breathing,
                 seed=seed,
                 robot=self._robot.copy() if hasattr(self._robot, "copy") else self._robot,
+                synchronizer=synchronizer,
+                trace=trace,
             )
             self._run = run
             feasible = bool(getattr(plan, "feasible", True))
+            trace_info = None if trace is None else summary_of(trace)
             details = {
                 "run_id": run.run_id,
                 "plan_id": plan_id,
@@ -945,6 +988,8 @@ class SupervisionSession:
                 "speed": speed,
                 "breathing": breathing,
                 "seed": seed,
+                "synchronizer": synchronizer,
+                "breathing_trace": trace_info,
                 "plan_feasible": feasible,
                 "gains_overrides": None if gains is None else dict(gains),
             }
@@ -969,6 +1014,10 @@ class SupervisionSession:
                 errors=MappingProxyType({}),
                 speed=speed,
                 realtime_factor=None,
+                synchronizer=synchronizer,
+                sync_state=None,
+                breathing_fraction=None,
+                period_estimate_s=None,
                 gains=_freeze(self._gains.to_dict()),
                 t_s=0.0,
                 **_pose_at_start(plan),
@@ -988,6 +1037,8 @@ class SupervisionSession:
             "speed": speed,
             "breathing": breathing,
             "seed": seed,
+            "synchronizer": synchronizer,
+            "breathing_trace": trace_info,
             "plan_feasible": feasible,
             "message": f"learning started: {iterations} iteration(s), then the puncture at "
             f"speed x{speed:g}",
@@ -1060,6 +1111,7 @@ class SupervisionSession:
                     Workphase.ABORTED: "already aborted; the needle is at zero depth",
                     Workphase.IDLE: "nothing is running",
                     Workphase.DONE: "the run is done; nothing moves",
+                    Workphase.DEFERRED: "the run was deferred; the needle never moved",
                     Workphase.FAULT: "the run ended in fault; nothing moves",
                 }.get(current, "nothing to abort")
                 result = {
@@ -1290,11 +1342,12 @@ class SupervisionSession:
             run.plan,
             learned,
             robot=run.robot,
-            physiology=patient_physiology(run.plan, run.breathing, run.seed),
+            physiology=patient_physiology(run.plan, run.breathing, run.seed, trace=run.trace),
             sensor=(self._sensor_factory or _default_sensor)(run.seed),
             gains=lambda: self._gains,
             sync=self._sync_config,
             config=self._puncture_config,
+            synchronizer=run.synchronizer,
         )
         # Collect the learning's garbage now, while nothing moves: a full collection (~50 ms
         # here) during the paced puncture would delay an abort by as much.
@@ -1412,6 +1465,7 @@ _MESSAGES = {
     "inserting": "triggered on the wave peak: inserting after the delay",
     "holding": "insertion complete: holding the tip on the focus",
     "done": "done",
+    "deferred": "deferred: no safe moment to insert in the time allowed; the needle never moved",
     "retracting": "retracting the needle to zero depth; the arm tracks the skin marker",
     "aborted": "aborted: needle at zero depth, the arm holds",
     "fault": "fault",
@@ -1437,6 +1491,8 @@ def _cause(
         )
     if new == "fault":
         return f"fault:{fault}", None, str(fault or "fault")
+    if new == "deferred":
+        return "deferred", None, str(fault) if fault else None
     return (
         {
             "waiting_trigger": "armed",
@@ -1468,6 +1524,8 @@ class _PunctureView:
         errors: dict[str, Any] = {"tip_to_focus_mm": status["tip_to_focus_now_mm"]}
         if status.get("tip_to_focus_mm") is not None:
             errors["tip_to_focus_final_mm"] = status["tip_to_focus_mm"]
+        if status.get("m2_axis_error_mm") is not None:
+            errors["m2_axis_error_mm"] = status["m2_axis_error_mm"]
         if status.get("depth_ref_m") is not None:
             errors["actuator_error_mm"] = 1e3 * abs(float(status["depth_ref_m"]) - float(q[6]))
         t_robot = status.get("t_robot_s")
@@ -1477,7 +1535,7 @@ class _PunctureView:
             errors["joint_error_rad"] = np.abs(self._plan.q_d[i, :6] - q[:6])
             if "actuator_error_mm" not in errors:
                 errors["actuator_error_mm"] = 1e3 * abs(float(self._plan.q_d[i, 6] - q[6]))
-        return {
+        out: dict[str, Any] = {
             "t_s": t,
             "q": _vec(q, 7),
             "tip": _vec(tip, 3),
@@ -1486,6 +1544,24 @@ class _PunctureView:
             "depth_m": float(q[6]),
             "errors": _finite_errors(errors),
         }
+        if "sync_state" in status:
+            state = status["sync_state"]
+            out["sync_state"] = None if state is None else str(state)
+        for key in _SYNC_NUMBERS:
+            if key in status:
+                out[key] = _finite_or_none(status[key])
+        return out
+
+
+#: Numbers of ``PunctureRun.status()`` copied into the snapshot as they are (finite or None).
+_SYNC_NUMBERS = ("breathing_fraction", "period_estimate_s")
+
+
+def _finite_or_none(value: Any) -> float | None:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
+        return None
+    f = float(value)
+    return f if math.isfinite(f) else None
 
 
 # --- crash recovery -------------------------------------------------------------------------
@@ -1572,6 +1648,44 @@ def _check_int(name: str, value: Any, lo: int, hi: int) -> int:
             f"{name} must lie in [{lo}, {hi}], got {value}", field=name, min=lo, max=hi
         )
     return int(value)
+
+
+def _check_breathing(breathing: Any, trace: Any) -> tuple[str, Any]:
+    """``(breathing, trace)`` resolved: a trace implies ``"trace"``; ``"trace"`` needs one."""
+    if trace is not None:
+        if breathing not in (None, "trace"):
+            raise InvalidInputError(
+                f"breathing {breathing!r} cannot be combined with a breathing trace",
+                field="breathing",
+            )
+        from ppsr_core.physiology import BreathingTrace
+
+        if not isinstance(trace, BreathingTrace):
+            raise InvalidInputError(
+                f"breathing_trace must be a BreathingTrace, got {type(trace).__name__}",
+                field="breathing_trace",
+            )
+        return "trace", trace
+    breathing = "regular" if breathing is None else breathing
+    if breathing not in BREATHING_MODES:
+        raise InvalidInputError(
+            f"breathing must be one of {', '.join(BREATHING_MODES)}, got {breathing!r}",
+            field="breathing",
+            allowed=list(BREATHING_MODES),
+        )
+    if breathing == "trace":
+        raise InvalidInputError('breathing "trace" needs a breathing trace', field="breathing")
+    return breathing, None
+
+
+def _check_synchronizer(value: Any) -> str:
+    if value not in SYNCHRONIZERS:
+        raise InvalidInputError(
+            f"synchronizer must be one of {', '.join(SYNCHRONIZERS)}, got {value!r}",
+            field="synchronizer",
+            allowed=list(SYNCHRONIZERS),
+        )
+    return str(value)
 
 
 def _check_speed(value: Any) -> float:

@@ -78,7 +78,9 @@ def run_simulation(
 
     Args:
         source: The plan's stored source document.
-        request: The run's request (``iterations``, ``gains``, ``breathing``, ``seed``).
+        request: The run's request (``iterations``, ``gains``, ``breathing``, ``seed``,
+            ``synchronizer``, and ``breathing_trace`` ``{"t_s", "displacement_mm"}`` with
+            ``breathing: "trace"``).
         cancel: An Event-like object (``is_set()``) polled by the learner.
         on_iteration: Called with each iteration record (dict) as it finishes.
         built: ``(plan, spec)`` already built from ``source``, if any.
@@ -98,6 +100,7 @@ def run_simulation(
         built = build_from_source(source)
     plan, _spec = built
     gains = Gains().replace(**dict(request.get("gains") or {}))
+    trace = _request_trace(request)
     if cancel.is_set():
         raise CancelledError("cancelled before learning started", history=[], iteration=0)
     from ppsr_core.control import simulation
@@ -106,8 +109,10 @@ def run_simulation(
         plan,
         gains=gains,
         iterations=int(request["iterations"]),
-        breathing=str(request.get("breathing", "regular")),
+        breathing=str(request.get("breathing") or "regular"),
         seed=int(request.get("seed", 0)),
+        breathing_trace=trace,
+        synchronizer=str(request.get("synchronizer") or "adaptive"),
         on_iteration=lambda rec: on_iteration(rec.to_dict()),
         cancel=cancel,
     )
@@ -119,6 +124,29 @@ def run_simulation(
             phase="puncture",
         )
     return result.to_dict()
+
+
+def _request_trace(request: Mapping[str, Any]) -> Any:
+    """The ``BreathingTrace`` of a request with ``breathing: "trace"`` (else None).
+
+    Raises:
+        InvalidInputError: The samples are missing (only the stored summary is there) or the
+            core refuses them.
+    """
+    if request.get("breathing") != "trace":
+        return None
+    data = request.get("breathing_trace")
+    if not isinstance(data, Mapping) or "t_s" not in data or "displacement_mm" not in data:
+        from ppsr_core.errors import InvalidInputError
+
+        raise InvalidInputError(
+            "breathing_trace: the trace's samples did not reach the worker (only its summary "
+            "is stored); submit the run again",
+            field="breathing_trace",
+        )
+    from server.traces import trace_from_arrays
+
+    return trace_from_arrays(data["t_s"], data["displacement_mm"])
 
 
 def _error_dict(exc: Any) -> dict[str, Any]:
@@ -222,6 +250,7 @@ class SimulationRunner:
         self._current: str | None = None
         self._current_cancelled_by: str | None = None
         self._finished: dict[str, threading.Event] = {}
+        self._inputs: dict[str, dict[str, Any]] = {}
         self._closing = False
         self._thread: threading.Thread | None = None
         self._proc: Any = None
@@ -248,8 +277,15 @@ class SimulationRunner:
         with self._lock:
             return list(self._queue)
 
-    def submit(self, simulation_id: str) -> None:
+    def submit(self, simulation_id: str, *, inputs: Mapping[str, Any] | None = None) -> None:
         """Queue a stored run (status ``queued``); starts the dispatcher on first use.
+
+        Args:
+            simulation_id: The stored run.
+            inputs: Request fields too large to store, merged over the stored request when the
+                run is sent to the worker (``breathing_trace`` with its samples: the store
+                keeps only its summary). Held in memory until the run ends; a restart fails
+                queued runs anyway (``Store.mark_inflight_failed``), so nothing needs them later.
 
         Raises:
             StateConflictError: The runner is shutting down.
@@ -258,6 +294,8 @@ class SimulationRunner:
             if self._closing:
                 raise StateConflictError("the server is shutting down", simulation_id=simulation_id)
             self._queue.append(simulation_id)
+            if inputs:
+                self._inputs[simulation_id] = dict(inputs)
             self._finished[simulation_id] = threading.Event()
             if self._thread is None:
                 self._thread = threading.Thread(
@@ -328,6 +366,7 @@ class SimulationRunner:
     # --- dispatcher -----------------------------------------------------------------------
 
     def _signal_finished(self, sim_id: str) -> None:
+        self._inputs.pop(sim_id, None)
         event = self._finished.pop(sim_id, None)
         if event is not None:
             event.set()
@@ -408,7 +447,8 @@ class SimulationRunner:
         record = self._store.get_simulation(sim_id)
         plan = self._store.get_plan(record.plan_id)
         conn = self._ensure_child()
-        conn.send(("run", sim_id, plan.id, plan.spec, record.request))
+        request = {**record.request, **self._inputs.get(sim_id, {})}
+        conn.send(("run", sim_id, plan.id, plan.spec, request))
         proc = self._proc
         while True:
             ready = wait([conn, proc.sentinel], timeout=1.0)

@@ -4,6 +4,7 @@ Usage::
 
     ppsr simulate --scenario paper --iterations 20 --json
     ppsr simulate --scenario clinical --breathing irregular --seed 7
+    ppsr simulate --breathing-trace ui_assets/traces/<name>.csv --synchronizer fixed
     ppsr simulate --gain arm_ilc_kp=300 --gain arm_kd=30,30,30,40,40,40 --json
 
 ``--json`` prints one JSON object on stdout: ``iterations`` (one record per ILC iteration:
@@ -14,6 +15,14 @@ Usage::
 while learning when stderr is a terminal (not with ``--quiet``); stdout stays pure JSON.
 Gain names are those of ``ppsr_core.control.Gains`` (unknown names or out-of-range values:
 one line on stderr, exit 2).
+
+``--synchronizer``: ``adaptive`` (default) or ``fixed`` (the paper's baseline).
+``--breathing-trace FILE.csv``: the patient breathes as recorded (header
+``t_s,displacement_mm``; ``BreathingTrace.from_csv``); it sets the breathing to ``trace`` and
+cannot be combined with ``--breathing``. A file the core refuses (wrong header, NaN,
+time not increasing, too short, flat, too few breaths, implausible values, too large): one
+line on stderr naming the file and the problem, exit 2. The JSON then carries
+``breathing_trace``: the file and a summary of the samples (``server.traces.trace_summary``).
 """
 
 from __future__ import annotations
@@ -25,6 +34,10 @@ from typing import Any
 from ppsr_core.cli._io import print_json
 from ppsr_core.errors import InvalidInputError
 
+#: ``--synchronizer`` values (``ppsr_core.control.simulation.SYNCHRONIZERS``, checked by a
+#: test; written out so building the parser imports no control code).
+SYNCHRONIZER_CHOICES: tuple[str, ...] = ("adaptive", "fixed")
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the ``simulate`` options."""
@@ -33,8 +46,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--breathing",
         choices=("regular", "irregular"),
-        default="regular",
-        help="the patient's breathing in phase 2",
+        default=None,
+        help="the patient's breathing in phase 2 (regular; trace with --breathing-trace)",
+    )
+    parser.add_argument(
+        "--breathing-trace",
+        metavar="FILE.csv",
+        help="replay a recorded breathing trace (CSV header t_s,displacement_mm)",
+    )
+    parser.add_argument(
+        "--synchronizer",
+        choices=SYNCHRONIZER_CHOICES,
+        default=SYNCHRONIZER_CHOICES[0],
+        help="when to insert: adaptive (default) or fixed (the paper's baseline)",
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of irregular breathing/noise")
     parser.add_argument(
@@ -64,6 +88,43 @@ def parse_gain_overrides(items: list[str]) -> dict[str, Any]:
             raise InvalidInputError(f"--gain {name}: {value!r} is not a number list") from None
         out[name] = nums[0] if len(nums) == 1 else nums
     return out
+
+
+def load_trace(path: str) -> Any:
+    """The ``BreathingTrace`` of a CSV file; any refusal is one line naming the file.
+
+    Raises:
+        CLIError: Unreadable file, or the core refuses the trace (``BreathingTraceError``).
+    """
+    from ppsr_core.cli import CLIError
+    from ppsr_core.physiology import BreathingTrace
+
+    try:
+        return BreathingTrace.from_csv(path)
+    except InvalidInputError as exc:
+        raise CLIError(f"--breathing-trace {path}: {exc.message}") from None
+    except OSError as exc:
+        raise CLIError(f"cannot read {path}: {exc.strerror or exc}") from None
+    except ValueError as exc:  # e.g. not text at all (UnicodeDecodeError)
+        raise CLIError(f"--breathing-trace {path}: not a readable CSV file ({exc})") from None
+
+
+def resolve_breathing(args: argparse.Namespace) -> tuple[str, Any]:
+    """``(breathing, trace)`` of the options: ``--breathing-trace`` means ``trace``.
+
+    Raises:
+        CLIError: ``--breathing`` with ``--breathing-trace``, or a bad trace file.
+    """
+    from ppsr_core.cli import CLIError
+
+    if args.breathing_trace is None:
+        return args.breathing or "regular", None
+    if args.breathing is not None:
+        raise CLIError(
+            f"--breathing {args.breathing} cannot be combined with --breathing-trace "
+            "(the trace is the breathing)"
+        )
+    return "trace", load_trace(args.breathing_trace)
 
 
 def _progress(args: argparse.Namespace):
@@ -122,13 +183,38 @@ def _print_table(d: dict[str, Any]) -> None:
     console.print(ft)
     p = d["puncture"]
     ttf = "n/a" if p["tip_to_focus_mm"] is None else f"{p['tip_to_focus_mm']:.4f} mm"
+    synchronizer = p.get("synchronizer", d.get("synchronizer"))
     console.print(
-        f"puncture ({d['breathing']} breathing, seed {d['seed']}): {p['phase']}"
+        f"puncture ({d['breathing']} breathing, seed {d['seed']}"
+        + (f", {synchronizer} synchronizer" if synchronizer else "")
+        + f"): {p.get('outcome', p['phase'])}"
         + (f" ({p['fault_reason']})" if p["fault_reason"] else "")
         + (", no trigger" if p["trigger_s"] is None else f", trigger at {p['trigger_s']:.3f} s")
         + f", tip to focus at the end of insertion: {ttf}"
     )
+    pt = Table(title="puncture")
+    for col in ("outcome", "wait [s]", "M2 axis error max [mm]", "tip path error max [mm]"):
+        pt.add_column(col, justify="right")
+    pt.add_row(
+        str(p.get("outcome", p["phase"])),
+        _num(p.get("wait_s"), 3),
+        _num(p.get("m2_axis_error_max_mm"), 3),
+        _num(p.get("tip_path_error_max_mm"), 3),
+    )
+    console.print(pt)
+    trace = d.get("breathing_trace")
+    if isinstance(trace, dict):
+        console.print(
+            f"breathing trace {trace.get('path', '')}: {trace.get('n_samples')} samples over "
+            f"{_num(trace.get('duration_s'), 1)} s"
+        )
     console.print(f"wall time {d['wall_s']:.1f} s")
+
+
+def _num(value: Any, digits: int) -> str:
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return f"{value:.{digits}f}"
+    return "n/a"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -140,15 +226,18 @@ def run(args: argparse.Namespace) -> int:
     if args.seed < 0:
         raise InvalidInputError("--seed must be >= 0")
     gains = Gains().replace(**parse_gain_overrides(args.gain))
+    breathing, trace = resolve_breathing(args)
+    options: dict[str, Any] = {"breathing_trace": trace, "synchronizer": args.synchronizer}
     progress = _progress(args)
     if progress is None:
         result = simulate(
             args.scenario,
             iterations=args.iterations,
             gains=gains,
-            breathing=args.breathing,
+            breathing=breathing,
             seed=args.seed,
             tolerance_mm=args.tolerance_mm,
+            **options,
         )
     else:
         with progress:
@@ -161,12 +250,17 @@ def run(args: argparse.Namespace) -> int:
                 args.scenario,
                 iterations=args.iterations,
                 gains=gains,
-                breathing=args.breathing,
+                breathing=breathing,
                 seed=args.seed,
                 tolerance_mm=args.tolerance_mm,
                 on_iteration=tick,
+                **options,
             )
     d = result.to_dict()
+    if trace is not None:
+        from server.traces import summary_of
+
+        d["breathing_trace"] = {"path": args.breathing_trace, **summary_of(trace)}
     if args.json:
         print_json(d)
     else:

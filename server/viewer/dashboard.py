@@ -19,7 +19,7 @@
   (``session.learned_path``, keyed by ``run_id``, not inside the snapshots); the render thread
   draws it when it belongs to the snapshot's run and was not drawn yet, and hides the previous
   run's path when a new run starts.
-* notifications (every browser): trigger (insertion starts), done, abort, fault, read from
+* notifications (every browser): trigger (insertion starts), done, deferred, abort, fault, read from
   the workphase sequence of consecutive snapshots.
 
 Everything is on the server-level GUI and scene, so every browser sees the same view.
@@ -31,11 +31,13 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ppsr_core.control.gains import Gains
 from ppsr_core.errors import InvalidInputError, PPSRError
+from server.traces import load_trace_file, shipped_traces
 
 from .proxy import ANONYMOUS_TOKEN_NAME
 from .scene import SceneFrame, SupervisionScene
@@ -109,6 +111,7 @@ class Dashboard:
         scenarios: tuple[str, ...] = ("paper", "clinical"),
         rate_hz: float = 30.0,
         start: bool = True,
+        traces: Iterable[Path] | None = None,
     ) -> None:
         if not isinstance(rate_hz, int | float) or not _MIN_RATE_HZ <= rate_hz <= _MAX_RATE_HZ:
             raise InvalidInputError(
@@ -139,6 +142,7 @@ class Dashboard:
                 on_start=self._start,
                 on_abort=self._abort,
                 on_select=self.preview,
+                traces=shipped_traces() if traces is None else traces,
             )
             self.plots = ErrorPlots(server)
             self.gains = GainsPanel(
@@ -342,6 +346,12 @@ class Dashboard:
             distance = errors.get("tip_to_focus_final_mm", errors.get("tip_to_focus_mm"))
             tail = "" if distance is None else f": tip {float(distance):.2f} mm from the focus"
             self._once("done", "Puncture done", f"needle inserted and held{tail}")
+        elif now == "deferred":
+            self._once(
+                "deferred",
+                "Puncture deferred",
+                reason or "no safe moment to insert in the time allowed; the needle never moved",
+            )
         elif now == "retracting" and reason.startswith("aborted"):
             self._once("abort", "Aborted", f"needle retracting to zero depth ({reason})")
         elif now == "aborted":
@@ -412,6 +422,9 @@ class Dashboard:
 
     def _start(self, request: StartRequest, event: Any) -> str:
         actor = self.actor(event)
+        trace = None
+        if request.trace_path is not None:
+            trace = load_trace_file(request.trace_path)
         plan_id = self.plan_for(request.selection, actor)
         response = self._session.start(
             plan_id,
@@ -420,6 +433,8 @@ class Dashboard:
             speed=request.speed,
             breathing=request.breathing,
             seed=request.seed,
+            synchronizer=request.synchronizer,
+            breathing_trace=trace,
         )
         run_id = response.get("run_id") if isinstance(response, Mapping) else None
         return f"started run {run_id} on plan {plan_id[:8]} as {actor}"

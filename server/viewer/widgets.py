@@ -24,6 +24,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -36,6 +37,7 @@ from server.session import (
     MOVING,
     SPEED_RANGE,
     STARTABLE,
+    SYNCHRONIZERS,
 )
 
 if TYPE_CHECKING:
@@ -43,6 +45,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "ABORTABLE_WORKPHASES",
+    "BreathingChoice",
     "GAIN_GROUPS",
     "STARTABLE_WORKPHASES",
     "ErrorPlots",
@@ -79,6 +82,7 @@ _WORKPHASE_COLOURS: dict[str, str] = {
     "retracting": "orange",
     "aborted": "orange",
     "done": "green",
+    "deferred": "yellow",
     "fault": "red",
 }
 _BADGE_CSS = {
@@ -102,6 +106,28 @@ def _escape(text: str) -> str:
 
 
 @dataclass(frozen=True)
+class BreathingChoice:
+    """One entry of the Breathing dropdown: a breathing model, or a recorded trace file.
+
+    Attributes:
+        label: What the dropdown shows (``"model: regular"``, ``"trace: <file name>"``).
+        breathing: ``"regular"``, ``"irregular"`` or ``"trace"``.
+        trace_path: The CSV file of a ``"trace"`` entry, else None.
+    """
+
+    label: str
+    breathing: str
+    trace_path: Path | None = None
+
+    @classmethod
+    def entries(cls, traces: Iterable[Path] = ()) -> tuple[BreathingChoice, ...]:
+        """The model entries (``BREATHING_MODES`` but ``trace``), then one per trace file."""
+        models = [cls(f"model: {m}", m) for m in BREATHING_MODES if m != "trace"]
+        files = [cls(f"trace: {Path(p).name}", "trace", Path(p)) for p in traces]
+        return (*models, *files)
+
+
+@dataclass(frozen=True)
 class StartRequest:
     """What the Start button asks for (the keyword arguments of ``session.start``).
 
@@ -109,8 +135,10 @@ class StartRequest:
         selection: The selector's value: a plan id or ``"scenario:<name>"``.
         iterations: Learning iterations K.
         speed: Playback speed factor of the simulation (1 = real time).
-        breathing: ``"regular"`` or ``"irregular"``.
+        breathing: ``"regular"``, ``"irregular"`` or ``"trace"``.
         seed: Seed of the irregular breathing.
+        synchronizer: One of ``server.session.SYNCHRONIZERS``.
+        trace_path: The recorded trace (CSV) of ``breathing == "trace"``, else None.
     """
 
     selection: str
@@ -118,6 +146,8 @@ class StartRequest:
     speed: float
     breathing: str
     seed: int
+    synchronizer: str = SYNCHRONIZERS[0]
+    trace_path: Path | None = None
 
 
 class SessionControls:
@@ -130,6 +160,7 @@ class SessionControls:
             clicked; returns a one-line result to show, raises ``PPSRError`` to refuse.
         on_abort: Called with the GUI event when Abort is clicked; returns a result line.
         on_select: Called with the selected value when a browser changes the selector.
+        traces: Recorded breathing traces (CSV files) offered beside the breathing models.
         folder: Folder title.
 
     Raises:
@@ -144,9 +175,11 @@ class SessionControls:
         on_start: Callable[[StartRequest, Any], str],
         on_abort: Callable[[Any], str],
         on_select: Callable[[str], None] | None = None,
+        traces: Iterable[Path] = (),
         folder: str = "Session",
     ) -> None:
         self._server = server
+        self._breathing = {c.label: c for c in BreathingChoice.entries(traces)}
         self._on_start = on_start
         self._on_abort = on_abort
         self._on_select = on_select
@@ -175,8 +208,18 @@ class SessionControls:
                 step=0.1,
                 hint="Wall-clock speed of the puncture (1 = real time)",
             )
+            breathing_labels = tuple(self._breathing)
             self.breathing = gui.add_dropdown(
-                "Breathing", BREATHING_MODES, initial_value=BREATHING_MODES[0]
+                "Breathing",
+                breathing_labels,
+                initial_value=breathing_labels[0],
+                hint="A breathing model, or a recorded trace (ui_assets/traces/*.csv)",
+            )
+            self.synchronizer = gui.add_dropdown(
+                "Synchronizer",
+                SYNCHRONIZERS,
+                initial_value=SYNCHRONIZERS[0],
+                hint="adaptive, or fixed (the paper's baseline)",
             )
             self.seed = gui.add_number(
                 "Seed", 0, min=0, max=MAX_SEED, step=1, hint="Irregular breathing and sensor noise"
@@ -201,12 +244,18 @@ class SessionControls:
         if selection is None:
             self._show(f"✗ unknown plan {label!r}")
             return
+        breathing = self._breathing.get(str(self.breathing.value))
+        if breathing is None:
+            self._show(f"✗ unknown breathing {self.breathing.value!r}")
+            return
         request = StartRequest(
             selection=selection,
             iterations=int(self.iterations.value),
             speed=float(self.speed.value),
-            breathing=str(self.breathing.value),
+            breathing=breathing.breathing,
             seed=int(self.seed.value),
+            synchronizer=str(self.synchronizer.value),
+            trace_path=breathing.trace_path,
         )
         self._show(f"… starting {label}")
         self._show(self._run(lambda: self._on_start(request, event)))
@@ -260,6 +309,11 @@ class SessionControls:
                         break
 
     @property
+    def breathing_choices(self) -> dict[str, BreathingChoice]:
+        """Breathing dropdown label -> what it means."""
+        return dict(self._breathing)
+
+    @property
     def choices(self) -> dict[str, str]:
         """Selector label -> value (plan id or ``scenario:<name>``)."""
         return dict(self._label_to_value)
@@ -288,6 +342,19 @@ class SessionControls:
 # --- status -----------------------------------------------------------------------------------
 
 
+def _sync_text(state: Any) -> str:
+    """``"adaptive · tracking · period 4.00 s"`` from a snapshot (what it has of these)."""
+    parts = [
+        str(v)
+        for v in (getattr(state, "synchronizer", None), getattr(state, "sync_state", None))
+        if v
+    ]
+    period = getattr(state, "period_estimate_s", None)
+    if isinstance(period, int | float) and math.isfinite(period):
+        parts.append(f"period {period:.2f} s")
+    return " · ".join(parts) or "–"
+
+
 def _fmt(value: Any, digits: int) -> str:
     if isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value):
         return f"{value:.{digits}f}"
@@ -313,6 +380,7 @@ class StatusPanel:
             self.tip_error_mm = gui.add_text("Tip error [mm]", "–", disabled=True)
             self.depth_mm = gui.add_text("Depth [mm]", "–", disabled=True)
             self.t_s = gui.add_text("Sim time [s]", "–", disabled=True)
+            self.sync = gui.add_text("Synchronizer", "–", disabled=True)
             self.message = gui.add_markdown("")
         self._last: dict[str, Any] = {}
 
@@ -357,6 +425,7 @@ class StatusPanel:
         self._set("tip_error", self.tip_error_mm, "value", _fmt(errors.get("tip_error_mm"), 3))
         self._set("depth", self.depth_mm, "value", _fmt(1e3 * float(state.depth_m), 2))
         self._set("t", self.t_s, "value", _fmt(float(state.t_s), 2))
+        self._set("sync", self.sync, "value", _sync_text(state))
         message = str(state.message or "")
         if state.reason:
             message = f"{message} — reason: {state.reason}" if message else str(state.reason)
@@ -713,7 +782,13 @@ class EventLog:
         folder: Folder title.
     """
 
-    _COLOURS = {"trigger": "red", "done": "green", "abort": "orange", "fault": "red"}
+    _COLOURS = {
+        "trigger": "red",
+        "done": "green",
+        "deferred": "yellow",
+        "abort": "orange",
+        "fault": "red",
+    }
 
     def __init__(self, server: viser.ViserServer, *, keep: int = 8, folder: str = "Events") -> None:
         self._server = server

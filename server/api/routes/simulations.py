@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Path, Query, Request, Response, status
 
@@ -18,6 +18,7 @@ from server.schemas import (
     SimulationPage,
     SimulationPublic,
 )
+from server.traces import trace_summary
 from server.worker import SimulationRunner
 
 router = APIRouter(
@@ -40,6 +41,18 @@ def get_runner(request: Request) -> SimulationRunner:
 RunnerDep = Annotated[SimulationRunner, Depends(get_runner)]
 
 
+def stored_request(body: SimulationCreate) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``(request, inputs)``: the request as stored (the trace as its summary) and the inputs
+    that only the worker gets (the trace's samples, handed over in memory)."""
+    request = body.model_dump(exclude={"breathing_trace"})
+    inputs: dict[str, Any] = {}
+    trace = body.breathing_trace
+    if trace is not None:
+        request["breathing_trace"] = trace_summary(trace.t_s, trace.displacement_mm)
+        inputs["breathing_trace"] = {"t_s": trace.t_s, "displacement_mm": trace.displacement_mm}
+    return request, inputs
+
+
 @router.post(
     "/plans/{plan_id}/simulations",
     status_code=status.HTTP_202_ACCEPTED,
@@ -56,24 +69,34 @@ def create_simulation(
     """Queue a simulation of the plan; poll ``GET /simulations/{id}`` for progress and result.
 
     422 ``invalid_input`` for unknown gain names or out-of-range gains (``details.unknown``,
-    ``details.known``); 404 for an unknown plan; 409 while the server shuts down.
+    ``details.known``) and for a breathing trace the core refuses (``details.field`` =
+    ``breathing_trace``); 404 for an unknown plan; 409 while the server shuts down. The stored
+    ``request`` keeps a summary of the trace, not its samples.
     """
     from ppsr_core.control.gains import Gains
 
     Gains().replace(**(body.gains or {}))  # validated here, so a bad gain never queues a run
+    body.trace()  # and a trace the core refuses never queues one either
     store.get_plan(plan_id)  # 404 before anything is stored
+    request, inputs = stored_request(body)
     record = store.create_simulation(
         plan_id=plan_id,
-        request=body.model_dump(),
+        request=request,
         total_iterations=body.iterations,
         actor=actor,
     )
-    runner.submit(record.id)
+    runner.submit(record.id, inputs=inputs)
     store.append_audit(
         actor=actor,
         action="simulation.create",
         after="queued",
-        details={"simulation_id": record.id, "plan_id": plan_id, "iterations": body.iterations},
+        details={
+            "simulation_id": record.id,
+            "plan_id": plan_id,
+            "iterations": body.iterations,
+            "breathing": body.breathing,
+            "synchronizer": body.synchronizer,
+        },
     )
     return SimulationPublic.from_record(record)
 

@@ -127,7 +127,8 @@ def start_supervision(
     """Start a run on a stored plan: learning (progress after every iteration), then the
     synchronized puncture paced to wall-clock time. 202 at once; follow it with
     ``GET /supervision`` or the stream. 409 ``workphase_conflict`` unless the session is idle,
-    aborted, done or in fault; 404 for an unknown plan."""
+    aborted, done, deferred or in fault; 404 for an unknown plan; 422 for a breathing trace the
+    core refuses (``details.field`` = ``breathing_trace``)."""
     return session.start(
         body.plan_id,
         actor,
@@ -136,6 +137,8 @@ def start_supervision(
         breathing=body.breathing,
         seed=body.seed,
         gains=body.gains,
+        synchronizer=body.synchronizer,
+        breathing_trace=body.trace(),
     )
 
 
