@@ -59,3 +59,110 @@ def test_gain_override_parsing():
     }
     with pytest.raises(InvalidInputError):
         parse_gain_overrides(["arm_kp=abc"])
+
+
+# --- issue 9: --synchronizer and --breathing-trace ----------------------------------------
+
+_SHIPPED_TRACE = "synthetic_irregular_90s.csv"
+
+
+def _write(tmp_path, text: str, name: str = "trace.csv") -> str:
+    path = tmp_path / name
+    path.write_text(text)
+    return str(path)
+
+
+def _good_rows() -> list[str]:
+    from ppsr_core.assets import traces_dir
+
+    return (traces_dir() / _SHIPPED_TRACE).read_text().splitlines()
+
+
+@pytest.mark.parametrize(
+    ("case", "named"),
+    [
+        ("wrong header", ("header",)),
+        ("nan", ("nan", "finite")),
+        ("non-increasing", ("increas",)),
+        ("not numbers", ("",)),
+        ("empty", ("",)),
+        ("binary", ("",)),
+    ],
+)
+def test_simulate_refuses_a_bad_trace_file_in_one_line(tmp_path, capsys, case, named) -> None:
+    rows = _good_rows()
+    if case == "wrong header":
+        text = "\n".join(["time,depth", *rows[1:]])
+    elif case == "nan":
+        t, _ = rows[50].split(",")
+        text = "\n".join([*rows[:50], f"{t},nan", *rows[51:]])
+    elif case == "non-increasing":
+        text = "\n".join([*rows[:50], rows[49], *rows[51:]])
+    elif case == "not numbers":
+        text = "\n".join([*rows[:50], "a,b", *rows[51:]])
+    elif case == "empty":
+        text = ""
+    else:
+        text = None
+    if text is None:
+        path = tmp_path / "trace.csv"
+        path.write_bytes(bytes(range(256)) * 4)
+        path = str(path)
+    else:
+        path = _write(tmp_path, text + "\n")
+    code = main(["simulate", "--iterations", "1", "--breathing-trace", path, "--json", "--quiet"])
+    captured = capsys.readouterr()
+    assert code == 2, case
+    assert captured.out == ""
+    err = captured.err.strip()
+    assert err.count("\n") == 0 and "Traceback" not in err, err
+    assert err.startswith("ppsr simulate: error:") and "trace.csv" in err, err
+    assert any(word in err.lower() for word in named), err
+
+
+def test_simulate_refuses_a_missing_trace_file(tmp_path, capsys) -> None:
+    path = str(tmp_path / "nowhere.csv")
+    assert main(["simulate", "--breathing-trace", path, "--json", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "nowhere.csv" in err
+
+
+def test_simulate_trace_excludes_breathing_and_synchronizer_is_an_enum(tmp_path, capsys) -> None:
+    from ppsr_core.assets import traces_dir
+
+    trace = str(traces_dir() / _SHIPPED_TRACE)
+    for mode in ("irregular", "regular"):
+        code = main(["simulate", "--breathing", mode, "--breathing-trace", trace, "--json"])
+        assert code == 2
+        assert "--breathing-trace" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(["simulate", "--synchronizer", "predictive"])
+    assert exc.value.code == 2
+    assert "invalid choice" in capsys.readouterr().err
+
+
+def test_simulate_on_the_shipped_trace_with_the_fixed_synchronizer(capsys) -> None:
+    from ppsr_core.assets import traces_dir
+
+    trace = str(traces_dir() / _SHIPPED_TRACE)
+    argv = ["simulate", "--scenario", "paper", "--iterations", "2", "--json", "--quiet"]
+    code = main([*argv, "--breathing-trace", trace, "--synchronizer", "fixed"])
+    out = capsys.readouterr().out
+    assert code == 0
+    d = json.loads(out)
+    assert _finite(d)
+    assert d["breathing"] == "trace"
+    p = d["puncture"]
+    assert p["synchronizer"] == "fixed"
+    assert p["outcome"] in ("done", "deferred", "aborted", "fault")
+    for key in ("wait_s", "m2_axis_error_max_mm", "tip_path_error_max_mm"):
+        assert key in p
+    assert d["breathing_trace"]["path"] == trace and d["breathing_trace"]["n_samples"] > 0
+
+
+def test_simulate_table_shows_the_puncture_outcome(capsys) -> None:
+    code = main(["simulate", "--scenario", "paper", "--iterations", "1", "--quiet"])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "outcome" in out and "wait [s]" in out and "M2 axis error max [mm]" in out
+    assert "adaptive synchronizer" in out

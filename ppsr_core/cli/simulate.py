@@ -146,6 +146,7 @@ def _progress(args: argparse.Namespace):
 
 def _print_table(d: dict[str, Any]) -> None:
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
     console = Console()
@@ -194,7 +195,7 @@ def _print_table(d: dict[str, Any]) -> None:
     )
     pt = Table(title="puncture")
     for col in ("outcome", "wait [s]", "M2 axis error max [mm]", "tip path error max [mm]"):
-        pt.add_column(col, justify="right")
+        pt.add_column(escape(col), justify="right")  # "[s]" would be rich markup
     pt.add_row(
         str(p.get("outcome", p["phase"])),
         _num(p.get("wait_s"), 3),

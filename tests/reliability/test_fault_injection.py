@@ -61,7 +61,7 @@ from server.store import Store
 
 pytestmark = pytest.mark.timeout(240)
 
-FINAL = frozenset({"done", "aborted", "fault"})
+FINAL = frozenset({"done", "deferred", "aborted", "fault"})
 N_CORE_ABORTS = 100
 N_SESSION_ABORTS = 20
 N_DROPOUTS = 24

@@ -11,6 +11,8 @@ run takes a couple of seconds.
 from __future__ import annotations
 
 import asyncio
+import json
+import math
 import threading
 import time
 from pathlib import Path
@@ -25,11 +27,11 @@ from ppsr_core.errors import InvalidInputError, WorkphaseConflictError
 from ppsr_core.physiology.sensor import LaserSensor
 from ppsr_core.planning import build_plan, scenarios
 from ppsr_core.robot import default_robot
-from server.session import SessionState, SupervisionSession, Workphase
+from server.session import MOVING, SessionState, SupervisionSession, Workphase
 from server.store import NotFoundError, Store
 
 PLAN_ID = "short"
-FINAL = {"done", "aborted", "fault"}
+FINAL = {"done", "deferred", "aborted", "fault"}
 #: PunctureRun's "needle at zero" threshold [m].
 ZERO_DEPTH_M = 5e-4
 
@@ -243,6 +245,10 @@ def test_start_conflicts_and_bad_arguments(session: SupervisionSession, store) -
         {"speed": 25.0},
         {"speed": float("nan")},
         {"breathing": "gasping"},
+        {"breathing": "trace"},  # without a trace
+        {"synchronizer": "predictive"},
+        {"synchronizer": None},
+        {"breathing_trace": [[0.0, 1.0], [0.0, 1.0]]},  # not a BreathingTrace
         {"seed": -1},
         {"gains": {"arm_kpp": 1.0}},
         {"gains": {"arm_kp": -1.0}},
@@ -255,7 +261,7 @@ def test_start_conflicts_and_bad_arguments(session: SupervisionSession, store) -
     with pytest.raises(WorkphaseConflictError) as info:
         _start(session, actor="bob")
     assert info.value.details["workphase"] == "learning"
-    assert set(info.value.details["allowed"]) == {"idle", "aborted", "done", "fault"}
+    assert set(info.value.details["allowed"]) == {"idle", "aborted", "done", "deferred", "fault"}
     session.abort("operator")
     _wait(session, FINAL)
 
@@ -264,7 +270,7 @@ def test_start_conflicts_and_bad_arguments(session: SupervisionSession, store) -
     starts = _audit(store, "supervision.start")
     refused = [(e.actor, e.before, e.details["refused"]) for e in starts if e.after is None]
     assert refused[0] == ("operator", "idle", "not_found")
-    assert refused.count(("operator", "idle", "invalid_input")) == 10
+    assert refused.count(("operator", "idle", "invalid_input")) == 14
     assert refused[-1] == ("bob", "learning", "workphase_conflict")
     assert [(e.before, e.after) for e in starts if e.after is not None] == [("idle", "learning")]
 
@@ -415,5 +421,63 @@ def test_workphase_enum_matches_the_contract() -> None:
         "retracting",
         "aborted",
         "done",
+        "deferred",
         "fault",
     ]
+
+
+# --- issue 9: synchronizer, breathing trace, sync status ----------------------------------
+
+
+def _shipped_trace():
+    from ppsr_core.assets import traces_dir
+    from ppsr_core.physiology import BreathingTrace
+
+    return BreathingTrace.from_csv(traces_dir() / "synthetic_irregular_90s.csv")
+
+
+def test_a_run_on_a_trace_with_the_fixed_synchronizer(session: SupervisionSession, store) -> None:
+    trace = _shipped_trace()
+    with pytest.raises(InvalidInputError):  # a trace is the breathing: no other mode with it
+        _start(session, breathing="irregular", breathing_trace=trace)
+    answer = _start(session, breathing_trace=trace, synchronizer="fixed")
+    assert answer["breathing"] == "trace" and answer["synchronizer"] == "fixed"
+    assert answer["breathing_trace"]["n_samples"] == len(np.asarray(trace.t_s))
+    final = _wait(session, FINAL, timeout=120.0)
+    assert final.workphase in FINAL and final.synchronizer == "fixed"
+    session.flush_audit()
+    start = _audit(store, "supervision.start")[-1]
+    assert start.details["synchronizer"] == "fixed" and start.details["breathing"] == "trace"
+    assert start.details["breathing_trace"]["sha256"] == answer["breathing_trace"]["sha256"]
+
+
+def test_the_puncture_snapshot_carries_the_sync_status(session: SupervisionSession) -> None:
+    sub = session.subscribe(maxsize=100_000)
+    _start(session)
+    _wait(session, FINAL, timeout=120.0)
+    states = [s for s in sub.drain() if s.workphase in ("waiting_trigger", "inserting")]
+    assert states
+    assert all(s.synchronizer == "adaptive" for s in states)
+    assert any(isinstance(s.sync_state, str) and s.sync_state for s in states)
+    for s in states:
+        for value in (s.breathing_fraction, s.period_estimate_s):
+            assert value is None or math.isfinite(value)
+        d = s.to_dict(history=False)
+        assert {"synchronizer", "sync_state", "breathing_fraction", "period_estimate_s"} <= set(d)
+        json.dumps(s.stream_frame(), allow_nan=False)
+    assert any("m2_axis_error_mm" in s.errors for s in states)
+
+
+def test_deferred_is_a_final_startable_workphase() -> None:
+    from server.session import _FINAL, STARTABLE
+
+    assert Workphase.DEFERRED in STARTABLE and Workphase.DEFERRED in _FINAL
+    assert Workphase.DEFERRED not in MOVING
+
+
+def test_snapshot_keeps_only_finite_sync_numbers() -> None:
+    from server.session import _finite_or_none
+
+    assert _finite_or_none(float("nan")) is None and _finite_or_none(float("inf")) is None
+    assert _finite_or_none(True) is None and _finite_or_none("1") is None
+    assert _finite_or_none(np.float64(0.25)) == 0.25 and _finite_or_none(None) is None

@@ -127,7 +127,7 @@ def test_start_twice_is_409_then_abort_learning(client: TestClient, auth, alice,
     detail = second.json()["detail"]
     assert detail["code"] == "workphase_conflict"
     assert detail["details"]["workphase"] == "learning"
-    assert set(detail["details"]["allowed"]) == {"idle", "aborted", "done", "fault"}
+    assert set(detail["details"]["allowed"]) == {"idle", "aborted", "done", "deferred", "fault"}
 
     _wait(client, auth, lambda s: s["iteration"] >= 1)
     state = client.get(SUP, params={"history": True}, headers=auth).json()

@@ -666,7 +666,7 @@ def test_a_whole_run_moves_the_scene_and_notifies_trigger_and_done(stack):
             tips.append(tip)
             if not seen or seen[-1] != state.workphase:
                 seen.append(state.workphase)
-            if state.workphase in ("done", "fault", "aborted"):
+            if state.workphase in ("done", "deferred", "fault", "aborted"):
                 break
         time.sleep(1 / 30)
     final = stack.session.state
@@ -830,3 +830,68 @@ def test_learned_path_strides_to_the_bound_and_keeps_both_ends(robot):
         LearnedPath.from_learning(
             "r", "p", SimpleNamespace(t=t, q=q_bad, iterations=1), robot.model
         )
+
+
+# --- issue 9: breathing trace and synchronizer choices ------------------------------------
+
+
+def test_breathing_and_synchronizer_dropdowns_list_models_and_shipped_traces(stack):
+    from server.session import SYNCHRONIZERS
+    from server.traces import shipped_traces
+
+    c = stack.dashboard.controls
+    options = tuple(c.breathing.options)
+    assert options[:2] == ("model: regular", "model: irregular")
+    files = shipped_traces()
+    assert files, "ui_assets/traces ships at least one trace"
+    assert options[2:] == tuple(f"trace: {p.name}" for p in files)
+    assert c.breathing_choices[f"trace: {files[0].name}"].trace_path == files[0]
+    assert tuple(c.synchronizer.options) == tuple(SYNCHRONIZERS)
+    assert c.synchronizer.value == "adaptive"
+
+
+def test_no_trace_files_means_only_the_model_choices(stack, tmp_path):
+    from server.traces import shipped_traces
+    from server.viewer.widgets import BreathingChoice
+
+    assert shipped_traces(tmp_path / "missing") == []
+    assert [c.label for c in BreathingChoice.entries(shipped_traces(tmp_path))] == [
+        "model: regular",
+        "model: irregular",
+    ]
+
+
+def test_start_with_a_trace_and_the_fixed_synchronizer(stack):
+    from server.traces import shipped_traces
+
+    alice = stack.browser("alice")
+    d = stack.dashboard
+    d.controls.select(stack.plan_id)
+    d.controls.iterations.value = LONG_LEARNING
+    d.controls.breathing.value = f"trace: {shipped_traces()[0].name}"
+    d.controls.synchronizer.value = "fixed"
+    click(d.controls.start, alice)
+    state = stack.settle(lambda s: s.workphase == "learning")
+    assert state.synchronizer == "fixed"
+    stack.session.flush_audit()
+    start = audit(stack, "supervision.start")[-1]
+    assert start.details["breathing"] == "trace" and start.details["synchronizer"] == "fixed"
+    assert start.details["breathing_trace"]["n_samples"] > 0
+    assert "started run" in d.controls.feedback.content
+    assert _wait_for(lambda: "fixed" in d.status.sync.value)
+    stack.session.abort("tester")
+
+
+def test_a_trace_file_the_core_refuses_is_shown_not_started(stack, tmp_path):
+    from server.viewer.widgets import BreathingChoice
+
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time,depth\n0,0\n1,1\n")
+    d = stack.dashboard
+    d.controls._breathing["trace: bad.csv"] = BreathingChoice("trace: bad.csv", "trace", bad)
+    d.controls.breathing.options = (*d.controls.breathing.options, "trace: bad.csv")
+    d.controls.breathing.value = "trace: bad.csv"
+    d.controls.select(stack.plan_id)
+    click(d.controls.start, stack.browser("alice"))
+    assert "✗" in d.controls.feedback.content and "bad.csv" in d.controls.feedback.content
+    assert stack.session.state.workphase == "idle"

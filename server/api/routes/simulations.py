@@ -45,6 +45,7 @@ def stored_request(body: SimulationCreate) -> tuple[dict[str, Any], dict[str, An
     """``(request, inputs)``: the request as stored (the trace as its summary) and the inputs
     that only the worker gets (the trace's samples, handed over in memory)."""
     request = body.model_dump(exclude={"breathing_trace"})
+    request["breathing_trace"] = None
     inputs: dict[str, Any] = {}
     trace = body.breathing_trace
     if trace is not None:
