@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -273,8 +274,8 @@ class TestPhysiology:
         assert ph.skin_height(np.zeros(3)).shape == (3,)
 
     def test_hysteresis_zero_at_turns_and_right_magnitude(self) -> None:
-        h_mm = 3.0
-        ph = Physiology(PAPER_POINTS, hysteresis_mm=h_mm)
+        h_mm = 3.0  # skin fraction 1: M2 loops like the focus
+        ph = Physiology(PAPER_POINTS, hysteresis_mm=h_mm, skin_hysteresis_fraction=1.0)
         plain = Physiology(PAPER_POINTS)
         T = ph.period_s
         e_lat = ph.hysteresis_direction
@@ -295,6 +296,49 @@ class TestPhysiology:
         assert np.max(np.abs(dev @ e_lat)) <= h_mm * 0.5e-3 * (1 + 1e-12)
         np.testing.assert_allclose(dev @ ph.skin_marker_direction, 0.0, atol=1e-15)
         np.testing.assert_allclose(ph.skin_height(t), plain.skin_height(t), atol=1e-15)
+
+    def test_focus_loops_while_the_skin_does_not(self) -> None:
+        """Skin fraction 0 (default): at mid-breath (same s on the way in and out) the focus's
+        inhale and exhale positions are hysteresis_mm apart, M2's coincide."""
+        h_mm = 3.0
+        ph = Physiology(PAPER_POINTS, hysteresis_mm=h_mm)
+        T = ph.period_s
+        assert ph.breathing.fraction(T / 4) == pytest.approx(ph.breathing.fraction(3 * T / 4))
+        focus_gap = np.linalg.norm(ph.focus(T / 4) - ph.focus(3 * T / 4))
+        skin_gap = np.linalg.norm(ph.skin_marker(T / 4) - ph.skin_marker(3 * T / 4))
+        assert focus_gap == pytest.approx(h_mm * 1e-3, rel=1e-9)
+        assert skin_gap < 1e-12
+        half = Physiology(PAPER_POINTS, hysteresis_mm=h_mm, skin_hysteresis_fraction=0.5)
+        skin_gap = np.linalg.norm(half.skin_marker(T / 4) - half.skin_marker(3 * T / 4))
+        assert skin_gap == pytest.approx(0.5 * h_mm * 1e-3, rel=1e-9)
+        # The laser sees no lateral term either way.
+        t = np.linspace(0, 2 * T, 401)
+        np.testing.assert_allclose(ph.skin_height(t), Physiology(PAPER_POINTS).skin_height(t))
+
+    def test_drift_moves_each_point_along_its_own_displacement(self) -> None:
+        quiet = dict(period_cv=0.0, amplitude_cv=0.0, end_exhale_sd=0.0)
+        drifting = Physiology(PAPER_POINTS, IrregularBreathing(0, drift_mm_per_min=1.2, **quiet))
+        still = Physiology(PAPER_POINTS, IrregularBreathing(0, drift_mm_per_min=0.0, **quiet))
+        travel = np.linalg.norm(PAPER_POINTS.skin_marker_displacement)
+        t = np.array([0.0, 30.0, 60.0, 150.0])
+        shift = 1.2e-3 * t / 60.0  # [m] of skin
+        np.testing.assert_allclose(
+            drifting.focus(t) - still.focus(t),
+            (shift / travel)[:, None] * PAPER_POINTS.focus_displacement,
+            atol=1e-15,
+        )
+        np.testing.assert_allclose(
+            drifting.skin_marker(t) - still.skin_marker(t),
+            shift[:, None] * drifting.skin_marker_direction,
+            atol=1e-15,
+        )
+        np.testing.assert_allclose(drifting.skin_height(t) - still.skin_height(t), shift)
+        # An explicit direction is a rigid translation of both points.
+        rigid = dataclasses.replace(drifting, drift_direction=(1.0, 0.0, 0.0))
+        for a, b in ((rigid.focus, still.focus), (rigid.skin_marker, still.skin_marker)):
+            np.testing.assert_allclose(a(t) - b(t), shift[:, None] * [1.0, 0.0, 0.0], atol=1e-15)
+        sample = np.linspace(0.0, 60.0, 301)
+        assert_derivative(drifting.focus, drifting.focus_vel, sample, h=1e-6)
 
     def test_hysteresis_direction_is_projected(self) -> None:
         ph = Physiology(PAPER_POINTS, hysteresis_mm=2.0, hysteresis_direction=(1.0, 0.0, 0.0))
@@ -363,6 +407,8 @@ class TestPhysiology:
             {"skin_heartbeat_fraction": 1.5},
             {"heartbeat_direction": (0.0, 0.0, 0.0)},
             {"drift_direction": (1.0, float("inf"), 0.0)},
+            {"skin_hysteresis_fraction": 1.5},
+            {"skin_hysteresis_fraction": -0.1},
             {"breathing": "regular"},
             {"heartbeat": 70.0},
         ],
@@ -407,48 +453,125 @@ class TestIrregularBreathing:
 
     @pytest.mark.parametrize("seed", [0, 1, 2])
     def test_cycle_statistics(self, seed: int) -> None:
-        ib = IrregularBreathing(seed=seed, period_s=4.0, duration_s=4000.0)
+        ib = IrregularBreathing(
+            seed=seed, period_s=4.0, duration_s=4000.0, sigh_rate_per_min=0.0, pause_probability=0.0
+        )
         periods, depths = ib.cycle_periods_s, ib.cycle_amplitudes
         assert periods.size > 900
         assert np.mean(periods) == pytest.approx(4.0, rel=0.03)
-        assert np.std(periods) / np.mean(periods) == pytest.approx(0.15, abs=0.015)
+        assert np.std(periods) / np.mean(periods) == pytest.approx(0.11, abs=0.012)
         assert np.mean(depths) == pytest.approx(1.0, abs=0.03)
-        assert np.std(depths) / np.mean(depths) == pytest.approx(0.20, abs=0.02)
-        # Ground truth: cycles tile time from 0, peaks mid-cycle, covering the duration.
+        assert np.std(depths) / np.mean(depths) == pytest.approx(0.13, abs=0.015)
+        np.testing.assert_array_equal(ib.cycle_breaths_s, periods)  # no pauses
+        # Ground truth: cycles tile time from 0, peaks mid-breath, covering the duration.
         np.testing.assert_allclose(np.diff(ib.cycle_starts_s), periods[:-1], rtol=1e-12)
         np.testing.assert_allclose(ib.inhalation_peaks_s, ib.cycle_starts_s + periods / 2)
         assert ib.cycle_starts_s[0] == 0.0 and ib.end_s >= 4000.0
 
     def test_period_is_clipped(self) -> None:
-        ib = IrregularBreathing(seed=5, period_cv=1.0, amplitude_cv=1.0, duration_s=2000.0)
+        ib = IrregularBreathing(
+            seed=5,
+            period_cv=1.0,
+            amplitude_cv=1.0,
+            duration_s=2000.0,
+            sigh_rate_per_min=0.0,
+            pause_probability=0.0,
+        )
         assert ib.cycle_periods_s.min() >= 0.4 * 4.0 - 1e-12
         assert ib.cycle_periods_s.max() <= 2.5 * 4.0 + 1e-12
         assert np.any(np.isclose(ib.cycle_periods_s, 1.6))  # the clip is active at cv 1
         assert ib.cycle_amplitudes.min() >= 0.2
 
-    def test_zero_cv_is_regular_breathing(self) -> None:
-        ib = IrregularBreathing(seed=1, period_cv=0.0, amplitude_cv=0.0, drift_mm_per_min=0.0)
+    def test_zero_variation_is_regular_breathing(self) -> None:
+        ib = IrregularBreathing(
+            seed=1,
+            period_cv=0.0,
+            amplitude_cv=0.0,
+            drift_mm_per_min=0.0,
+            end_exhale_sd=0.0,
+            sigh_rate_per_min=0.0,
+            pause_probability=0.0,
+        )
         reg = BreathingModel(period_s=4.0)
         t = np.linspace(-10.0, 700.0, 7001)
         np.testing.assert_allclose(ib.fraction(t), reg.fraction(t), atol=1e-9)
         np.testing.assert_allclose(ib.fraction_ddot(t), reg.fraction_ddot(t), atol=1e-7)
 
     def test_ground_truth_extremes(self) -> None:
-        ib = IrregularBreathing(seed=11, duration_s=200.0)
-        np.testing.assert_allclose(ib.fraction(ib.cycle_starts_s), 0.0, atol=1e-12)
-        np.testing.assert_allclose(ib.fraction(ib.inhalation_peaks_s), ib.cycle_amplitudes)
+        ib = IrregularBreathing(seed=11, duration_s=400.0, sigh_rate_per_min=2.0)
+        levels = ib.end_exhale_levels
+        assert levels.size == ib.cycle_starts_s.size + 1 and levels[0] == 0.0
+        np.testing.assert_allclose(ib.fraction(ib.cycle_starts_s), levels[:-1], atol=1e-12)
+        np.testing.assert_allclose(
+            ib.fraction(ib.inhalation_peaks_s), levels[:-1] + ib.cycle_amplitudes
+        )
         np.testing.assert_allclose(ib.fraction_dot(ib.inhalation_peaks_s), 0.0, atol=1e-12)
-        # Each inhalation peak is the maximum of its cycle.
-        for t0, period, depth in zip(
-            ib.cycle_starts_s, ib.cycle_periods_s, ib.cycle_amplitudes, strict=True
-        ):
+        # Each inhalation peak is the maximum of its cycle, each cycle ends at the next level.
+        for k, (t0, period) in enumerate(zip(ib.cycle_starts_s, ib.cycle_periods_s, strict=True)):
             t = np.linspace(t0, t0 + period, 201, endpoint=False)
-            assert ib.fraction(t).max() <= depth + 1e-12
-        assert np.any(ib.cycle_amplitudes > 1.0)  # deep breaths exceed s = 1
+            assert ib.fraction(t).max() <= levels[k] + ib.cycle_amplitudes[k] + 1e-12
+            assert ib.fraction(t).min() >= min(levels[k], levels[k + 1]) - 1e-12
+        assert np.any(ib.cycle_amplitudes > 1.5) and np.any(ib.cycle_sighs)  # sighs: s > 1
+
+    def test_end_exhale_more_stable_than_end_inhale(self) -> None:
+        """Over ~200 cycles a seed: the SD of s at the ends of expiration is well below the SD
+        at the ends of inhalation (research: ~2.7x)."""
+        ratios = []
+        for seed in range(5):
+            ib = IrregularBreathing(seed=seed, duration_s=800.0, sigh_rate_per_min=0.0)
+            ratio = np.std(ib.fraction(ib.inhalation_peaks_s)) / np.std(
+                ib.fraction(ib.cycle_starts_s)
+            )
+            assert ratio >= 2.0, ratio
+            assert np.std(ib.fraction(ib.cycle_starts_s)) == pytest.approx(0.05, rel=0.2)
+            ratios.append(ratio)
+        assert np.median(ratios) == pytest.approx(2.7, abs=0.5)
+
+    @pytest.mark.parametrize("rate", [0.5, 1.5, -1.0])
+    def test_end_exhale_drift_rate_by_linear_fit(self, rate: float) -> None:
+        slopes = []
+        for seed in range(3):
+            ib = IrregularBreathing(seed=seed, duration_s=600.0, drift_mm_per_min=rate)
+            ph = Physiology(PAPER_POINTS, ib)
+            t = ib.cycle_starts_s
+            slopes.append(np.polyfit(t / 60.0, ph.skin_height(t) * 1e3, 1)[0])  # [mm/min]
+        assert np.mean(slopes) == pytest.approx(rate, abs=0.15)
+
+    def test_sighs_and_pauses_at_their_rates(self) -> None:
+        sighs = minutes = pauses = cycles = 0.0
+        for seed in range(4):
+            ib = IrregularBreathing(seed=seed, duration_s=3000.0)
+            sighs += ib.cycle_sighs.sum()
+            minutes += ib.end_s / 60.0
+            pauses += np.count_nonzero(ib.cycle_pauses_s)
+            cycles += ib.cycle_starts_s.size
+            # a sigh is deeper and longer; a pause lasts 0.5-1.5 pause_s
+            assert np.median(ib.cycle_amplitudes[ib.cycle_sighs]) > 1.6
+            assert np.median(ib.cycle_breaths_s[ib.cycle_sighs]) > 5.0
+            paused = ib.cycle_pauses_s[ib.cycle_pauses_s > 0]
+            assert paused.min() >= 0.5 and paused.max() <= 1.5
+        assert sighs / minutes == pytest.approx(0.5, rel=0.2)
+        assert pauses / cycles == pytest.approx(0.1, abs=0.02)
+
+    def test_pause_holds_the_end_exhale_level(self) -> None:
+        ib = IrregularBreathing(seed=3, duration_s=300.0, pause_probability=0.5)
+        k = np.flatnonzero(ib.cycle_pauses_s > 0)
+        assert k.size > 10
+        for i in k[:10]:
+            t0 = ib.cycle_starts_s[i] + ib.cycle_breaths_s[i]
+            t = np.linspace(t0, t0 + ib.cycle_pauses_s[i], 50, endpoint=False)
+            np.testing.assert_allclose(ib.fraction(t), ib.end_exhale_levels[i + 1], atol=1e-12)
+            np.testing.assert_allclose(ib.fraction_dot(t), 0.0, atol=1e-12)
+            np.testing.assert_allclose(ib.lateral(t), 0.0, atol=1e-12)
 
     def test_continuous_and_differentiable_at_cycle_joins(self) -> None:
-        ib = IrregularBreathing(seed=2, exponent_n=2, duration_s=100.0)
-        joins = ib.cycle_starts_s[1:]
+        ib = IrregularBreathing(
+            seed=2, exponent_n=2, duration_s=100.0, pause_probability=0.5, sigh_rate_per_min=2.0
+        )
+        assert np.any(np.abs(np.diff(ib.end_exhale_levels)) > 0.05)  # the levels do change
+        # cycle joins, peaks (where the exhale blend starts) and pause starts
+        breath_ends = ib.cycle_starts_s + ib.cycle_breaths_s
+        joins = np.concatenate((ib.cycle_starts_s[1:], ib.inhalation_peaks_s, breath_ends))
         eps = 1e-9
         for f in (ib.fraction, ib.fraction_dot, ib.fraction_ddot, ib.lateral, ib.lateral_dot):
             np.testing.assert_allclose(f(joins - eps), f(joins + eps), atol=1e-6)
@@ -461,10 +584,13 @@ class TestIrregularBreathing:
     def test_nominal_cycles_outside_the_random_span(self) -> None:
         ib = IrregularBreathing(seed=4, duration_s=50.0)
         assert ib.fraction(-2.0) == pytest.approx(1.0)  # nominal peak at -T/2
-        assert ib.fraction(ib.end_s + 2.0) == pytest.approx(1.0)
+        last = ib.end_exhale_levels[-1]  # nominal cycles continue from the last level
+        assert ib.fraction(ib.end_s + 2.0) == pytest.approx(last + 1.0)
+        assert ib.fraction(ib.end_s + 4.0) == pytest.approx(last)
         np.testing.assert_allclose(ib.cycle_starts(-8.0, 0.0), [-8.0, -4.0, 0.0])
         peaks = ib.inhalation_peaks(-10.0, ib.end_s + 10.0)
-        np.testing.assert_allclose(ib.fraction(peaks)[[0, 1, -1]], 1.0)
+        np.testing.assert_allclose(ib.fraction(peaks)[[0, 1]], 1.0)
+        assert ib.fraction(peaks[-1]) == pytest.approx(1.0 + ib.end_exhale_levels[-1])
         assert np.all(np.diff(peaks) > 0)
 
     def test_baseline_drift(self) -> None:
@@ -493,7 +619,7 @@ class TestIrregularBreathing:
         t = np.random.default_rng(0).uniform(-20, 700, size=(3, 50))
         assert ib.fraction(t).shape == (3, 50)
         flat = np.array([ib.fraction(float(x)) for x in t.ravel()])
-        np.testing.assert_array_equal(ib.fraction(t).ravel(), flat)
+        np.testing.assert_allclose(ib.fraction(t).ravel(), flat, rtol=0, atol=1e-14)
 
     @pytest.mark.parametrize(
         "kwargs",
@@ -509,9 +635,19 @@ class TestIrregularBreathing:
             {"duration_s": 0.0},
             {"duration_s": -5.0},
             {"exponent_n": 0},
+            {"end_exhale_sd": -0.01},
+            {"end_exhale_sd": 0.5},
+            {"sigh_rate_per_min": -1.0},
+            {"sigh_rate_per_min": float("nan")},
+            {"sigh_depth": 0.5},
+            {"pause_probability": 1.5},
+            {"pause_s": -1.0},
+            {"pause_s": "1"},
         ],
     )
     def test_bad_parameters_raise(self, kwargs: dict) -> None:
         args = {"seed": 0, **kwargs}
-        with pytest.raises(InvalidInputError):
+        with pytest.raises(InvalidInputError) as exc:
             IrregularBreathing(**args)
+        (name,) = kwargs
+        assert exc.value.details["name"] == name and name in str(exc.value)

@@ -1,23 +1,46 @@
-"""Irregular breathing: Lujan cycles of random period and depth, plus a slow baseline drift.
+"""Irregular breathing that looks like patients: depth, rhythm, drift, sighs and pauses.
 
-Cycle k starts (end of expiration) at ``t_k``, lasts ``T_k`` and has depth ``A_k``:
+The reference figures are in ``docs``-style notes of the team (``shared/research/breathing.md``):
+period CV ~11 %, depth CV ~13 %, end-exhale level ~2.7x more reproducible than end-inhale,
+end-exhale drift 0.5-1.5 mm/min, occasional sighs and short end-exhale pauses.
 
-    s(t) = A_k sin^{2n}(pi (t - t_k) / T_k)      for t_k <= t < t_k + T_k,
+Cycle k starts at ``t_k`` (end of expiration, start of inhalation) at the end-exhale level
+``e_k``, breathes for ``B_k`` seconds, then holds the next end-exhale level ``e_{k+1}`` for a
+pause ``P_k`` (often 0); the cycle period is ``T_k = B_k + P_k`` and ``t_{k+1} = t_k + T_k``.
+With ``f_n(u) = sin^{2n}(u)``, ``u = pi (t - t_k) / B_k`` and ``D = e_{k+1} - e_k``:
 
-with ``t_0 = 0``, ``t_{k+1} = t_k + T_k``. ``T_k / T`` and ``A_k`` are independent log-normal
-draws of mean 1 and the given coefficients of variation, clipped to PERIOD_CLIP and
-AMPLITUDE_CLIP (so a deep breath has s > 1). Cycles join at ends of expiration, where s and
-ds/dt are 0 on both sides (d2s/dt2 too for n >= 2): the trace is continuous and
-differentiable. The hysteresis waveform is ``A_k sin^3(2u)`` (0 with zero slope at the
-joins). Outside ``[0, end_s)`` breathing continues with nominal cycles (period T, depth 1).
+    inhalation (u <= pi/2):  s = e_k + A_k f_n(u)
+    exhalation (u >  pi/2):  s = e_{k+1} + A_k f_n(u) - D [(1 + n) f_n(u) - n f_{n+1}(u)]
+    pause:                   s = e_{k+1}
 
-The baseline drifts linearly at ``drift_mm_per_min`` (e.g. a patient slowly settling); it is
-kept apart from s and added by :class:`~ppsr_core.physiology.motion.Physiology` along its
-``drift_direction``.
+so each cycle rises from ``e_k`` to ``e_k + A_k`` (the peak, at ``t_k + B_k / 2``) and falls to
+``e_{k+1}``: the depth varies around a stable end-exhale level rather than the whole wave being
+scaled. The blend ``(1 + n) f_n - n f_{n+1} = f_n (1 + n cos^2 u)`` goes from 1 to 0 with zero
+first and second derivatives at both ends, so s, ds/dt and d2s/dt2 are continuous at the peak,
+at the joins and at the pauses (n >= 2; s and ds/dt for n = 1); the exhalation is monotone as
+long as ``|D| < A_k / (n + 1)`` (always with the defaults). The derivatives are analytic.
 
-Determinism: periods and depths come from two separate streams seeded by ``seed``; the same
-seed gives the same trace, and a longer ``duration_s`` extends it without changing the
-cycles already drawn.
+Random draws, each from its own stream seeded by ``[seed, i]`` (so a longer ``duration_s``
+extends the trace without changing the cycles already drawn):
+
+- ``B_k / period_s``: log-normal, mean 1, CV ``period_cv``, clipped to PERIOD_CLIP;
+- ``A_k``: log-normal, mean 1, CV ``amplitude_cv``, clipped to AMPLITUDE_CLIP;
+- ``e_k`` (k >= 1; ``e_0 = 0``): normal, SD ``end_exhale_sd``, clipped to +-3 SD;
+- sighs: a cycle is a sigh with the per-cycle probability giving ``sigh_rate_per_min`` sighs a
+  minute; a sigh is ``sigh_depth`` times deeper and SIGH_PERIOD_FACTOR times longer;
+- pauses: with probability ``pause_probability`` a cycle ends in a pause of uniform length
+  in ``[0.5, 1.5] pause_s``.
+
+The hysteresis waveform is ``A_k sin^3(2u)`` during the breath and 0 in the pause. Outside
+``[0, end_s)`` breathing continues with nominal cycles (period T, depth 1) at level ``e_0 = 0``
+before and at the last level ``e_K`` after.
+
+The end-exhale level also drifts at ``drift_mm_per_min``: :meth:`baseline` is that drift as
+skin displacement [m] along the skin-marker motion.
+:class:`~ppsr_core.physiology.motion.Physiology` turns it into a fraction offset
+``baseline / skin_travel`` so the focus follows the drift as it follows breathing (a drift of
+the breathing state, e.g. a patient slowly exhaling deeper), unless a ``drift_direction``
+asks for a rigid translation.
 """
 
 from __future__ import annotations
@@ -37,14 +60,30 @@ from ppsr_core.physiology.breathing import (
     lujan,
 )
 
-#: Cycle period clipped to this range, as a fraction of the nominal period.
+#: Cycle breath length clipped to this range, as a fraction of the nominal period.
 PERIOD_CLIP: tuple[float, float] = (0.4, 2.5)
-#: Cycle depth (s at end of inhalation) clipped to this range.
+#: Cycle depth A_k (before the sigh factor) clipped to this range.
 AMPLITUDE_CLIP: tuple[float, float] = (0.2, 3.0)
 #: Largest accepted coefficient of variation (period and depth).
 MAX_CV: float = 1.0
 #: Longest trace [s] (24 h).
 MAX_DURATION_S: float = 86400.0
+#: Largest accepted drift rate [mm/min] (either sign).
+MAX_DRIFT_MM_PER_MIN: float = 60.0
+#: Largest accepted end-exhale jitter [fraction of inhalation].
+MAX_END_EXHALE_SD: float = 0.2
+#: The end-exhale jitter is clipped to this many SDs.
+END_EXHALE_CLIP_SD: float = 3.0
+#: Largest accepted sigh rate [1/min].
+MAX_SIGH_RATE_PER_MIN: float = 6.0
+#: Accepted sigh depth factor range.
+SIGH_DEPTH_RANGE: tuple[float, float] = (1.0, 4.0)
+#: A sigh lasts this many times a normal breath.
+SIGH_PERIOD_FACTOR: float = 1.5
+#: Longest accepted mean pause [s].
+MAX_PAUSE_S: float = 10.0
+#: A pause lasts uniformly between these multiples of pause_s.
+PAUSE_SPREAD: tuple[float, float] = (0.5, 1.5)
 
 
 def _lognormal_unit_mean(rng: np.random.Generator, cv: float, size: int) -> np.ndarray:
@@ -55,81 +94,131 @@ def _lognormal_unit_mean(rng: np.random.Generator, cv: float, size: int) -> np.n
 
 @dataclass(frozen=True, eq=False)
 class IrregularBreathing(BreathingWaveforms):
-    """Seeded breathing with cycle-to-cycle variation of period and depth, and drift.
+    """Seeded patient-like breathing (see the module docstring for the model).
 
     Args:
         seed: Non-negative integer seed.
-        period_s: Nominal (mean) period T [s].
-        period_cv: Coefficient of variation of the cycle period, in [0, 1].
-        amplitude_cv: Coefficient of variation of the cycle depth, in [0, 1].
-        drift_mm_per_min: Baseline drift rate [mm/min] (signed), |rate| <= 60.
+        period_s: Nominal (mean) breath length T [s] (pauses and sighs come on top).
+        period_cv: Coefficient of variation of the breath length, in [0, 1] (0.11 measured).
+        amplitude_cv: Coefficient of variation of the depth A_k, in [0, 1] (0.13 measured).
+        drift_mm_per_min: Drift of the end-exhale level [mm/min] of skin displacement
+            (signed, |rate| <= 60; 0.5-1.5 measured).
         exponent_n: Lujan exponent n of every cycle.
         duration_s: Time span the random cycles cover, from 0 [s] (<= 24 h).
+        end_exhale_sd: SD of the end-exhale level jitter [fraction of inhalation], in
+            [0, 0.2]; 0.05 makes it ~2.7x more stable than the end-inhale level at CV 0.13.
+        sigh_rate_per_min: Mean number of sighs a minute, in [0, 6].
+        sigh_depth: Depth factor of a sigh, in [1, 4].
+        pause_probability: Probability that a cycle ends in an end-exhale pause, in [0, 1].
+        pause_s: Mean pause length [s], in [0, 10].
 
     Attributes:
         cycle_starts_s: Ends of expiration t_k (ground truth). Shape: (K,) [s], read-only.
-        cycle_periods_s: T_k. Shape: (K,) [s], read-only.
-        cycle_amplitudes: A_k. Shape: (K,), read-only.
-        inhalation_peaks_s: Ends of inhalation t_k + T_k / 2 (ground truth). Shape: (K,) [s].
+        cycle_periods_s: Cycle periods T_k = B_k + P_k. Shape: (K,) [s].
+        cycle_breaths_s: Breath lengths B_k. Shape: (K,) [s].
+        cycle_pauses_s: End-exhale pauses P_k (0 for most cycles). Shape: (K,) [s].
+        cycle_amplitudes: Depths A_k above the cycle's end-exhale level (sighs included).
+            Shape: (K,).
+        cycle_sighs: Whether cycle k is a sigh. Shape: (K,) bool.
+        end_exhale_levels: e_0 .. e_K (e_0 = 0). Shape: (K + 1,) [fraction].
+        inhalation_peaks_s: Ends of inhalation t_k + B_k / 2 (ground truth). Shape: (K,) [s].
 
-    ``cycle_starts(t0, t1)`` and ``inhalation_peaks(t0, t1)`` continue with nominal cycles
-    outside the random span; ``fraction`` may exceed 1 on deep breaths, and its second
-    derivative is continuous at the joins for n >= 2.
+    All arrays are read-only. ``cycle_starts(t0, t1)`` and ``inhalation_peaks(t0, t1)``
+    continue with nominal cycles outside the random span.
 
     Raises:
-        InvalidInputError: a negative seed or CV, a non-finite or out-of-range parameter.
+        InvalidInputError: a negative seed or CV, a non-finite or out-of-range parameter
+            (``details["name"]`` names the field).
     """
 
     seed: int
     period_s: float = 4.0
-    period_cv: float = 0.15
-    amplitude_cv: float = 0.20
-    drift_mm_per_min: float = 0.5
+    period_cv: float = 0.11
+    amplitude_cv: float = 0.13
+    drift_mm_per_min: float = 1.0
     exponent_n: int = 2
     duration_s: float = 600.0
+    end_exhale_sd: float = 0.05
+    sigh_rate_per_min: float = 0.5
+    sigh_depth: float = 2.0
+    pause_probability: float = 0.1
+    pause_s: float = 1.0
     cycle_starts_s: np.ndarray = field(init=False, repr=False)
     cycle_periods_s: np.ndarray = field(init=False, repr=False)
+    cycle_breaths_s: np.ndarray = field(init=False, repr=False)
+    cycle_pauses_s: np.ndarray = field(init=False, repr=False)
     cycle_amplitudes: np.ndarray = field(init=False, repr=False)
+    cycle_sighs: np.ndarray = field(init=False, repr=False)
+    end_exhale_levels: np.ndarray = field(init=False, repr=False)
     inhalation_peaks_s: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
+        self._validate()
         set_ = object.__setattr__
-        set_(self, "seed", _checks.integer("seed", self.seed, ge=0, le=2**63 - 1))
-        lo, hi = PERIOD_RANGE_S
-        set_(self, "period_s", _checks.real("period_s", self.period_s, ge=lo, le=hi))
-        set_(self, "period_cv", _checks.real("period_cv", self.period_cv, ge=0.0, le=MAX_CV))
-        set_(
-            self, "amplitude_cv", _checks.real("amplitude_cv", self.amplitude_cv, ge=0.0, le=MAX_CV)
-        )
-        set_(
-            self,
-            "drift_mm_per_min",
-            _checks.real("drift_mm_per_min", self.drift_mm_per_min, ge=-60.0, le=60.0),
-        )
-        n_lo, n_hi = EXPONENT_RANGE
-        set_(self, "exponent_n", _checks.integer("exponent_n", self.exponent_n, ge=n_lo, le=n_hi))
-        set_(
-            self,
-            "duration_s",
-            _checks.real("duration_s", self.duration_s, gt=0.0, le=MAX_DURATION_S),
-        )
         n_max = math.ceil(self.duration_s / (PERIOD_CLIP[0] * self.period_s)) + 1
-        rng_period = np.random.default_rng([self.seed, 0])
-        rng_depth = np.random.default_rng([self.seed, 1])
-        periods = self.period_s * np.clip(
-            _lognormal_unit_mean(rng_period, self.period_cv, n_max), *PERIOD_CLIP
+        rngs = [np.random.default_rng([self.seed, i]) for i in range(6)]
+        breaths = self.period_s * np.clip(
+            _lognormal_unit_mean(rngs[0], self.period_cv, n_max), *PERIOD_CLIP
         )
-        depths = np.clip(_lognormal_unit_mean(rng_depth, self.amplitude_cv, n_max), *AMPLITUDE_CLIP)
+        depths = np.clip(_lognormal_unit_mean(rngs[1], self.amplitude_cv, n_max), *AMPLITUDE_CLIP)
+        clip = END_EXHALE_CLIP_SD * self.end_exhale_sd
+        levels = np.clip(self.end_exhale_sd * rngs[2].standard_normal(n_max + 1), -clip, clip)
+        levels[0] = 0.0
+        sighs = rngs[3].random(n_max) < self.sigh_probability
+        pauses = np.where(
+            rngs[4].random(n_max) < self.pause_probability,
+            self.pause_s * rngs[5].uniform(*PAUSE_SPREAD, size=n_max),
+            0.0,
+        )
+        breaths = np.where(sighs, SIGH_PERIOD_FACTOR * breaths, breaths)
+        depths = np.where(sighs, self.sigh_depth * depths, depths)
+        periods = breaths + pauses
         ends = np.cumsum(periods)
         count = int(np.searchsorted(ends, self.duration_s, side="left")) + 1  # covers duration
         starts = np.concatenate(([0.0], ends[: count - 1]))
-        periods, depths = periods[:count], depths[:count]
-        set_(self, "cycle_starts_s", _checks.readonly(starts))
-        set_(self, "cycle_periods_s", _checks.readonly(periods.copy()))
-        set_(self, "cycle_amplitudes", _checks.readonly(depths.copy()))
-        set_(self, "inhalation_peaks_s", _checks.readonly(starts + 0.5 * periods))
+        ro = _checks.readonly
+        set_(self, "cycle_starts_s", ro(starts))
+        set_(self, "cycle_periods_s", ro(periods[:count].copy()))
+        set_(self, "cycle_breaths_s", ro(breaths[:count].copy()))
+        set_(self, "cycle_pauses_s", ro(pauses[:count].copy()))
+        set_(self, "cycle_amplitudes", ro(depths[:count].copy()))
+        set_(self, "cycle_sighs", ro(sighs[:count].copy()))
+        set_(self, "end_exhale_levels", ro(levels[: count + 1].copy()))
+        set_(self, "inhalation_peaks_s", ro(starts + 0.5 * breaths[:count]))
+
+    def _validate(self) -> None:
+        set_ = object.__setattr__
+
+        def real(name: str, **bounds: float) -> None:
+            set_(self, name, _checks.real(name, getattr(self, name), **bounds))
+
+        set_(self, "seed", _checks.integer("seed", self.seed, ge=0, le=2**63 - 1))
+        real("period_s", ge=PERIOD_RANGE_S[0], le=PERIOD_RANGE_S[1])
+        real("period_cv", ge=0.0, le=MAX_CV)
+        real("amplitude_cv", ge=0.0, le=MAX_CV)
+        real("drift_mm_per_min", ge=-MAX_DRIFT_MM_PER_MIN, le=MAX_DRIFT_MM_PER_MIN)
+        n_lo, n_hi = EXPONENT_RANGE
+        set_(self, "exponent_n", _checks.integer("exponent_n", self.exponent_n, ge=n_lo, le=n_hi))
+        real("duration_s", gt=0.0, le=MAX_DURATION_S)
+        real("end_exhale_sd", ge=0.0, le=MAX_END_EXHALE_SD)
+        real("sigh_rate_per_min", ge=0.0, le=MAX_SIGH_RATE_PER_MIN)
+        real("sigh_depth", ge=SIGH_DEPTH_RANGE[0], le=SIGH_DEPTH_RANGE[1])
+        real("pause_probability", ge=0.0, le=1.0)
+        real("pause_s", ge=0.0, le=MAX_PAUSE_S)
 
     # -- derived ------------------------------------------------------------------------------
+
+    @property
+    def sigh_probability(self) -> float:
+        """Per-cycle sigh probability p giving ``sigh_rate_per_min`` sighs a minute.
+
+        The mean cycle lasts ``T (1 + (f - 1) p) + q P`` (f = SIGH_PERIOD_FACTOR, q the pause
+        probability, P the mean pause), and p = rate * mean cycle / 60 s, solved for p.
+        """
+        rate_per_s = self.sigh_rate_per_min / 60.0
+        base = self.period_s + self.pause_probability * self.pause_s
+        extra = (SIGH_PERIOD_FACTOR - 1.0) * self.period_s
+        return min(1.0, rate_per_s * base / max(1.0 - rate_per_s * extra, 1e-9))
 
     @property
     def end_s(self) -> float:
@@ -138,32 +227,51 @@ class IrregularBreathing(BreathingWaveforms):
 
     @property
     def drift_m_per_s(self) -> float:
-        """Baseline drift rate [m/s]."""
+        """End-exhale drift rate as skin displacement [m/s]."""
         return self.drift_mm_per_min * 1e-3 / 60.0
 
-    def _locate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Time into the cycle, cycle period and depth for each t (nominal outside)."""
+    def _locate(self, t: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Per t: time into the cycle, breath length, depth, start and end level."""
         starts = self.cycle_starts_s
         k = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, starts.size - 1)
         inside = (t >= 0.0) & (t < self.end_s)
         outside_tau = np.mod(np.where(t < 0.0, t, t - self.end_s), self.period_s)
         tau = np.where(inside, t - starts[k], outside_tau)
-        period = np.where(inside, self.cycle_periods_s[k], self.period_s)
+        breath = np.where(inside, self.cycle_breaths_s[k], self.period_s)
         depth = np.where(inside, self.cycle_amplitudes[k], 1.0)
-        return tau, period, depth
+        levels = self.end_exhale_levels
+        outside_level = np.where(t < 0.0, levels[0], levels[-1])
+        e_start = np.where(inside, levels[k], outside_level)
+        e_end = np.where(inside, levels[np.minimum(k + 1, levels.size - 1)], outside_level)
+        return tau, breath, depth, e_start, e_end
 
     def _eval(self, t: ArrayOrFloat, order: int, waveform: str) -> ArrayOrFloat:
         arr, scalar = _checks.times(t)
-        tau, period, depth = self._locate(arr)
-        omega = math.pi / period
-        u = omega * tau
-        parts = lujan(u, self.exponent_n) if waveform == "fraction" else loop(u)
-        return _checks.out(depth * parts[order] * omega**order, scalar)
+        tau, breath, depth, e_start, e_end = self._locate(arr)
+        n = self.exponent_n
+        omega = math.pi / breath
+        in_breath = tau < breath
+        u = omega * np.minimum(tau, breath)
+        scale = omega**order
+        if waveform == "lateral":
+            value = np.where(in_breath, depth * loop(u)[order] * scale, 0.0)
+            return _checks.out(value, scalar)
+        f = lujan(u, n)[order]
+        blend = (1 + n) * f - n * lujan(u, n + 1)[order]
+        jump = e_end - e_start
+        rise = depth * f * scale
+        value = np.where(u <= 0.5 * math.pi, rise, rise - jump * blend * scale)
+        if order == 0:
+            value = value + e_start + np.where(u <= 0.5 * math.pi, 0.0, jump)
+            value = np.where(in_breath, value, e_end)
+        else:
+            value = np.where(in_breath, value, 0.0)
+        return _checks.out(value, scalar)
 
     # -- the Breathing interface ------------------------------------------------------------------
 
     def baseline(self, t: ArrayOrFloat) -> ArrayOrFloat:
-        """Baseline drift ``drift_m_per_s * t`` [m]."""
+        """End-exhale drift ``drift_m_per_s * t`` as skin displacement [m]."""
         arr, scalar = _checks.times(t)
         return _checks.out(self.drift_m_per_s * arr, scalar)
 
@@ -180,11 +288,12 @@ class IrregularBreathing(BreathingWaveforms):
     # -- ground-truth event times -----------------------------------------------------------------
 
     def _events(self, offset: float, t_start: float, t_end: float) -> np.ndarray:
+        """Times ``offset`` breaths past each end of expiration (offset in [0, 1))."""
         t0 = _checks.real("t_start", t_start)
         t1 = _checks.real("t_end", t_end, ge=t0)
         T, end = self.period_s, self.end_s
         before = offset * T + T * np.arange(math.floor(t0 / T) - 1, 0)
-        inner = self.cycle_starts_s + offset * self.cycle_periods_s
+        inner = self.cycle_starts_s + offset * self.cycle_breaths_s
         n_after = max(0, math.ceil((t1 - end) / T) + 1)
         after = end + offset * T + T * np.arange(n_after)
         events = np.concatenate((before[before < 0.0], inner, after))

@@ -3,16 +3,24 @@
 Each point moves on the segment between its two CT positions (end of expiration, end of
 inhalation) along the breathing fraction s(t), plus optional terms:
 
-    x(t) = x_exp + s(t) (x_inh - x_exp)                      breathing
-         + (H / 2) lateral(t) e_lat                          hysteresis (both points)
+    x(t) = x_exp + (s(t) + b(t) / L) (x_inh - x_exp)         breathing + drift of the state
+         + h_point (H / 2) lateral(t) e_lat                  hysteresis
          + c_point A w(t) e_heart                            heartbeat
-         + baseline(t) e_drift                               drift (irregular breathing)
 
-``e_lat`` is perpendicular to the M2 motion, ``H = hysteresis_mm``: the inhale and exhale
-paths through the same s are up to H apart and coincide at both turning points. The focus gets
-the full cardiac amplitude (``c = 1``), M2 a fraction ``skin_heartbeat_fraction``. Without
-heartbeat and drift, both points sit exactly on their CT positions at end of expiration and
-end of inhalation. Velocities and accelerations are analytic.
+``L`` is the M2 travel between its CT positions and ``b(t)`` the breathing model's baseline
+drift [m of skin displacement]: the drift is a drift of the breathing state (the end-exhale
+level creeping), so it moves each point along its own CT displacement, M2 by ``b`` metres and
+the focus by ``b / L`` of its displacement. An explicit ``drift_direction`` instead translates
+both points rigidly by ``b(t) e_drift``.
+
+``e_lat`` is perpendicular to the M2 motion, ``H = hysteresis_mm``: the focus's inhale and
+exhale paths through the same s are up to H apart (``h = 1``) and coincide at both turning
+points; M2 gets ``h = skin_hysteresis_fraction`` of it (0 by default: the skin rises and falls
+on one path while the focus loops, so the skin-to-focus relation has hysteresis, 1-5 mm in
+AAPM TG-76). The focus gets the full cardiac amplitude (``c = 1``), M2 a fraction
+``skin_heartbeat_fraction``. Without heartbeat and drift, both points sit exactly on their CT
+positions at end of expiration and end of inhalation. Velocities and accelerations are
+analytic.
 """
 
 from __future__ import annotations
@@ -124,13 +132,18 @@ class Physiology:
             (:class:`BreathingModel` or :class:`IrregularBreathing`).
         heartbeat: Cardiac motion, or None for none.
         heartbeat_direction: Direction of the cardiac motion (normalised). Shape: (3,).
-        hysteresis_mm: Largest distance between inhale and exhale paths [mm], 0 to 20
-            (2-4 mm typical); the offset is perpendicular to the M2 motion.
-        drift_direction: Direction of the baseline drift (normalised); None = the M2 motion
-            direction, so the drift shows in :meth:`skin_height`. Shape: (3,).
+        hysteresis_mm: Largest distance between the focus's inhale and exhale paths [mm], 0
+            to 20 (1-5 mm typical); the offset is perpendicular to the M2 motion.
+        drift_direction: None (default) = the baseline drift is a drift of the breathing
+            state: ``baseline / skin_travel`` added to s for both points (M2 moves along its
+            motion, so the drift shows in :meth:`skin_height`; the focus along its own
+            displacement). A direction (normalised; shape (3,)) = rigid translation of both
+            points by the baseline along it.
         skin_heartbeat_fraction: Cardiac amplitude on M2 relative to the focus, in [0, 1].
         hysteresis_direction: Lateral direction of the hysteresis, projected perpendicular to
             the M2 motion; None = the world axis least aligned with it. Shape: (3,).
+        skin_hysteresis_fraction: Share of the hysteresis offset M2 gets, in [0, 1] (the
+            focus gets all of it); 1 = both points loop alike (no skin-to-focus hysteresis).
 
     Raises:
         InvalidInputError: M2 does not move between its CT positions, or a bad parameter.
@@ -144,6 +157,7 @@ class Physiology:
     drift_direction: tuple[float, float, float] | np.ndarray | None = None
     skin_heartbeat_fraction: float = 0.2
     hysteresis_direction: tuple[float, float, float] | np.ndarray | None = None
+    skin_hysteresis_fraction: float = 0.0
     _skin_dir: np.ndarray = field(init=False, repr=False)
     _skin_travel_m: float = field(init=False, repr=False)
 
@@ -180,12 +194,17 @@ class Physiology:
             "skin_heartbeat_fraction",
             _checks.real("skin_heartbeat_fraction", self.skin_heartbeat_fraction, ge=0.0, le=1.0),
         )
-        drift = (
-            skin_dir
-            if self.drift_direction is None
-            else _checks.vector3("drift_direction", self.drift_direction, unit=True)
+        set_(
+            self,
+            "skin_hysteresis_fraction",
+            _checks.real("skin_hysteresis_fraction", self.skin_hysteresis_fraction, ge=0.0, le=1.0),
         )
-        set_(self, "drift_direction", drift)
+        if self.drift_direction is not None:
+            set_(
+                self,
+                "drift_direction",
+                _checks.vector3("drift_direction", self.drift_direction, unit=True),
+            )
         hint = (
             None
             if self.hysteresis_direction is None
@@ -229,20 +248,29 @@ class Physiology:
         s, lat, heart, base = self._terms(t, order)
         pts = self.points
         if which == "skin":
-            start, travel, c_heart = (
+            start, travel, c_heart, c_hyst = (
                 pts.skin_marker_expiration,
                 pts.skin_marker_displacement,
                 self.skin_heartbeat_fraction,
+                self.skin_hysteresis_fraction,
             )
         else:
-            start, travel, c_heart = pts.focus_expiration, pts.focus_displacement, 1.0
-        half_h_m = 0.5e-3 * self.hysteresis_mm
+            start, travel, c_heart, c_hyst = (
+                pts.focus_expiration,
+                pts.focus_displacement,
+                1.0,
+                1.0,
+            )
+        # A drift of the breathing state moves each point along its own CT displacement.
+        state = s + base / self._skin_travel_m if self.drift_direction is None else s
+        half_h_m = 0.5e-3 * self.hysteresis_mm * c_hyst
         out = (
-            s[..., None] * travel
+            state[..., None] * travel
             + (half_h_m * lat)[..., None] * self.hysteresis_direction
             + (c_heart * heart)[..., None] * self.heartbeat_direction
-            + base[..., None] * self.drift_direction
         )
+        if self.drift_direction is not None:
+            out = out + base[..., None] * self.drift_direction  # rigid translation
         if order == 0:
             out = out + start
         return out
@@ -275,10 +303,11 @@ class Physiology:
         _, scalar = _checks.times(t)
         s, _, heart, base = self._terms(t, order)
         d = self.skin_marker_direction
+        drift_gain = 1.0 if self.drift_direction is None else float(self.drift_direction @ d)
         h = (
             s * self._skin_travel_m
             + self.skin_heartbeat_fraction * float(self.heartbeat_direction @ d) * heart
-            + float(self.drift_direction @ d) * base
+            + drift_gain * base
         )
         return _checks.out(h, scalar)
 
