@@ -175,3 +175,21 @@ class ViewerStateError(PPSRError):
     """The 3D viewer runtime was used in the wrong state (not started, or already stopped)."""
 
     code = "viewer_state"
+
+
+# --- physiology ---------------------------------------------------------------------------
+
+
+class BreathingTraceError(InvalidInputError):
+    """A recorded breathing trace (CSV or arrays) that cannot stand for a patient.
+
+    ``field`` (also ``details["field"]``) names what is wrong: ``"path"``, ``"encoding"``,
+    ``"header"``, ``"t_s"``, ``"displacement_mm"``, ``"samples"`` or ``"breaths"``; CSV
+    errors carry the file ``line`` where it applies, and the limit that was crossed.
+    """
+
+    code = "invalid_breathing_trace"
+
+    def __init__(self, message: str, *, field: str, **details: Any) -> None:
+        super().__init__(message, field=field, **details)
+        self.field = field

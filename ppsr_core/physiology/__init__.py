@@ -3,7 +3,10 @@
 Re-exports the public names of the submodules:
 
 - :mod:`.breathing`: :class:`BreathingModel` (Lujan model as the fraction of inhalation).
-- :mod:`.irregular`: :class:`IrregularBreathing` (seeded cycle-to-cycle variation, drift).
+- :mod:`.irregular`: :class:`IrregularBreathing` (seeded patient-like breathing: varying period
+  and depth around a stable end-exhale level, drift, sighs, pauses).
+- :mod:`.trace`: :class:`BreathingTrace` (a validated recording, CSV), :class:`RecordedBreathing`
+  (it replayed as a breathing model), :func:`trace_to_csv`, :func:`make_example_trace`.
 - :mod:`.heartbeat`: :class:`HeartbeatModel` (human 70 bpm / pig 96 bpm presets).
 - :mod:`.motion`: :class:`MotionPoints`, :class:`Physiology`.
 - :mod:`.sensor`: :class:`LaserSensor`, :class:`SensorTrace`.
@@ -21,10 +24,17 @@ from ppsr_core.physiology.motion import MotionPoints, Physiology
 from ppsr_core.physiology.peaks import PeakDetector, PeakEvent, detect_peaks
 from ppsr_core.physiology.quality import QualityStatus, SignalQuality, SignalQualityMonitor
 from ppsr_core.physiology.sensor import LaserSensor, SensorTrace
+from ppsr_core.physiology.trace import (
+    BreathingTrace,
+    RecordedBreathing,
+    make_example_trace,
+    trace_to_csv,
+)
 
 __all__ = [
     "Breathing",
     "BreathingModel",
+    "BreathingTrace",
     "HeartbeatModel",
     "IrregularBreathing",
     "LaserSensor",
@@ -33,8 +43,11 @@ __all__ = [
     "PeakEvent",
     "Physiology",
     "QualityStatus",
+    "RecordedBreathing",
     "SensorTrace",
     "SignalQuality",
     "SignalQualityMonitor",
     "detect_peaks",
+    "make_example_trace",
+    "trace_to_csv",
 ]
