@@ -1,8 +1,9 @@
 """Irregular breathing that looks like patients: depth, rhythm, drift, sighs and pauses.
 
-The reference figures are in ``docs``-style notes of the team (``shared/research/breathing.md``):
-period CV ~11 %, depth CV ~13 %, end-exhale level ~2.7x more reproducible than end-inhale,
-end-exhale drift 0.5-1.5 mm/min, occasional sighs and short end-exhale pauses.
+The defaults follow the team's reference figures on recorded breathing
+(``shared/research/breathing.md``, outside this repository): period CV ~11 %, depth CV ~13 %,
+end-exhale level ~2.7x more reproducible than end-inhale, end-exhale drift 0.5-1.5 mm/min,
+occasional sighs and short end-exhale pauses.
 
 Cycle k starts at ``t_k`` (end of expiration, start of inhalation) at the end-exhale level
 ``e_k``, breathes for ``B_k`` seconds, then holds the next end-exhale level ``e_{k+1}`` for a

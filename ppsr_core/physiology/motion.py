@@ -129,7 +129,8 @@ class Physiology:
     Args:
         points: The CT positions of M2 and the focus (one frame; the outputs are in it).
         breathing: A :class:`~ppsr_core.physiology.breathing.Breathing` model
-            (:class:`BreathingModel` or :class:`IrregularBreathing`).
+            (:class:`BreathingModel`, :class:`IrregularBreathing` or
+            :class:`~ppsr_core.physiology.trace.RecordedBreathing`).
         heartbeat: Cardiac motion, or None for none.
         heartbeat_direction: Direction of the cardiac motion (normalised). Shape: (3,).
         hysteresis_mm: Largest distance between the focus's inhale and exhale paths [mm], 0
@@ -166,7 +167,9 @@ class Physiology:
             raise InvalidInputError("points must be a MotionPoints", name="points")
         if not isinstance(self.breathing, Breathing):
             raise InvalidInputError(
-                "breathing must be a BreathingModel or IrregularBreathing", name="breathing"
+                "breathing must be a Breathing model (BreathingModel, IrregularBreathing, "
+                "RecordedBreathing)",
+                name="breathing",
             )
         if self.heartbeat is not None and not isinstance(self.heartbeat, HeartbeatModel):
             raise InvalidInputError("heartbeat must be a HeartbeatModel or None", name="heartbeat")

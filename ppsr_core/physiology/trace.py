@@ -92,7 +92,9 @@ def _smooth(t: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return grid, sosfiltfilt(sos, values)
 
 
-def _trough_times(spline: CubicSpline, grid: np.ndarray, values: np.ndarray, peaks: np.ndarray):
+def _trough_times(
+    spline: CubicSpline, grid: np.ndarray, values: np.ndarray, peaks: np.ndarray
+) -> np.ndarray:
     """Minimum between each pair of consecutive peaks, refined to where the slope is 0."""
     slope_roots = spline.derivative().roots(extrapolate=False)
     curvature = spline.derivative(2)
