@@ -38,14 +38,21 @@ def trace_from_arrays(t_s: Sequence[float], displacement_mm: Sequence[float]) ->
 
     Raises:
         BreathingTraceError: The core refuses the trace; ``details["field"]`` is
-            ``"breathing_trace"`` and the message starts with it.
+            ``"breathing_trace"`` (or ``"breathing_trace.t_s"`` / ``.displacement_mm`` when the
+            core names an array; its own name stays in ``details["trace_field"]``) and the
+            message starts with ``breathing_trace:``.
     """
-    from ppsr_core.physiology import BreathingTrace, BreathingTraceError
+    from ppsr_core.errors import BreathingTraceError
+    from ppsr_core.physiology import BreathingTrace
 
     try:
         return BreathingTrace.from_arrays(t_s, displacement_mm)
     except BreathingTraceError as exc:
-        exc.details.setdefault("field", REQUEST_FIELD)
+        inner = exc.details.get("field")
+        exc.details["trace_field"] = inner
+        exc.details["field"] = (
+            f"{REQUEST_FIELD}.{inner}" if inner in ("t_s", "displacement_mm") else REQUEST_FIELD
+        )
         if not exc.message.startswith(REQUEST_FIELD):
             exc.message = f"{REQUEST_FIELD}: {exc.message}"
             exc.args = (exc.message,)

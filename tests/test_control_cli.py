@@ -63,7 +63,7 @@ def test_gain_override_parsing():
 
 # --- issue 9: --synchronizer and --breathing-trace ----------------------------------------
 
-_SHIPPED_TRACE = "synthetic_irregular_90s.csv"
+_SHIPPED_TRACE = "irregular.csv"
 
 
 def _write(tmp_path, text: str, name: str = "trace.csv") -> str:

@@ -433,7 +433,7 @@ def _shipped_trace():
     from ppsr_core.assets import traces_dir
     from ppsr_core.physiology import BreathingTrace
 
-    return BreathingTrace.from_csv(traces_dir() / "synthetic_irregular_90s.csv")
+    return BreathingTrace.from_csv(traces_dir() / "irregular.csv")
 
 
 def test_a_run_on_a_trace_with_the_fixed_synchronizer(session: SupervisionSession, store) -> None:

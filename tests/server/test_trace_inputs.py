@@ -25,7 +25,7 @@ SHORT_PLAN = {"scenario": "clinical", "cycles": 2, "breathing": {"heartbeat": Fa
 
 
 def _good_trace() -> dict[str, list[float]]:
-    data = np.loadtxt(traces_dir() / "synthetic_irregular_90s.csv", delimiter=",", skiprows=1)
+    data = np.loadtxt(traces_dir() / "irregular.csv", delimiter=",", skiprows=1)
     return {"t_s": data[:, 0].tolist(), "displacement_mm": data[:, 1].tolist()}
 
 
@@ -93,8 +93,8 @@ def _routes(plan_id: str) -> list[tuple[str, dict[str, Any]]]:
 
 def _names_trace(detail: Any) -> bool:
     if isinstance(detail, dict):  # domain error
-        return detail["code"] == "invalid_input" and (
-            detail["details"].get("field") == "breathing_trace"
+        return detail["code"] == "invalid_breathing_trace" and (
+            detail["details"].get("field", "").startswith("breathing_trace")
             and "breathing_trace" in detail["message"]
         )
     return any(
@@ -125,7 +125,7 @@ def test_the_shipped_trace_is_listed_and_accepted_by_the_core() -> None:
     from ppsr_core.physiology import BreathingTrace
 
     files = shipped_traces()
-    assert traces_dir() / "synthetic_irregular_90s.csv" in files
+    assert traces_dir() / "irregular.csv" in files
     for path in files:
         BreathingTrace.from_csv(path)
 
