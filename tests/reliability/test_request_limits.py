@@ -27,7 +27,14 @@ REFUSAL_TIME_S = 2.0
 def limited_client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
     data_dir = tmp_path_factory.mktemp("limits") / "data"
     store = Store.open(data_dir)
-    settings = headless_settings(data_dir=data_dir, token=TOKEN, max_body_bytes=LIMIT_BYTES)
+    # One limit for every route here (the two trace routes' larger default limit is tested in
+    # tests/server/test_trace_inputs.py).
+    settings = headless_settings(
+        data_dir=data_dir,
+        token=TOKEN,
+        max_body_bytes=LIMIT_BYTES,
+        max_trace_body_bytes=LIMIT_BYTES,
+    )
     app = create_app(settings, store=store)
     try:
         with TestClient(app, raise_server_exceptions=False) as client:
