@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
+from ppsr_core.control.adaptive import AdaptiveConfig, AdaptiveSynchronizer
 from ppsr_core.control.controllers import DualChannelController
 from ppsr_core.control.gains import Gains
 from ppsr_core.control.plant import Plant, PlantConfig
@@ -50,8 +51,12 @@ WORKPHASES: tuple[str, ...] = (
     "retracting",
     "aborted",
     "fault",
+    "deferred",
 )
-FINAL_PHASES = frozenset({"done", "aborted", "fault"})
+FINAL_PHASES = frozenset({"done", "aborted", "fault", "deferred"})
+#: The synchronizers a run can use: ``adaptive`` (respiration-adaptive, the default) and
+#: ``fixed`` (the paper's fixed timer, the baseline).
+SYNCHRONIZERS: tuple[str, ...] = ("adaptive", "fixed")
 #: A state this far past the joint limits [rad] / the stroke ends [m] is a runaway (fault at
 #: once, like a non-finite state): no end stop lets a joint get there.
 RUNAWAY_MARGIN_RAD = 1.0
@@ -126,6 +131,15 @@ class PunctureResult:
         true_peak_s: The ground-truth inhalation peak nearest the trigger, or None [s].
         steps: Control steps run.
         wall_s: Wall time [s].
+        synchronizer: ``"adaptive"`` or ``"fixed"``.
+        outcome: ``done``, ``deferred`` (no insertion could be made safely in the time allowed;
+            the needle never moved), ``aborted`` or ``fault`` (the final workphase).
+        wait_s: From armed to the start of the insertion [s], or None if it never started.
+        m2_axis_error_max_mm: Largest distance from the needle axis to the moving skin marker
+            during the insertion [mm], or None.
+        tip_path_error_max_mm: Largest distance of the tip from the moving M2-to-focus line
+            during the insertion [mm], or None.
+        sync: The synchronizer's own figures at the end (``sync_state``, breaths seen, ...).
         trace: Recorded samples: ``t_s``, ``t_robot_s``, ``phase``, ``tip_to_focus_mm``,
             ``depth_m``, ``depth_ref_m``, ``tip_m`` (K, 3), ``focus_m`` (K, 3).
     """
@@ -141,6 +155,12 @@ class PunctureResult:
     steps: int
     wall_s: float
     trace: dict[str, Any] = field(repr=False)
+    synchronizer: str = "fixed"
+    outcome: str = ""
+    wait_s: float | None = None
+    m2_axis_error_max_mm: float | None = None
+    tip_path_error_max_mm: float | None = None
+    sync: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self, include_trace: bool = False) -> dict[str, Any]:
         """JSON-ready dict (the trace only on request)."""
@@ -167,6 +187,8 @@ class PunctureRun:
             feedback gains apply live).
         sync: Timing rules.
         config: Safety and pacing options.
+        synchronizer: ``"adaptive"`` (default) or ``"fixed"`` (the paper's, the baseline).
+        adaptive: Rules of the adaptive synchronizer.
     """
 
     def __init__(
@@ -181,6 +203,8 @@ class PunctureRun:
         gains: Gains | Callable[[], Gains] | None = None,
         sync: SyncConfig | None = None,
         config: PunctureConfig | None = None,
+        synchronizer: str = "adaptive",
+        adaptive: AdaptiveConfig | None = None,
     ) -> None:
         from ppsr_core.physiology.peaks import PeakDetector
         from ppsr_core.physiology.quality import SignalQualityMonitor
@@ -193,12 +217,29 @@ class PunctureRun:
         self.robot = robot
         self.plan = plan
         self.config = config or PunctureConfig()
-        if learned is not None:
+        if synchronizer not in SYNCHRONIZERS:
+            raise InvalidInputError(
+                f"synchronizer must be one of {', '.join(SYNCHRONIZERS)}, got {synchronizer!r}",
+                field="synchronizer",
+            )
+        self.synchronizer = synchronizer
+        self.sensor = sensor if sensor is not None else LaserSensor()
+        plant_cfg = learned.plant_config if learned is not None else None
+        self.sync: Synchronizer | AdaptiveSynchronizer
+        if synchronizer == "adaptive":
+            self.sync = AdaptiveSynchronizer(
+                plan,
+                robot,
+                learned,
+                sync,
+                adaptive,
+                sensor_latency_s=float(self.sensor.latency_s),
+                max_gap_s=max(self.config.max_dropout_s, 0.05),
+            )
+        elif learned is not None:
             self.sync = Synchronizer.from_learning(plan, learned, sync)
-            plant_cfg = learned.plant_config
         else:
             self.sync = Synchronizer(plan, plan.t, plan.q_d, np.zeros_like(plan.q_d), sync)
-            plant_cfg = None
         self.dt_s = self.sync.dt_s
         if isinstance(plant, Plant):
             if abs(plant.dt_s - self.dt_s) > 1e-12:
@@ -210,17 +251,19 @@ class PunctureRun:
         fixed = gains if isinstance(gains, Gains) else Gains()
         self._gains: Callable[[], Gains] = gains if callable(gains) else (lambda: fixed)
         self.physiology = physiology if physiology is not None else plan.spec.physiology()
-        self.sensor = sensor if sensor is not None else LaserSensor()
         travel = float(
             np.linalg.norm(
                 np.asarray(plan.spec.points.skin_marker_inhalation)
                 - np.asarray(plan.spec.points.skin_marker_expiration)
             )
         )
-        sc = self.sync.config
+        sc = sync or SyncConfig()
+        # the adaptive synchronizer measures the patient's period: a plan made for 4 s must
+        # still see the peaks of a patient breathing at 2.5 s or 8 s
+        min_period_fraction = sc.min_period_fraction if synchronizer == "fixed" else 0.3
         self.detector = PeakDetector(
             prominence_m=max(sc.prominence_fraction * travel, 1e-5),
-            min_period_s=sc.min_period_fraction * self.sync.period_s,
+            min_period_s=min_period_fraction * self.sync.period_s,
             smooth_s=sc.smooth_s,
             fit_half_window_s=sc.fit_half_window_s,
             max_gap_s=max(self.config.max_dropout_s, 0.05),
@@ -245,6 +288,12 @@ class PunctureRun:
         self._sensor_i = 0
         self._sensor_until = 0.0
         self._last_quality = None
+        # one dropout the user tolerates must not fail the window's valid-fraction check
+        window = self.config.quality_window_s
+        self._min_valid_fraction = min(
+            self.config.min_valid_fraction,
+            max(0.0, 1.0 - self.config.max_dropout_s / window - 0.05),
+        )
         vel = np.asarray(robot.velocity_limit, dtype=float) * self.config.speed_limit_scale
         self._vmax = vel
         m = self.config.joint_limit_margin_rad
@@ -262,6 +311,10 @@ class PunctureRun:
         self._lo_runaway = np.asarray(robot.lower, dtype=float) - runaway
         self._hi_runaway = np.asarray(robot.upper, dtype=float) + runaway
         self._tip_fid = robot.model.getFrameId("needle_tip")
+        self._guide_fid = robot.model.getFrameId("needle_guide")
+        self._m2_axis_max_mm: float | None = None
+        self._m2_axis_now_mm: float | None = None
+        self._tip_path_max_mm: float | None = None
         self._fk_data = robot.model.createData()
         self._trace: dict[str, list[Any]] = {
             k: []
@@ -308,6 +361,9 @@ class PunctureRun:
             "trigger_s": self.sync.trigger_s,
             "lock_peak_s": self.sync.lock_peak_s,
             "steps": self.steps,
+            "synchronizer": self.synchronizer,
+            "m2_axis_error_mm": self._m2_axis_now_mm,
+            **self.sync.status(),
         }
 
     def step(self, n: int = 1) -> str:
@@ -344,6 +400,9 @@ class PunctureRun:
             k: (list(v) if k in ("phase", "t_robot_s") else np.array(v))
             for k, v in self._trace.items()
         }
+        start = self.sync.needle_start_s
+        armed = getattr(self.sync, "armed_s", 0.0)
+        started = start is not None and start <= self.t_s + 1e-12
         return PunctureResult(
             phase=self.phase,
             fault_reason=self.fault_reason,
@@ -351,11 +410,17 @@ class PunctureRun:
             lock_peak_s=self.sync.lock_peak_s,
             trigger_s=trig,
             trigger_confirmed_s=getattr(self.sync, "_trigger_accept_s", None),
-            needle_start_s=None if trig is None else trig + self.sync.delay_s / self.sync.time_warp,
+            needle_start_s=start,
             true_peak_s=truth,
             steps=self.steps,
             wall_s=self._wall,
             trace=trace,
+            synchronizer=self.synchronizer,
+            outcome=self.phase,
+            wait_s=(start - (armed or 0.0)) if started and start is not None else None,
+            m2_axis_error_max_mm=self._m2_axis_max_mm,
+            tip_path_error_max_mm=self._tip_path_max_mm,
+            sync=self.sync.status(),
         )
 
     # --- internals ------------------------------------------------------------------------
@@ -375,6 +440,23 @@ class PunctureRun:
     def _tip(self) -> np.ndarray:
         pin.framesForwardKinematics(self.robot.model, self._fk_data, self.q)
         return np.array(self._fk_data.oMf[self._tip_fid].translation)
+
+    def _insertion_errors_mm(self, t: float, tip: np.ndarray) -> tuple[float, float]:
+        """(needle axis to the moving M2, tip to the moving M2-focus line) now [mm].
+
+        Uses the FK of the last :meth:`_tip` call (same ``q``)."""
+        guide = self._fk_data.oMf[self._guide_fid]
+        origin = np.asarray(guide.translation)
+        axis = np.asarray(guide.rotation)[:, 2]
+        m2 = np.asarray(self.physiology.skin_marker(np.array([t]))[0])
+        focus = self._focus(t)
+        r = m2 - origin
+        axis_mm = 1e3 * float(np.linalg.norm(r - float(r @ axis) * axis))
+        line = focus - m2
+        line /= max(float(np.linalg.norm(line)), 1e-12)
+        w = tip - m2
+        path_mm = 1e3 * float(np.linalg.norm(w - float(w @ line) * line))
+        return axis_mm, path_mm
 
     def _sensor_samples(self, t: float):
         """Yield the laser samples available by time t (sampled ahead in chunks)."""
@@ -422,36 +504,47 @@ class PunctureRun:
             else:
                 self.phase = "aborted"
                 return
-        # 2. the laser: peaks and signal quality
+        # 2. the laser: peaks and signal quality, watched whenever the needle may be in tissue
         for ts, value, ok in self._sensor_samples(t):
             status = self.monitor.update(ts, value, ok)
             self._last_quality = status
+            self.sync.on_sample(ts, value, ok)
             peak = self.detector.update(ts, value, ok)
-            if peak is not None and self.phase == "waiting_trigger":
-                if self.sync.on_peak(peak, t) == "triggered":
+            if peak is not None and self.phase in ("waiting_trigger", "inserting", "holding"):
+                if self.sync.on_peak(peak, t) == "triggered" and self.phase == "waiting_trigger":
                     self.phase = "inserting"
-            if self.phase in ("waiting_trigger", "inserting"):
-                # a dropout in progress counts by its length; the window's valid fraction and
-                # noise are judged on the samples that arrive
+            if self.phase in ("waiting_trigger", "inserting", "holding"):
+                # a dropout in progress counts by its length against the tolerance the user
+                # set; the window's valid fraction and noise are judged on the samples that
+                # arrive, the fraction allowing one tolerated dropout inside the window
                 if status.dropout_s > c.max_dropout_s:
                     self._fault("sensor_dropout")
-                elif ok and not status.is_ok(c.min_valid_fraction, c.max_noise_std_mm, math.inf):
+                elif ok and not status.is_ok(
+                    self._min_valid_fraction, c.max_noise_std_mm, math.inf
+                ):
                     self._fault("sensor_quality")
-        if self.phase == "waiting_trigger" and t > c.max_wait_s:
-            self._fault("no_trigger")
+        if self.phase == "waiting_trigger":
+            event = self.sync.advance(t)
+            if event == "triggered":
+                self.phase = "inserting"
+            elif event == "deferred":
+                self.phase = "deferred"
+                return
+            elif self.synchronizer == "fixed" and t > c.max_wait_s:
+                self._fault("no_trigger")
+            elif self.sync.calibration_timed_out(t):
+                self._fault("no_trigger")
+        elif self.phase in ("inserting", "holding"):
+            self.sync.advance(t)
         if self.phase == "fault":
             return
         # 3. references
         ref, vref, aref, u = self.sync.reference(t)
         tr = self.sync.t_robot(t)
-        if self.phase == "inserting" and tr is not None and tr >= self.sync.duration_s:
+        if self.phase == "inserting" and self.sync.insertion_complete(t):
             self.tip_to_focus_mm = float(1e3 * np.linalg.norm(self._tip() - self._focus_now(t)))
             self.phase = "holding"
-        elif (
-            self.phase == "holding"
-            and tr is not None
-            and tr >= self.sync.duration_s + c.hold_s * self.sync.time_warp
-        ):
+        elif self.phase == "holding" and self.sync.hold_complete(t, c.hold_s):
             self.phase = "done"
             return
         if self.phase == "retracting":
@@ -465,7 +558,7 @@ class PunctureRun:
                 return
         # 4. safety on the references: no advance before trigger + T', depth within the
         # planned depth and the stroke, speeds within the limits
-        elif self.phase not in ("inserting", "holding") or tr is None or tr < self.sync.delay_s:
+        elif self.phase not in ("inserting", "holding") or not self.sync.needle_allowed(t):
             ref[6] = vref[6] = aref[6] = 0.0
         if not 0.0 < ref[6] < self._depth_cap:
             # clamped: hold there (a velocity reference would keep the PD pushing past the cap)
@@ -499,12 +592,17 @@ class PunctureRun:
                 self._fault("joint_limit")
         # 6. record
         if self.steps % c.record_every == 0:
-            self._record(ref[6])
+            self._record(ref[6], in_insertion=self.phase == "inserting" and ref[6] > 0.0)
 
-    def _record(self, depth_ref: float) -> None:
+    def _record(self, depth_ref: float, in_insertion: bool = False) -> None:
         tr = self.sync.t_robot(self.t_s)
         tip = self._tip()
         focus = self._focus(self.t_s)
+        if in_insertion:
+            axis_mm, path_mm = self._insertion_errors_mm(self.t_s, tip)
+            self._m2_axis_now_mm = axis_mm
+            self._m2_axis_max_mm = max(self._m2_axis_max_mm or 0.0, axis_mm)
+            self._tip_path_max_mm = max(self._tip_path_max_mm or 0.0, path_mm)
         rec = self._trace
         rec["t_s"].append(self.t_s)
         rec["t_robot_s"].append(tr)

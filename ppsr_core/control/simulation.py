@@ -3,7 +3,8 @@
 ``simulate(...)`` builds the plan if given a scenario name or a PlanSpec, learns both
 channels by PD-type ILC over it (each iteration from the plan's initial state), then runs the
 synchronized puncture on a breathing patient (regular, or ``IrregularBreathing(seed)``) with
-the paper's fixed-timer synchronizer, and returns a :class:`SimulationResult` whose
+the respiration-adaptive synchronizer (``ppsr_core.control.adaptive``, the default) or the
+paper's fixed-timer synchronizer (the baseline), and returns a :class:`SimulationResult` whose
 ``to_dict()`` is the ``ppsr simulate --json`` contract.
 """
 
@@ -16,14 +17,18 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from ppsr_core.control.adaptive import AdaptiveConfig
 from ppsr_core.control.gains import Gains
 from ppsr_core.control.ilc import IterationRecord, LearningResult, learn
 from ppsr_core.control.plant import Plant, PlantConfig
-from ppsr_core.control.puncture import PunctureConfig, PunctureResult, PunctureRun
+from ppsr_core.control.puncture import SYNCHRONIZERS, PunctureConfig, PunctureResult, PunctureRun
 from ppsr_core.control.synchronizer import SyncConfig
 from ppsr_core.errors import InvalidInputError
 
-BREATHING_KINDS = ("regular", "irregular")
+#: The patient's breathing in phase 2: the plan's model, the seeded realistic generator, or a
+#: recorded trace.
+BREATHING_KINDS = ("regular", "irregular", "trace")
+__all__ = ["BREATHING_KINDS", "SYNCHRONIZERS", "SimulationResult", "patient_physiology", "simulate"]
 
 
 @dataclass(frozen=True)
@@ -54,6 +59,7 @@ class SimulationResult:
         return {
             "scenario": self.scenario,
             "breathing": self.breathing,
+            "synchronizer": self.puncture.synchronizer,
             "seed": self.seed,
             "iterations": self.learning.history(),
             "final": final,
@@ -75,15 +81,42 @@ class SimulationResult:
         }
 
 
-def patient_physiology(plan: Any, breathing: str = "regular", seed: int = 0) -> Any:
-    """The actual patient of phase 2: the plan's physiology, breathing regular or irregular."""
+def patient_physiology(
+    plan: Any, breathing: str = "regular", seed: int = 0, trace: Any = None
+) -> Any:
+    """The actual patient of phase 2: the plan's physiology, its breathing replaced.
+
+    Args:
+        plan: The ``planning.Plan``.
+        breathing: ``"regular"`` (the plan's model), ``"irregular"`` (the seeded realistic
+            generator) or ``"trace"`` (a recorded trace; implied when ``trace`` is given).
+        seed: Seed of the irregular breathing.
+        trace: A ``physiology.BreathingTrace``: its median end-exhale / end-inhale levels map
+            to the expiration / inhalation scans.
+    """
+    if trace is not None and breathing in ("regular", "trace"):
+        breathing = "trace"
     if breathing not in BREATHING_KINDS:
         raise InvalidInputError(
-            f"breathing must be one of {', '.join(BREATHING_KINDS)}, got {breathing!r}"
+            f"breathing must be one of {', '.join(BREATHING_KINDS)}, got {breathing!r}",
+            field="breathing",
         )
     phys = plan.spec.physiology()
     if breathing == "regular":
         return phys
+    if breathing == "trace":
+        from ppsr_core.physiology import BreathingTrace, RecordedBreathing
+
+        if not isinstance(trace, BreathingTrace):
+            raise InvalidInputError(
+                "breathing 'trace' needs a breathing trace", field="breathing_trace"
+            )
+        return dataclasses.replace(phys, breathing=RecordedBreathing(trace))
+    if trace is not None:
+        raise InvalidInputError(
+            f"a breathing trace cannot be combined with breathing {breathing!r}",
+            field="breathing_trace",
+        )
     from ppsr_core.physiology import IrregularBreathing
 
     b = plan.spec.breathing
@@ -121,6 +154,9 @@ def simulate(
     on_iteration: Callable[[IterationRecord], None] | None = None,
     cancel: threading.Event | None = None,
     tolerance_mm: float | None = None,
+    synchronizer: str = "adaptive",
+    breathing_trace: Any = None,
+    adaptive: AdaptiveConfig | None = None,
 ) -> SimulationResult:
     """Learn (phase 1) and puncture (phase 2).
 
@@ -137,6 +173,9 @@ def simulate(
         sensor: A LaserSensor (default ``LaserSensor(seed=seed)``).
         learned: Reuse a phase-1 result (then ``iterations`` is ignored).
         on_iteration, cancel, tolerance_mm: Passed to :func:`learn`.
+        synchronizer: ``"adaptive"`` (default) or ``"fixed"`` (the paper's, the baseline).
+        breathing_trace: A ``physiology.BreathingTrace`` (implies ``breathing="trace"``).
+        adaptive: Rules of the adaptive synchronizer.
 
     Returns:
         The SimulationResult.
@@ -148,8 +187,15 @@ def simulate(
         robot = default_robot()
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise InvalidInputError(f"seed must be a non-negative integer, got {seed!r}")
+    if synchronizer not in SYNCHRONIZERS:
+        raise InvalidInputError(
+            f"synchronizer must be one of {', '.join(SYNCHRONIZERS)}, got {synchronizer!r}",
+            field="synchronizer",
+        )
+    if breathing_trace is not None and breathing == "regular":
+        breathing = "trace"
     plan = _as_plan(spec_or_plan, robot)
-    physiology = patient_physiology(plan, breathing, seed)
+    physiology = patient_physiology(plan, breathing, seed, breathing_trace)
     gains = gains or Gains()
     if learned is None:
         the_plant = Plant(robot, plant, plan.dt_s)
@@ -185,6 +231,8 @@ def simulate(
         gains=learned.gains,
         sync=sync_cfg,
         config=puncture,
+        synchronizer=synchronizer,
+        adaptive=adaptive,
     )
     result = run.run()
     return SimulationResult(

@@ -383,6 +383,49 @@ class Synchronizer:
             q[:6], v[:6], a[:6] = pb[:6], w * vb[:6], w * w * ab[:6]
         return q, v, a, u
 
+    # --- the workphase machine's questions (shared with the adaptive synchronizer) --------
+
+    kind = "fixed"
+
+    def on_sample(self, t: float, value: float, valid: bool) -> None:
+        """Laser samples: the fixed timer uses only the detected peaks (``on_peak``)."""
+
+    def advance(self, t: float) -> str | None:
+        """Once per step; the fixed timer triggers in ``on_peak`` and never defers."""
+        return None
+
+    def calibration_timed_out(self, t: float) -> bool:
+        """No calibration phase: never."""
+        return False
+
+    @property
+    def needle_start_s(self) -> float | None:
+        """trigger + T' (the needle's first allowed advance) [s], or None."""
+        return None if self.trigger_s is None else self.trigger_s + self.delay_s / self.time_warp
+
+    def insertion_complete(self, t: float) -> bool:
+        """The planning clock has reached n T."""
+        tr = self.t_robot(t)
+        return tr is not None and tr >= self.duration_s
+
+    def hold_complete(self, t: float, hold_s: float) -> bool:
+        """The planning clock has reached n T + hold_s (warped)."""
+        tr = self.t_robot(t)
+        return tr is not None and tr >= self.duration_s + hold_s * self.time_warp
+
+    def needle_allowed(self, t: float) -> bool:
+        """The interlock: no advance before trigger + T'."""
+        tr = self.t_robot(t)
+        return tr is not None and tr >= self.delay_s
+
+    def status(self) -> dict[str, Any]:
+        """JSON-ready sub-state figures."""
+        return {
+            "sync_state": "waiting_trigger" if self.trigger_s is None else "running_plan_clock",
+            "breathing_fraction": None,
+            "period_estimate_s": self.period_s,
+        }
+
     def planned_tip(self, robot: Any, t_robot: float) -> np.ndarray:
         """P_NT from the fitted paths at a planning-clock instant: guide(P'') + D'' axis."""
         q = np.concatenate([self.PU.at(t_robot)[0][:6], [self.D.at(t_robot)[0][0]]])
