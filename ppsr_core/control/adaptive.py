@@ -720,8 +720,7 @@ class AdaptiveSynchronizer:
         if est is None:
             q[:6] = self.q_hold
             q[6] = 0.0
-            u[:] = self._u_hold
-            u[6] = 0.0
+            u[:] = self._u_hold  # the learned force holds the carriage against gravity
             self._s_now = None
             return q, v, a, u
         fast, slow, rate, slow_rate, cardiac = est
@@ -741,7 +740,6 @@ class AdaptiveSynchronizer:
         else:
             branch = self.paths.u_exhale if s_slow_dot <= 0.0 else self.paths.u_inhale
             u[:] = branch.at(min(max(s_slow, 0.0), 1.0))[0]
-            u[6] = 0.0
         if self._track_start_s is None:
             self._track_start_s = t
         since = t - self._track_start_s

@@ -187,7 +187,9 @@ class PunctureRun:
             feedback gains apply live).
         sync: Timing rules.
         config: Safety and pacing options.
-        synchronizer: ``"adaptive"`` (default) or ``"fixed"`` (the paper's, the baseline).
+        synchronizer: ``"fixed"`` (the paper's, the baseline; this class's default so that
+            a bare run is the paper's design) or ``"adaptive"`` (what ``simulate``, the CLI,
+            the API and the dashboard use unless told otherwise).
         adaptive: Rules of the adaptive synchronizer.
     """
 
@@ -203,7 +205,7 @@ class PunctureRun:
         gains: Gains | Callable[[], Gains] | None = None,
         sync: SyncConfig | None = None,
         config: PunctureConfig | None = None,
-        synchronizer: str = "adaptive",
+        synchronizer: str = "fixed",
         adaptive: AdaptiveConfig | None = None,
     ) -> None:
         from ppsr_core.physiology.peaks import PeakDetector

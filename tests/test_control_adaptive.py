@@ -1,0 +1,302 @@
+"""The respiration-adaptive synchronizer (ppsr_core.control.adaptive).
+
+Unit tests of the breathing-state estimator on known signals (a chirp, a step in period, a
+pause, a drift), of the breath-by-breath judgement, and end-to-end punctures: over seeds of the
+realistic generator (the needle starts only after the delay, within the planned depth, and
+ends near the focus), a plan made for 4 s on a patient breathing at 6 s, a recorded trace, the
+deferral, and the laser watched while holding.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from ppsr_core.assets import assets_dir
+from ppsr_core.control.adaptive import (
+    AdaptiveConfig,
+    AdaptiveSynchronizer,
+    BreathingStateEstimator,
+    Breath,
+)
+from ppsr_core.control.gains import Gains
+from ppsr_core.control.ilc import learn
+from ppsr_core.control.puncture import PunctureConfig, PunctureRun
+from ppsr_core.control.simulation import patient_physiology, simulate
+from ppsr_core.errors import InvalidInputError
+from ppsr_core.physiology import BreathingTrace, IrregularBreathing
+from ppsr_core.physiology.sensor import LaserSensor
+from ppsr_core.planning import PlanSpec, build_plan
+from ppsr_core.robot import default_robot
+
+RATE_HZ = 100.0
+
+
+def feed(est: BreathingStateEstimator, t: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """Feed (t, h) sample by sample; return the fast estimate at each sample time."""
+    out = np.full(t.size, np.nan)
+    for i, (ti, hi) in enumerate(zip(t, h, strict=True)):
+        est.update(float(ti), float(hi), True)
+        e = est.estimate(float(ti))
+        if e is not None:
+            out[i] = e[0]
+    return out
+
+
+# --- the estimator on known signals -----------------------------------------------------------
+
+
+def test_estimator_follows_a_chirp_across_the_latency() -> None:
+    """A chirp 0.15 -> 0.35 Hz, 6 mm, read 20 ms late with 0.1 mm noise: the estimate of the
+    skin *now* (latency crossed) is within 0.25 mm rms, much better than the raw reading."""
+    latency = 0.02
+    t = np.arange(0.0, 30.0, 1.0 / RATE_HZ)
+    f = 0.15 + (0.35 - 0.15) * t / t[-1]
+    phase = 2 * np.pi * np.cumsum(f) / RATE_HZ
+
+    def skin(tt: np.ndarray) -> np.ndarray:
+        return 3e-3 * (1 - np.cos(np.interp(tt, t, phase)))
+
+    rng = np.random.default_rng(0)
+    reading = skin(t - latency) + rng.normal(0.0, 1e-4, t.size)
+    est = BreathingStateEstimator(sensor_latency_s=latency, fit_window_s=0.2)
+    fast = feed(est, t, reading)
+    ok = t > 1.0
+    err = fast[ok] - skin(t[ok])
+    raw = reading[ok] - skin(t[ok])
+    assert np.sqrt(np.mean(err**2)) < 0.25e-3
+    assert np.sqrt(np.mean(err**2)) < 0.8 * np.sqrt(np.mean(raw**2))
+
+
+def test_estimator_separates_the_cardiac_ripple() -> None:
+    """Breathing + a 70 bpm ripple: the slow estimate is the breathing (ripple removed), the
+    cardiac part is the ripple."""
+    t = np.arange(0.0, 20.0, 1.0 / RATE_HZ)
+    breathing = 3e-3 * (1 - np.cos(2 * np.pi * t / 5.0))
+    ripple = 2e-4 * np.sin(2 * np.pi * t * 70 / 60)
+    est = BreathingStateEstimator(sensor_latency_s=0.0, cardiac_period_s=60 / 70)
+    slow, card = [], []
+    for ti, hi in zip(t, breathing + ripple, strict=True):
+        est.update(float(ti), float(hi), True)
+        e = est.estimate(float(ti))
+        slow.append(np.nan if e is None else e[1])
+        card.append(np.nan if e is None else e[4])
+    ok = t > 2.0
+    slow_err = np.asarray(slow)[ok] - breathing[ok]
+    card_err = np.asarray(card)[ok] - ripple[ok]
+    assert np.sqrt(np.mean(slow_err**2)) < 0.05e-3  # the ripple is 0.14 mm rms
+    assert np.sqrt(np.mean(card_err**2)) < 0.05e-3
+
+
+def test_estimator_is_unreliable_during_a_dropout_and_recovers() -> None:
+    est = BreathingStateEstimator(sensor_latency_s=0.0, max_gap_s=0.3)
+    for k in range(50):
+        est.update(k / RATE_HZ, 1e-3, True)
+    assert est.reliable(0.49)
+    assert not est.reliable(0.49 + 0.31)  # no valid sample for longer than max_gap_s
+    for k in range(100, 110):
+        est.update(k / RATE_HZ, 2e-3, True)
+    assert est.reliable(1.09)
+    e = est.estimate(1.09)
+    assert e is not None and abs(e[0] - 2e-3) < 1e-9  # the old level was dropped
+
+
+# --- breaths: a step in period, a pause, a drift ----------------------------------------------
+
+
+def synchronizer(plan, robot, **config) -> AdaptiveSynchronizer:
+    return AdaptiveSynchronizer(plan, robot, None, config=AdaptiveConfig(**config))
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return default_robot()
+
+
+@pytest.fixture(scope="module")
+def clinical(robot):
+    return build_plan(PlanSpec.scenario("clinical"), robot)
+
+
+def breathe(sync: AdaptiveSynchronizer, peaks, troughs, depth_m: float = 6e-3) -> list:
+    """Hand the synchronizer breaths: (peak time, trough level [m]) pairs."""
+    states = []
+    for peak, trough in zip(peaks, troughs, strict=True):
+        sync._seg_min, sync._seg_max = trough, trough + depth_m
+        states.append(sync.on_peak(peak, peak + 0.8))
+    return states
+
+
+def test_calibration_then_a_step_in_period_is_followed(clinical, robot) -> None:
+    sync = synchronizer(clinical, robot)
+    peaks = list(4.0 * np.arange(1, 5)) + list(16.0 + 6.0 * np.arange(1, 7))
+    states = breathe(sync, peaks, [0.0] * len(peaks))
+    assert states[:2] == ["calibrating", "calibrating"]
+    assert states[2] == "waiting_normal_breath"  # armed after calibration_breaths peaks
+    assert sync.armed_s == pytest.approx(peaks[2] + 0.8)
+    # the first 6 s breath is abnormal (+50 %), the median then follows the new rhythm
+    assert states[4] == "waiting_normal_breath"
+    assert sync.period_estimate_s() == pytest.approx(6.0)
+    assert states[-1] == "gate_armed"
+
+
+def test_a_pause_or_a_sigh_is_not_a_normal_breath(clinical, robot) -> None:
+    sync = synchronizer(clinical, robot)
+    breathe(sync, [4.0, 8.0, 12.0, 16.0], [0.0] * 4)
+    assert sync.state == "gate_armed"
+    assert breathe(sync, [22.0], [0.0]) == ["waiting_normal_breath"]  # a 2 s end-exhale pause
+    sync._seg_min, sync._seg_max = 0.0, 12e-3  # a sigh: twice as deep
+    assert sync.on_peak(26.0, 26.8) == "waiting_normal_breath"
+    assert sync.rejected_breaths == 2
+    assert breathe(sync, [30.0], [0.0]) == ["gate_armed"]
+
+
+def test_the_end_exhale_level_follows_a_drift(clinical, robot) -> None:
+    """1 mm/min of drift of the end-exhale level: the level the gate uses follows it and the
+    drifting breaths stay normal."""
+    sync = synchronizer(clinical, robot)
+    peaks = 4.0 * np.arange(1, 31)
+    troughs = 1e-3 / 60.0 * peaks
+    states = breathe(sync, peaks, troughs)
+    assert states[-1] == "gate_armed"
+    assert abs(sync.end_exhale_level_m() - troughs[-1]) < 0.1e-3
+
+
+def test_breath_depth_and_config_validation() -> None:
+    assert Breath(1.0, None, 5e-3, 1e-3).depth_m == pytest.approx(4e-3)
+    with pytest.raises(InvalidInputError, match="pause_fraction"):
+        AdaptiveConfig(gate_fraction=0.5, pause_fraction=0.4)
+    with pytest.raises(InvalidInputError, match="calibration_breaths"):
+        AdaptiveConfig(calibration_breaths=1)
+    with pytest.raises(InvalidInputError, match="insertion_speed_m_s"):
+        AdaptiveConfig(insertion_speed_m_s=math.nan)
+
+
+# --- end to end -------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def learned(robot, clinical):
+    return learn(clinical, Gains(), iterations=4, robot=robot)
+
+
+def run_patient(plan, learned, robot, physiology, seed: int, **kwargs) -> PunctureRun:
+    run = PunctureRun(
+        plan,
+        learned,
+        robot=robot,
+        physiology=physiology,
+        sensor=LaserSensor(seed=seed),
+        gains=learned.gains,
+        synchronizer="adaptive",
+        **kwargs,
+    )
+    return run
+
+
+def drive(run: PunctureRun) -> np.ndarray:
+    """Step to the end, one period at a time; return the carriage reference per step."""
+    refs = []
+    while not run.done:
+        run.step()
+        refs.append(float(run._q_ref_prev[6]))
+    return np.asarray(refs)
+
+
+@pytest.mark.parametrize("seed", [0, 3, 11])
+def test_realistic_breathing_seeds_end_near_the_focus_after_the_delay(
+    clinical, learned, robot, seed
+) -> None:
+    physiology = patient_physiology(clinical, "irregular", seed)
+    run = run_patient(clinical, learned, robot, physiology, seed)
+    refs = drive(run)
+    res = run.result()
+    assert res.outcome == "done", res.fault_reason
+    # the interlock: nothing before trigger + the delay module's wait
+    assert res.needle_start_s >= res.trigger_s + run.sync.delay_s - 1e-9
+    first_move = int(np.argmax(refs > 0.0))
+    assert (first_move + 1) * run.dt_s >= res.needle_start_s - 1e-9
+    assert refs.max() <= run._depth_cap + 1e-12
+    assert res.wait_s is not None and 0.0 <= res.wait_s <= 60.0
+    assert res.tip_to_focus_mm < 2.5
+    assert res.m2_axis_error_max_mm < 1.5
+    assert res.sync["breaths_seen"] >= 3
+
+
+def test_a_plan_made_for_4_s_on_a_patient_breathing_at_6_s(clinical, learned, robot) -> None:
+    breathing = IrregularBreathing(seed=5, period_s=6.0)
+    physiology = dataclasses.replace(clinical.spec.physiology(), breathing=breathing)
+    run = run_patient(clinical, learned, robot, physiology, 5)
+    drive(run)
+    res = run.result()
+    assert res.outcome == "done", res.fault_reason
+    assert res.sync["period_estimate_s"] == pytest.approx(6.0, rel=0.2)
+    assert res.tip_to_focus_mm < 2.5
+
+
+def test_simulate_on_a_recorded_trace(clinical, learned, robot) -> None:
+    trace = BreathingTrace.from_csv(assets_dir() / "traces" / "calm.csv")
+    result = simulate(clinical, learned=learned, robot=robot, breathing_trace=trace, seed=2)
+    d = result.to_dict()
+    assert d["breathing"] == "trace" and d["synchronizer"] == "adaptive"
+    assert d["puncture"]["outcome"] == "done", d["puncture"]["fault_reason"]
+    assert d["puncture"]["tip_to_focus_mm"] < 2.5
+
+
+def test_no_normal_breath_in_time_defers_without_moving_the_needle(
+    clinical, learned, robot
+) -> None:
+    physiology = patient_physiology(clinical, "irregular", 1)
+    run = run_patient(
+        clinical, learned, robot, physiology, 1, adaptive=AdaptiveConfig(max_wait_s=0.1)
+    )
+    refs = drive(run)
+    res = run.result()
+    assert res.outcome == "deferred" and res.phase == "deferred"
+    assert refs.max() == 0.0 and abs(run.q[6]) < 5e-4
+    assert res.wait_s is None and res.tip_to_focus_mm is None
+
+
+def test_losing_the_laser_while_holding_retracts_and_faults(clinical, learned, robot) -> None:
+    physiology = patient_physiology(clinical, "irregular", 0)
+    probe = run_patient(clinical, learned, robot, physiology, 0)
+    while probe.phase != "holding":
+        probe.step()
+    t_hold = probe.t_s
+    sensor = LaserSensor(seed=0, dropouts=[(t_hold + 0.1, t_hold + 5.0)])
+    run = PunctureRun(
+        clinical,
+        learned,
+        robot=robot,
+        physiology=physiology,
+        sensor=sensor,
+        gains=learned.gains,
+        synchronizer="adaptive",
+        config=PunctureConfig(hold_s=3.0, retract_speed_m_s=0.12),
+    )
+    phases = []
+    while not run.done:
+        run.step()
+        phases.append(run.phase)
+    assert "holding" in phases and "retracting" in phases
+    assert run.phase == "fault" and run.fault_reason == "sensor_dropout"
+    assert abs(run.q[6]) < 5e-4
+
+
+def test_abort_while_inserting_retracts(clinical, learned, robot) -> None:
+    physiology = patient_physiology(clinical, "irregular", 4)
+    run = run_patient(
+        clinical, learned, robot, physiology, 4, config=PunctureConfig(retract_speed_m_s=0.12)
+    )
+    while not (run.phase == "inserting" and run.q[6] > 0.05):
+        run.step()
+    run.abort("test")
+    phases = []
+    while not run.done:
+        run.step()
+        phases.append(run.phase)
+    assert "retracting" in phases and run.phase == "aborted"
+    assert abs(run.q[6]) < 5e-4
