@@ -19,8 +19,8 @@ from ppsr_core.assets import assets_dir
 from ppsr_core.control.adaptive import (
     AdaptiveConfig,
     AdaptiveSynchronizer,
-    BreathingStateEstimator,
     Breath,
+    BreathingStateEstimator,
 )
 from ppsr_core.control.gains import Gains
 from ppsr_core.control.ilc import learn
