@@ -44,7 +44,7 @@ class ServeProcess:
         env.update(PPSR_TOKEN=token, PPSR_VIEWER="1" if viewer else "0", PYTHONUNBUFFERED="1")
         self.stderr_path = data_dir.parent / "server.stderr"
         self._stderr = open(self.stderr_path, "w")  # noqa: SIM115 (closed in stop)
-        code = "import sys; from ppsr_core.cli import main; sys.exit(main())"
+        code = "import sys; from ppsr_cli import main; sys.exit(main())"
         self.proc = subprocess.Popen(
             [sys.executable, "-c", code, "serve", "--port", "0", "--data-dir", str(data_dir)]
             + ["--log-level", "warning"],

@@ -19,12 +19,10 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import re
 from collections.abc import Sequence
 from typing import Any
 
-import numpy as np
 from fastapi import FastAPI, Request, status
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
@@ -37,6 +35,7 @@ from ppsr_core.errors import (
     PPSRError,
     WorkphaseConflictError,
 )
+from ppsr_core.jsonable import json_safe
 from server.store import NotFoundError, StateConflictError
 
 logger = logging.getLogger("ppsr.server")
@@ -61,29 +60,6 @@ _HTTP_CODES = {
     500: "internal_error",
     503: "unavailable",
 }
-
-
-def json_safe(obj: Any, _depth: int = 0) -> Any:
-    """``obj`` as plain JSON data: numpy converted, non-finite floats as strings ("nan", "inf"),
-    unknown objects as their ``str``. Never raises."""
-    if _depth > 20:
-        return str(obj)
-    if isinstance(obj, dict):
-        return {str(k): json_safe(v, _depth + 1) for k, v in obj.items()}
-    if isinstance(obj, list | tuple | set | frozenset):
-        return [json_safe(v, _depth + 1) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return json_safe(obj.tolist(), _depth + 1)
-    if isinstance(obj, bool | np.bool_):
-        return bool(obj)
-    if isinstance(obj, int | np.integer):
-        return int(obj)
-    if isinstance(obj, float | np.floating):
-        f = float(obj)
-        return f if math.isfinite(f) else str(f)
-    if obj is None or isinstance(obj, str):
-        return obj
-    return str(obj)
 
 
 def error_body(code: str, message: str, **details: Any) -> dict[str, Any]:

@@ -27,7 +27,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Generic, Literal, TypeVar, get_args
 
-from ppsr_core.cli._io import to_jsonable
+from ppsr_core.jsonable import to_jsonable
 
 SimulationStatus = Literal["queued", "running", "done", "failed", "cancelled"]
 SIMULATION_STATUSES: tuple[str, ...] = get_args(SimulationStatus)

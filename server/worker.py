@@ -485,7 +485,7 @@ class SimulationRunner:
         if msg_id != sim_id:
             logger.warning("simulation %s: stray message %r for %s", sim_id, kind, msg_id)
             return False
-        from server.errors import json_safe
+        from ppsr_core.jsonable import json_safe
 
         store = self._store
         try:
@@ -533,7 +533,7 @@ class SimulationRunner:
         return False
 
     def _fail(self, sim_id: str, code: str, message: str, **details: Any) -> None:
-        from server.errors import json_safe
+        from ppsr_core.jsonable import json_safe
 
         try:
             record = self._store.get_simulation(sim_id)

@@ -7,7 +7,7 @@ import sys
 
 
 def _ppsr(*args: str) -> list[str]:
-    return [sys.executable, "-m", "ppsr_core.cli", *args]
+    return [sys.executable, "-m", "ppsr_cli", *args]
 
 
 def test_closed_pipe_gives_no_traceback() -> None:

@@ -10,13 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ppsr_core.cli import main
+from ppsr_cli import main
 from ppsr_core.planning import PlanSpec
 
 PAPER = PlanSpec.scenario("paper").points
 
 #: The ppsr console script, run in a fresh interpreter.
-PPSR = [sys.executable, "-c", "import sys; from ppsr_core.cli import main; sys.exit(main())"]
+PPSR = [sys.executable, "-c", "import sys; from ppsr_cli import main; sys.exit(main())"]
 
 #: A rigid CT -> robot transform: rotation of 90 deg about z plus a translation [m].
 T_ROBOT_CT = np.array(

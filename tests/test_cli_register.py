@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from ppsr_core.cli import main
+from ppsr_cli import main
 from ppsr_core.marker import MARKER_BALLS_M
 from ppsr_core.registration import predict_tre_mm
 

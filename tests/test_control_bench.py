@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from ppsr_core.cli import main
+from ppsr_cli import main
 from ppsr_core.control.benchmark import bare_loop, folded_urdf_text
 from ppsr_core.control.plant import Plant, PlantConfig
 from ppsr_core.robot import default_robot

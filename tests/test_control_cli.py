@@ -7,8 +7,8 @@ import math
 
 import pytest
 
-from ppsr_core.cli import main
-from ppsr_core.cli.simulate import parse_gain_overrides
+from ppsr_cli import main
+from ppsr_cli.simulate import parse_gain_overrides
 from ppsr_core.errors import InvalidInputError
 
 

@@ -7,7 +7,6 @@ import json
 import numpy as np
 import pytest
 
-from ppsr_core.cli._io import to_jsonable
 from ppsr_core.errors import (
     DepthBeyondStrokeError,
     InvalidInputError,
@@ -15,6 +14,7 @@ from ppsr_core.errors import (
     PlanningError,
     UnreachableError,
 )
+from ppsr_core.jsonable import to_jsonable
 from ppsr_core.physiology import BreathingModel, HeartbeatModel, MotionPoints
 from ppsr_core.planning import (
     MAX_INTERPOLATION_ERROR_RAD,

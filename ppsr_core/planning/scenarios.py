@@ -33,9 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from ppsr_core.errors import InvalidInputError
 from ppsr_core.physiology import BreathingModel, HeartbeatModel, MotionPoints
-from ppsr_core.planning.spec import PlanSpec
+from ppsr_core.planning.spec import PlanSpec, register_scenario
 
 #: The scenario names ``PlanSpec.scenario`` knows.
 SCENARIOS: tuple[str, ...] = ("paper", "clinical")
@@ -98,9 +97,8 @@ def clinical(**overrides: Any) -> PlanSpec:
 
 def scenario(name: str, /, **overrides: Any) -> PlanSpec:
     """A built-in scenario by name (``"paper"`` or ``"clinical"``)."""
-    builders = {"paper": paper, "clinical": clinical}
-    if name not in builders:
-        raise InvalidInputError(
-            f"unknown scenario {name!r}; known: {', '.join(SCENARIOS)}", scenario=name
-        )
-    return builders[name](**overrides)
+    return PlanSpec.scenario(name, **overrides)
+
+
+register_scenario("paper", paper)
+register_scenario("clinical", clinical)

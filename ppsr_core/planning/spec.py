@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -414,10 +415,27 @@ class PlanSpec:
 
     @classmethod
     def scenario(cls, name: str, /, **overrides: Any) -> PlanSpec:
-        """A built-in scenario: ``"paper"`` or ``"clinical"`` (see ``planning.scenarios``)."""
-        from ppsr_core.planning.scenarios import scenario
+        """A built-in scenario: ``"paper"`` or ``"clinical"`` (see ``planning.scenarios``).
 
-        return scenario(name, **overrides)
+        The builders are those registered with :func:`register_scenario` (``planning.scenarios``
+        registers its own when the ``ppsr_core.planning`` package is imported, which importing
+        this module always does first): this module stays a leaf of the package.
+        """
+        if name not in _SCENARIO_BUILDERS:
+            raise InvalidInputError(
+                f"unknown scenario {name!r}; known: {', '.join(_SCENARIO_BUILDERS)}",
+                scenario=name,
+            )
+        return _SCENARIO_BUILDERS[name](**overrides)
+
+
+#: Built-in scenario name -> builder (``planning.scenarios`` fills it).
+_SCENARIO_BUILDERS: dict[str, Callable[..., PlanSpec]] = {}
+
+
+def register_scenario(name: str, builder: Callable[..., PlanSpec]) -> None:
+    """Make ``PlanSpec.scenario(name, **overrides)`` call ``builder(**overrides)``."""
+    _SCENARIO_BUILDERS[name] = builder
 
 
 def plan_spec_from_ct(

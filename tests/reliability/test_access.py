@@ -210,7 +210,7 @@ def test_default_settings_bind_to_loopback() -> None:
 def test_serve_cli_defaults_to_loopback() -> None:
     import argparse
 
-    from ppsr_core.cli import serve
+    from ppsr_cli import serve
 
     parser = argparse.ArgumentParser()
     serve.add_arguments(parser)

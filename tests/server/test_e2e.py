@@ -34,7 +34,7 @@ _SCRIPT = Path(sys.executable).parent / "ppsr"
 PPSR = (
     [str(_SCRIPT)]
     if _SCRIPT.is_file()
-    else [sys.executable, "-c", "import sys; from ppsr_core.cli import main; sys.exit(main())"]
+    else [sys.executable, "-c", "import sys; from ppsr_cli import main; sys.exit(main())"]
 )
 TOKEN = "e2e-supervision-token-0123456789"
 ZERO_DEPTH_M = 5e-4

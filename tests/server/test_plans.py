@@ -17,7 +17,7 @@ import pytest
 from fastapi.testclient import TestClient
 from scipy.spatial.transform import Rotation
 
-from ppsr_core.cli import main
+from ppsr_cli import main
 from ppsr_core.marker import MARKER_BALLS_M
 from ppsr_core.planning import PlanSpec
 from ppsr_core.planning.request import TOP_KEYS

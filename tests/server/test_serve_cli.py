@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from ppsr_core.cli import main
+from ppsr_cli import main
 from ppsr_core.marker import MARKER_BALLS_M
 from server.config import Settings
 
@@ -29,7 +29,7 @@ _SCRIPT = Path(sys.executable).parent / "ppsr"
 PPSR = (
     [str(_SCRIPT)]
     if _SCRIPT.is_file()
-    else [sys.executable, "-c", "import sys; from ppsr_core.cli import main; sys.exit(main())"]
+    else [sys.executable, "-c", "import sys; from ppsr_cli import main; sys.exit(main())"]
 )
 
 

@@ -111,7 +111,7 @@ def _nothing_started(client: TestClient, auth) -> None:
 
 
 def test_wire_literals_and_limits_match_the_core() -> None:
-    from ppsr_core.cli.simulate import SYNCHRONIZER_CHOICES
+    from ppsr_cli.simulate import SYNCHRONIZER_CHOICES
     from ppsr_core.control.simulation import BREATHING_KINDS, SYNCHRONIZERS
     from ppsr_core.physiology import trace as core_trace
 

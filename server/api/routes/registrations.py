@@ -6,7 +6,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, Path, Query, status
 
-from ppsr_core.cli.register import registration_report
+from ppsr_core.registration_report import registration_report
 from server.api.deps import ActorDep, StoreDep, get_actor
 from server.schemas import (
     AUTH_RESPONSES,

@@ -1,5 +1,8 @@
 """The ``ppsr`` command line.
 
+The top of the stack: it may import ``ppsr_core`` and ``server``; neither imports it
+(``tests/test_layers.py``).
+
 Each subcommand lives in its own module of this package and exposes
 ``add_arguments(parser)`` and ``run(args) -> int``. Deliberate errors (:class:`PPSRError`,
 unreadable files, bad JSON) print one line on stderr and exit with code 2; never a traceback.
@@ -16,11 +19,11 @@ from ppsr_core.errors import PPSRError
 
 #: subcommand -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "register": ("ppsr_core.cli.register", "CT-marker registration of fiducial balls"),
-    "plan": ("ppsr_core.cli.plan", "two-scan puncture planning"),
-    "simulate": ("ppsr_core.cli.simulate", "dual-channel ILC learning + synchronized puncture"),
-    "bench": ("ppsr_core.cli.bench", "speed benchmark of the learning loop"),
-    "serve": ("ppsr_core.cli.serve", "start the REST API and the supervision dashboard"),
+    "register": ("ppsr_cli.register", "CT-marker registration of fiducial balls"),
+    "plan": ("ppsr_cli.plan", "two-scan puncture planning"),
+    "simulate": ("ppsr_cli.simulate", "dual-channel ILC learning + synchronized puncture"),
+    "bench": ("ppsr_cli.bench", "speed benchmark of the learning loop"),
+    "serve": ("ppsr_cli.serve", "start the REST API and the supervision dashboard"),
 }
 
 EXIT_USAGE = 2
@@ -36,13 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     for name, (module_name, help_text) in SUBCOMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:  # a subcommand whose module is not built yet
-            if exc.name != module_name:
-                raise
-            p.set_defaults(_module=None)
-            continue
+        module = importlib.import_module(module_name)
         module.add_arguments(p)
         p.set_defaults(_module=module)
     return parser
@@ -53,9 +50,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     module = args._module
-    if module is None:
-        print(f"ppsr: error: '{args.command}' is not available in this build", file=sys.stderr)
-        return EXIT_USAGE
     try:
         return int(module.run(args) or 0)
     except (PPSRError, CLIError) as exc:

@@ -3,17 +3,16 @@
 from __future__ import annotations
 
 import json
-import math
 import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+from ppsr_core.jsonable import to_jsonable
 
 
 def read_json_file(path: str) -> Any:
     """Read a JSON document; unreadable or malformed files raise ``CLIError`` (exit 2)."""
-    from ppsr_core.cli import CLIError
+    from ppsr_cli import CLIError
 
     p = Path(path)
     try:
@@ -30,26 +29,6 @@ def read_json_file(path: str) -> Any:
 
 def _reject_constant(name: str) -> Any:
     raise ValueError(f"non-finite number {name} is not allowed")
-
-
-def to_jsonable(obj: Any) -> Any:
-    """Recursively turn numpy arrays/scalars into lists/floats. Non-finite floats raise."""
-    if isinstance(obj, dict):
-        return {str(k): to_jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [to_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return to_jsonable(obj.tolist())
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, float | np.floating):
-        f = float(obj)
-        if not math.isfinite(f):
-            raise ValueError("refusing to emit a non-finite number")
-        return f
-    return obj
 
 
 def print_json(obj: Any) -> None:

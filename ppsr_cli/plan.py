@@ -22,7 +22,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from ppsr_core.cli._io import print_json, read_json_file
+from ppsr_cli._io import print_json, read_json_file
 from ppsr_core.errors import InvalidInputError
 
 

@@ -31,7 +31,7 @@ import argparse
 import sys
 from typing import Any
 
-from ppsr_core.cli._io import print_json
+from ppsr_cli._io import print_json
 from ppsr_core.errors import InvalidInputError
 
 #: ``--synchronizer`` values (``ppsr_core.control.simulation.SYNCHRONIZERS``, checked by a
@@ -96,7 +96,7 @@ def load_trace(path: str) -> Any:
     Raises:
         CLIError: Unreadable file, or the core refuses the trace (``BreathingTraceError``).
     """
-    from ppsr_core.cli import CLIError
+    from ppsr_cli import CLIError
     from ppsr_core.physiology import BreathingTrace
 
     try:
@@ -115,7 +115,7 @@ def resolve_breathing(args: argparse.Namespace) -> tuple[str, Any]:
     Raises:
         CLIError: ``--breathing`` with ``--breathing-trace``, or a bad trace file.
     """
-    from ppsr_core.cli import CLIError
+    from ppsr_cli import CLIError
 
     if args.breathing_trace is None:
         return args.breathing or "regular", None

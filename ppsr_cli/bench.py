@@ -20,7 +20,7 @@ import argparse
 import warnings
 from pathlib import Path
 
-from ppsr_core.cli._io import print_json
+from ppsr_cli._io import print_json
 from ppsr_core.errors import InvalidInputError
 
 

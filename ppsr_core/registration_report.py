@@ -1,32 +1,25 @@
-"""``ppsr register``: CT-marker registration of the marker balls, placed in the robot frame.
-
-Usage::
-
-    ppsr register FILE.json [--json] [--fre-threshold-mm X] [--fle-mm X]
+"""The ``ppsr register --json`` report of a registration FILE document (CLI and REST alike).
 
 FILE is one JSON object with ``fiducials_ct`` (list of [x, y, z], any order) and optionally
 ``fiducials_marker`` (default: the robot's marker M), ``units`` ("m" default, or "mm"; applies
 to every coordinate in the file), ``joint_positions_rad`` (6 arm joints, or 7 with the actuator
 position [m] last; default: the robot's home position), ``targets_ct`` (points at which to
-predict the TRE), ``fre_threshold_mm`` and ``fle_mm`` (the command-line options win). Unknown
-keys, wrong shapes, non-finite values, degenerate or unmatched balls and an FRE above the
-threshold are refused: one line on stderr, exit code 2.
+predict the TRE), ``fre_threshold_mm`` and ``fle_mm``. The CLI (``ppsr_cli.register``) and the
+REST route (``server/api/routes/registrations.py``) both call :func:`registration_report`.
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 import numbers
 from typing import Any
 
 import numpy as np
 
-from ppsr_core.cli._io import print_json, read_json_file
 from ppsr_core.errors import InvalidInputError
 from ppsr_core.registration import DEFAULT_FLE_MM, DEFAULT_FRE_THRESHOLD_MM, UNITS, register
 
-__all__ = ["FILE_KEYS", "add_arguments", "format_summary", "registration_report", "run"]
+__all__ = ["FILE_KEYS", "registration_report"]
 
 #: Keys accepted in FILE.
 FILE_KEYS: frozenset[str] = frozenset(
@@ -43,37 +36,6 @@ FILE_KEYS: frozenset[str] = frozenset(
 
 #: Tolerance on the joint limits when checking an encoder reading [rad or m].
 _LIMIT_TOL = 1e-9
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Register the ``register`` options."""
-    parser.add_argument("file", metavar="FILE.json", help="CT ball centres and options (JSON)")
-    parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    parser.add_argument(
-        "--fre-threshold-mm",
-        type=float,
-        default=None,
-        metavar="X",
-        help=f"refuse an FRE above X mm (default {DEFAULT_FRE_THRESHOLD_MM:g})",
-    )
-    parser.add_argument(
-        "--fle-mm",
-        type=float,
-        default=None,
-        metavar="X",
-        help=f"RMS fiducial localisation error for the TRE prediction (default {DEFAULT_FLE_MM:g})",
-    )
-
-
-def run(args: argparse.Namespace) -> int:
-    """Register, place the CT in the robot frame, print the result. Returns the exit code."""
-    doc = read_json_file(args.file)
-    result = registration_report(doc, fre_threshold_mm=args.fre_threshold_mm, fle_mm=args.fle_mm)
-    if args.json:
-        print_json(result)
-    else:
-        print(format_summary(result))
-    return 0
 
 
 def registration_report(
@@ -152,12 +114,8 @@ def registration_report(
 
 def _robot() -> Any:
     """The default robot, imported lazily (pinocchio is only loaded when needed)."""
-    from ppsr_core.cli import CLIError
+    from ppsr_core.robot import default_robot
 
-    try:
-        from ppsr_core.robot import default_robot
-    except ImportError as exc:
-        raise CLIError(f"the robot model is not available in this build ({exc})") from None
     return default_robot()
 
 
@@ -225,37 +183,3 @@ def _targets(value: Any, scale: float) -> np.ndarray:
             shape=list(t.shape),
         )
     return t * scale
-
-
-def _matrix_lines(T: list[list[float]], indent: str = "    ") -> list[str]:
-    return [indent + " ".join(f"{v:+.6f}" for v in row) for row in T]
-
-
-def format_summary(result: dict[str, Any]) -> str:
-    """A human-readable summary of a :func:`registration_report` result."""
-    residuals = ", ".join(f"{r:.3f}" for r in result["residuals_mm"])
-    lines = [
-        f"Registered {result['n_fiducials']} marker balls (input units: {result['units']})",
-        f"  matched order (CT ball index for model ball 0, 1, ...): {result['matched_order']}",
-        f"  FRE {result['fre_mm']:.3f} mm (threshold {result['fre_threshold_mm']:.3f} mm);"
-        f" residuals [mm]: {residuals}",
-        f"  FLE assumed {result['fle_mm']:.3f} mm",
-        "  T_marker_ct [m]:",
-        *_matrix_lines(result["T_marker_ct"]),
-    ]
-    q_note = "home position" if result["joint_positions_source"] == "q_home" else "from input"
-    q_text = ", ".join(f"{v:.4f}" for v in result["joint_positions_rad"])
-    lines += [
-        f"  joint positions ({q_note}): [{q_text}]",
-        "  T_robot_ct [m]:",
-        *_matrix_lines(result["T_robot_ct"]),
-    ]
-    if "tre_mm" in result:
-        lines.append("  predicted TRE at targets:")
-        for p_ct, p_r, tre in zip(
-            result["targets_ct"], result["targets_robot"], result["tre_mm"], strict=True
-        ):
-            ct = ", ".join(f"{v:.4f}" for v in p_ct)
-            rb = ", ".join(f"{v:.4f}" for v in p_r)
-            lines.append(f"    CT [{ct}] m -> robot [{rb}] m: TRE {tre:.3f} mm")
-    return "\n".join(lines)

@@ -14,7 +14,7 @@ import socket
 import sys
 from typing import Any
 
-from ppsr_core.cli import CLIError
+from ppsr_cli import CLIError
 
 DEMO_SCENARIO = "paper"
 
