@@ -140,6 +140,28 @@ class JointLimitError(ControlError):
     code = "joint_limit_exceeded"
 
 
+class IllegalTransitionError(ControlError):
+    """A workphase change that ``ppsr_core.control.workphase.TRANSITIONS`` does not allow (a
+    bug in the code that asked for it, never bad input).
+
+    ``details`` holds ``before``, ``after`` and ``allowed`` (the workphases ``before`` may go to).
+    """
+
+    code = "illegal_transition"
+
+
+class UnstableGainsError(InvalidInputError):
+    """Feedback gains whose discrete-time loop is unstable at the control rate they would run at
+    (``ppsr_core.control.stability.check_stable``).
+
+    ``details`` holds ``field`` (the gain), ``value``, ``limit`` (the largest value of that gain
+    accepted at this rate, the others unchanged), ``unit``, ``control_rate_hz``, ``joint`` (0-5
+    for an arm gain, else None) and ``spectral_radius`` (of the loop with the margin).
+    """
+
+    code = "unstable_gains"
+
+
 class CancelledError(PPSRError):
     """A learning or supervision run was cancelled on request."""
 

@@ -7,7 +7,8 @@
 - :mod:`.synchronizer`: :class:`Synchronizer`, :class:`SyncConfig`, :class:`CubicPath`,
   :class:`DelayLine`, :func:`needle_tip`.
 - :mod:`.puncture`: :class:`PunctureRun` (step-wise, abortable), :class:`PunctureConfig`,
-  :class:`PunctureResult`, ``WORKPHASES``.
+  :class:`PunctureResult`.
+- :mod:`.workphase`: :class:`Workphase` and its transition table ``TRANSITIONS``.
 - :mod:`.simulation`: :func:`simulate` -> :class:`SimulationResult` (``to_dict()`` is the
   ``ppsr simulate --json`` contract).
 """
@@ -24,7 +25,7 @@ from ppsr_core.control.ilc import (
 )
 from ppsr_core.control.kinematics import BatchFrameFK
 from ppsr_core.control.plant import Plant, PlantConfig
-from ppsr_core.control.puncture import WORKPHASES, PunctureConfig, PunctureResult, PunctureRun
+from ppsr_core.control.puncture import PunctureConfig, PunctureResult, PunctureRun
 from ppsr_core.control.simulation import SimulationResult, patient_physiology, simulate
 from ppsr_core.control.synchronizer import (
     CubicPath,
@@ -33,9 +34,9 @@ from ppsr_core.control.synchronizer import (
     Synchronizer,
     needle_tip,
 )
+from ppsr_core.control.workphase import TRANSITIONS, Workphase
 
 __all__ = [
-    "WORKPHASES",
     "BatchFrameFK",
     "CubicPath",
     "DelayLine",
@@ -52,7 +53,9 @@ __all__ = [
     "SimulationResult",
     "SyncConfig",
     "Synchronizer",
+    "TRANSITIONS",
     "Trajectory",
+    "Workphase",
     "ilc_update",
     "learn",
     "needle_tip",

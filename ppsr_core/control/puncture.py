@@ -1,9 +1,11 @@
 """Phase 2: the synchronized puncture, step-wise so a server can pace it and abort it.
 
-Workphases::
+Workphases (``ppsr_core.control.workphase``: every change goes through its table)::
 
     armed -> waiting_trigger -> inserting -> holding -> done
-    any of armed/waiting_trigger/inserting/holding --abort--> retracting -> aborted
+    waiting_trigger --no safe insertion in the time allowed (adaptive)--> deferred
+    any of waiting_trigger/inserting/holding --abort--> retracting -> aborted (at once to
+        aborted while the carriage is at zero depth and no insertion is under way)
     waiting_trigger --sensor loss / no trigger--> fault
     inserting/holding --sensor loss (inserting only) / joint limit--> retracting -> fault
     any --non-finite state, or a runaway far past the limits--> fault (immediately: nothing
@@ -40,20 +42,9 @@ from ppsr_core.control.controllers import DualChannelController
 from ppsr_core.control.gains import Gains
 from ppsr_core.control.plant import Plant, PlantConfig
 from ppsr_core.control.synchronizer import SyncConfig, Synchronizer
+from ppsr_core.control.workphase import FINAL, Workphase, check_transition
 from ppsr_core.errors import InvalidInputError
 
-WORKPHASES: tuple[str, ...] = (
-    "armed",
-    "waiting_trigger",
-    "inserting",
-    "holding",
-    "done",
-    "retracting",
-    "aborted",
-    "fault",
-    "deferred",
-)
-FINAL_PHASES = frozenset({"done", "aborted", "fault", "deferred"})
 #: The synchronizers a run can use: ``adaptive`` (respiration-adaptive, the default) and
 #: ``fixed`` (the paper's fixed timer, the baseline).
 SYNCHRONIZERS: tuple[str, ...] = ("adaptive", "fixed")
@@ -61,6 +52,10 @@ SYNCHRONIZERS: tuple[str, ...] = ("adaptive", "fixed")
 #: once, like a non-finite state): no end stop lets a joint get there.
 RUNAWAY_MARGIN_RAD = 1.0
 RUNAWAY_MARGIN_M = 0.05
+#: Workphases in which the needle is being inserted or held in tissue.
+_INSERTION = frozenset({Workphase.INSERTING, Workphase.HOLDING})
+#: Workphases in which the laser is watched (the needle may be in tissue).
+_WATCHED = _INSERTION | {Workphase.WAITING_TRIGGER}
 
 
 @dataclass(frozen=True)
@@ -273,7 +268,7 @@ class PunctureRun:
         )
         self.monitor = SignalQualityMonitor(self.config.quality_window_s)
         # state
-        self.phase = "armed"
+        self.phase: Workphase = Workphase.ARMED
         self.fault_reason: str | None = None
         self._final_reason: str | None = None  # what retracting ends in
         self.t_s = 0.0
@@ -339,7 +334,7 @@ class PunctureRun:
     @property
     def done(self) -> bool:
         """True once the run is in a final workphase."""
-        return self.phase in FINAL_PHASES
+        return self.phase in FINAL
 
     def abort(self, reason: str = "operator") -> None:
         """Request an abort; applied at the next step (thread-safe)."""
@@ -352,7 +347,7 @@ class PunctureRun:
         tr = self.sync.t_robot(self.t_s)
         tip = self._tip()
         return {
-            "phase": self.phase,
+            "phase": self.phase.value,
             "fault_reason": self.fault_reason,
             "t_s": self.t_s,
             "t_robot_s": tr,
@@ -406,7 +401,7 @@ class PunctureRun:
         armed = getattr(self.sync, "armed_s", 0.0)
         started = start is not None and start <= self.t_s + 1e-12
         return PunctureResult(
-            phase=self.phase,
+            phase=self.phase.value,
             fault_reason=self.fault_reason,
             tip_to_focus_mm=self.tip_to_focus_mm,
             lock_peak_s=self.sync.lock_peak_s,
@@ -418,7 +413,7 @@ class PunctureRun:
             wall_s=self._wall,
             trace=trace,
             synchronizer=self.synchronizer,
-            outcome=self.phase,
+            outcome=self.phase.value,
             wait_s=(start - (armed or 0.0)) if started and start is not None else None,
             m2_axis_error_max_mm=self._m2_axis_max_mm,
             tip_path_error_max_mm=self._tip_path_max_mm,
@@ -478,33 +473,38 @@ class PunctureRun:
             self._sensor_i += 1
             yield float(ts[i]), float(vs[i]), bool(ok[i])
 
+    def _enter(self, phase: Workphase) -> None:
+        """Change the workphase; a change the table (``control.workphase``) does not allow
+        raises ``IllegalTransitionError``."""
+        self.phase = check_transition(self.phase, phase)
+
     def _fault(self, reason: str) -> None:
         """Fault: retract first if the needle is out, else stop at once."""
         self.fault_reason = reason
-        if self.q[6] > 5e-4 or self.phase in ("inserting", "holding"):
+        if self.q[6] > 5e-4 or self.phase in _INSERTION:
             self._start_retract("fault")
         else:
-            self.phase = "fault"
+            self._enter(Workphase.FAULT)
 
     def _start_retract(self, final: str) -> None:
         self._final_reason = final
         self._retract_ref = float(self._q_ref_prev[6])
-        self.phase = "retracting"
+        self._enter(Workphase.RETRACTING)
 
     def _step(self) -> None:
         c = self.config
         t = self.t_s
-        if self.phase == "armed":
-            self.phase = "waiting_trigger"
+        if self.phase == Workphase.ARMED:
+            self._enter(Workphase.WAITING_TRIGGER)
         # 1. abort requests
         with self._lock:
             req, self._abort_requested = self._abort_requested, None
-        if req is not None and self.phase not in ("retracting",):
+        if req is not None and self.phase != Workphase.RETRACTING:
             self.fault_reason = f"abort: {req}"
-            if self.q[6] > 5e-4 or self.phase in ("inserting", "holding"):
+            if self.q[6] > 5e-4 or self.phase in _INSERTION:
                 self._start_retract("aborted")
             else:
-                self.phase = "aborted"
+                self._enter(Workphase.ABORTED)
                 return
         # 2. the laser: peaks and signal quality, watched whenever the needle may be in tissue
         for ts, value, ok in self._sensor_samples(t):
@@ -512,10 +512,13 @@ class PunctureRun:
             self._last_quality = status
             self.sync.on_sample(ts, value, ok)
             peak = self.detector.update(ts, value, ok)
-            if peak is not None and self.phase in ("waiting_trigger", "inserting", "holding"):
-                if self.sync.on_peak(peak, t) == "triggered" and self.phase == "waiting_trigger":
-                    self.phase = "inserting"
-            if self.phase in ("waiting_trigger", "inserting", "holding"):
+            if peak is not None and self.phase in _WATCHED:
+                if (
+                    self.sync.on_peak(peak, t) == "triggered"
+                    and self.phase == Workphase.WAITING_TRIGGER
+                ):
+                    self._enter(Workphase.INSERTING)
+            if self.phase in _WATCHED:
                 # a dropout in progress counts by its length against the tolerance the user
                 # set; the window's valid fraction and noise are judged on the samples that
                 # arrive, the fraction allowing one tolerated dropout inside the window
@@ -525,42 +528,42 @@ class PunctureRun:
                     self._min_valid_fraction, c.max_noise_std_mm, math.inf
                 ):
                     self._fault("sensor_quality")
-        if self.phase == "waiting_trigger":
+        if self.phase == Workphase.WAITING_TRIGGER:
             event = self.sync.advance(t)
             if event == "triggered":
-                self.phase = "inserting"
+                self._enter(Workphase.INSERTING)
             elif event == "deferred":
-                self.phase = "deferred"
+                self._enter(Workphase.DEFERRED)
                 return
             elif self.synchronizer == "fixed" and t > c.max_wait_s:
                 self._fault("no_trigger")
             elif self.sync.calibration_timed_out(t):
                 self._fault("no_trigger")
-        elif self.phase in ("inserting", "holding"):
+        elif self.phase in _INSERTION:
             self.sync.advance(t)
-        if self.phase == "fault":
+        if self.phase == Workphase.FAULT:
             return
         # 3. references
         ref, vref, aref, u = self.sync.reference(t)
         tr = self.sync.t_robot(t)
-        if self.phase == "inserting" and self.sync.insertion_complete(t):
+        if self.phase == Workphase.INSERTING and self.sync.insertion_complete(t):
             self.tip_to_focus_mm = float(1e3 * np.linalg.norm(self._tip() - self._focus_now(t)))
-            self.phase = "holding"
-        elif self.phase == "holding" and self.sync.hold_complete(t, c.hold_s):
-            self.phase = "done"
+            self._enter(Workphase.HOLDING)
+        elif self.phase == Workphase.HOLDING and self.sync.hold_complete(t, c.hold_s):
+            self._enter(Workphase.DONE)
             return
-        if self.phase == "retracting":
+        if self.phase == Workphase.RETRACTING:
             prev = self._retract_ref if self._retract_ref is not None else float(self.q[6])
             self._retract_ref = max(0.0, prev - c.retract_speed_m_s * self.dt_s)
             ref[6] = self._retract_ref
             vref[6] = -c.retract_speed_m_s if self._retract_ref > 0.0 else 0.0
             aref[6] = 0.0
             if self._retract_ref == 0.0 and abs(self.q[6]) < 5e-4:
-                self.phase = self._final_reason or "aborted"
+                self._enter(Workphase(self._final_reason or "aborted"))
                 return
         # 4. safety on the references: no advance before trigger + T', depth within the
         # planned depth and the stroke, speeds within the limits
-        elif self.phase not in ("inserting", "holding") or not self.sync.needle_allowed(t):
+        elif self.phase not in _INSERTION or not self.sync.needle_allowed(t):
             ref[6] = vref[6] = aref[6] = 0.0
         if not 0.0 < ref[6] < self._depth_cap:
             # clamped: hold there (a velocity reference would keep the PD pushing past the cap)
@@ -580,21 +583,21 @@ class PunctureRun:
         self.steps += 1
         if not (np.isfinite(q).all() and np.isfinite(v).all()):
             self.fault_reason = "non_finite"
-            self.phase = "fault"
+            self._enter(Workphase.FAULT)
             return
         if (q < self._lo_runaway).any() or (q > self._hi_runaway).any():
             # an unstable loop (e.g. gains too high for this control period): stop at once and
             # keep the last plausible state rather than simulate a carriage metres away
             self.fault_reason = "runaway"
-            self.phase = "fault"
+            self._enter(Workphase.FAULT)
             return
         self.q, self.v = q, v
         if (q < self._lo).any() or (q > self._hi).any():
-            if self.phase != "retracting":
+            if self.phase != Workphase.RETRACTING:
                 self._fault("joint_limit")
         # 6. record
         if self.steps % c.record_every == 0:
-            self._record(ref[6], in_insertion=self.phase == "inserting" and ref[6] > 0.0)
+            self._record(ref[6], in_insertion=self.phase == Workphase.INSERTING and ref[6] > 0.0)
 
     def _record(self, depth_ref: float, in_insertion: bool = False) -> None:
         tr = self.sync.t_robot(self.t_s)
@@ -608,7 +611,7 @@ class PunctureRun:
         rec = self._trace
         rec["t_s"].append(self.t_s)
         rec["t_robot_s"].append(tr)
-        rec["phase"].append(self.phase)
+        rec["phase"].append(self.phase.value)
         rec["tip_to_focus_mm"].append(float(1e3 * np.linalg.norm(tip - focus)))
         rec["depth_m"].append(float(self.q[6]))
         rec["depth_ref_m"].append(float(depth_ref))

@@ -47,6 +47,7 @@ import numpy as np
 import pinocchio as pin
 import trimesh
 
+from ppsr_core.control.workphase import Workphase
 from ppsr_core.errors import InvalidInputError
 from ppsr_core.marker import BALL_FRAME_NAMES, BALL_RADIUS_M
 
@@ -93,12 +94,12 @@ _C_LEARNED = (40, 110, 230)
 _C_TRAIL = (250, 200, 0)
 _C_AIM = (200, 200, 200)
 _NEEDLE_COLOURS = {
-    "inserting": (230, 30, 30),
+    Workphase.INSERTING: (230, 30, 30),
     "insertion": (230, 30, 30),
     "puncture": (230, 30, 30),
-    "retracting": (240, 140, 20),
-    "aborted": (240, 140, 20),
-    "fault": (240, 140, 20),
+    Workphase.RETRACTING: (240, 140, 20),
+    Workphase.ABORTED: (240, 140, 20),
+    Workphase.FAULT: (240, 140, 20),
 }
 _C_NEEDLE = (90, 90, 100)
 
@@ -171,7 +172,7 @@ class SceneFrame:
     tip: np.ndarray
     skin_marker: np.ndarray
     focus: np.ndarray
-    workphase: str = "idle"
+    workphase: str = Workphase.IDLE
     errors: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:

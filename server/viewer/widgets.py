@@ -29,14 +29,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ppsr_core.control.workphase import MOVING, STARTABLE, Workphase
 from ppsr_core.errors import InvalidInputError, PPSRError
 from server.session import (
     BREATHING_MODES,
     ITERATIONS_RANGE,
     MAX_SEED,
-    MOVING,
     SPEED_RANGE,
-    STARTABLE,
     SYNCHRONIZERS,
 )
 
@@ -58,9 +57,11 @@ __all__ = [
 
 _log = logging.getLogger(__name__)
 
-#: Workphases in which something moves (``server.session.MOVING``): Abort is enabled.
+#: Workphases in which something moves (``ppsr_core.control.workphase.MOVING``): Abort is
+#: enabled.
 ABORTABLE_WORKPHASES: frozenset[str] = frozenset(w.value for w in MOVING)
-#: Workphases from which a run may start (``server.session.STARTABLE``): Start is enabled.
+#: Workphases from which a run may start (``ppsr_core.control.workphase.STARTABLE``): Start
+#: is enabled.
 STARTABLE_WORKPHASES: frozenset[str] = frozenset(w.value for w in STARTABLE)
 
 #: Folder title -> gains shown in it (every other gain of ``Gains.limits()`` goes to "Other").
@@ -73,17 +74,17 @@ GAIN_GROUPS: tuple[tuple[str, tuple[str, ...]], ...] = (
 )
 
 _WORKPHASE_COLOURS: dict[str, str] = {
-    "idle": "gray",
-    "learning": "blue",
-    "armed": "cyan",
-    "waiting_trigger": "yellow",
-    "inserting": "red",
-    "holding": "grape",
-    "retracting": "orange",
-    "aborted": "orange",
-    "done": "green",
-    "deferred": "yellow",
-    "fault": "red",
+    Workphase.IDLE: "gray",
+    Workphase.LEARNING: "blue",
+    Workphase.ARMED: "cyan",
+    Workphase.WAITING_TRIGGER: "yellow",
+    Workphase.INSERTING: "red",
+    Workphase.HOLDING: "grape",
+    Workphase.RETRACTING: "orange",
+    Workphase.ABORTED: "orange",
+    Workphase.DONE: "green",
+    Workphase.DEFERRED: "yellow",
+    Workphase.FAULT: "red",
 }
 _BADGE_CSS = {
     "gray": "#868e96",
@@ -318,6 +319,11 @@ class SessionControls:
         """Selector label -> value (plan id or ``scenario:<name>``)."""
         return dict(self._label_to_value)
 
+    @property
+    def selected(self) -> str | None:
+        """The selected entry's value (a plan id or ``scenario:<name>``), None if none."""
+        return self._label_to_value.get(self.selector.value)
+
     def select(self, value: str) -> None:
         """Select the entry whose value is ``value`` (a plan id or ``scenario:<name>``).
 
@@ -372,7 +378,7 @@ class StatusPanel:
     def __init__(self, server: viser.ViserServer, *, folder: str = "Status") -> None:
         gui = server.gui
         with gui.add_folder(folder):
-            self.workphase = gui.add_html(self._badge("idle"))
+            self.workphase = gui.add_html(self._badge(Workphase.IDLE))
             self.progress = gui.add_progress_bar(0.0, color="gray")
             self.iteration = gui.add_text("Iteration", "– of –", disabled=True)
             self.tip_to_focus_mm = gui.add_text("Tip → focus [mm]", "–", disabled=True)
@@ -408,7 +414,7 @@ class StatusPanel:
         percent = 100.0 * min(max(k, 0), total) / total if total > 0 else 0.0
         self._set("progress", self.progress, "value", round(percent, 1))
         self._set("progress_colour", self.progress, "color", _WORKPHASE_COLOURS.get(workphase))
-        self._set("animated", self.progress, "animated", workphase == "learning")
+        self._set("animated", self.progress, "animated", workphase == Workphase.LEARNING)
         self._set("iteration", self.iteration, "value", f"{k} of {total}" if total else "– of –")
         self._set(
             "tip_to_focus",
