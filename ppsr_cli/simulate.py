@@ -221,12 +221,16 @@ def _num(value: Any, digits: int) -> str:
 def run(args: argparse.Namespace) -> int:
     """Run ``ppsr simulate``."""
     from ppsr_core.control import Gains, simulate
+    from ppsr_core.control.stability import check_stable
+    from ppsr_core.planning import PlanSpec
 
     if not 1 <= args.iterations <= 1000:
         raise InvalidInputError(f"--iterations must lie in [1, 1000], got {args.iterations}")
     if args.seed < 0:
         raise InvalidInputError("--seed must be >= 0")
     gains = Gains().replace(**parse_gain_overrides(args.gain))
+    # before the plan is built: feedback gains unstable at the scenario's rate are one line
+    check_stable(gains, PlanSpec.scenario(args.scenario).control_rate_hz)
     breathing, trace = resolve_breathing(args)
     options: dict[str, Any] = {"breathing_trace": trace, "synchronizer": args.synchronizer}
     progress = _progress(args)

@@ -32,6 +32,7 @@ from ppsr_core.errors import InvalidInputError
 from server.store import SYSTEM_ACTOR, NotFoundError, PlanRecord, Store
 
 if TYPE_CHECKING:  # pragma: no cover
+    from ppsr_core.control.gains import Gains
     from ppsr_core.planning import Plan, PlanSpec
 
 logger = logging.getLogger("ppsr.server")
@@ -178,6 +179,14 @@ def spec_from_source(source: Mapping[str, Any]) -> PlanSpec:
     if "breathing" in overrides:
         changes.update(_scenario_breathing(spec, overrides["breathing"]))
     return spec.replace(**changes) if changes else spec
+
+
+def check_gains_for_source(gains: Gains, source: Mapping[str, Any]) -> Gains:
+    """Refuse feedback gains that are unstable at the control rate of a stored plan source
+    (``UnstableGainsError``, 422, naming the gain, the rate and the limit)."""
+    from ppsr_core.control.stability import check_stable
+
+    return check_stable(gains, spec_from_source(source).control_rate_hz)
 
 
 def check_plan_size(spec: PlanSpec) -> None:

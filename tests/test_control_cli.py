@@ -166,3 +166,20 @@ def test_simulate_table_shows_the_puncture_outcome(capsys) -> None:
     assert code == 0
     assert "outcome" in out and "wait [s]" in out and "M2 axis error max [mm]" in out
     assert "adaptive synchronizer" in out
+
+
+def test_simulate_refuses_gains_unstable_at_the_scenario_rate(monkeypatch, capsys) -> None:
+    # every in-range gain set is stable at the scenarios' 1 kHz: a 100 Hz paper scenario
+    # stands in for a slow plan, and the top-of-range arm damping is refused in one line
+    from ppsr_core.planning import PlanSpec
+
+    paper = PlanSpec.scenario
+    monkeypatch.setattr(
+        PlanSpec,
+        "scenario",
+        classmethod(lambda cls, name, **kw: paper(name, **{"control_rate_hz": 100.0, **kw})),
+    )
+    code = main(["simulate", "--iterations", "1", "--quiet", "--gain", "arm_kd=400"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "arm_kd" in err and "100 Hz" in err and "limit there is" in err

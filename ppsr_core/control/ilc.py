@@ -42,6 +42,7 @@ from ppsr_core._arrays import readonly_copy as _ro
 from ppsr_core.control.gains import Gains
 from ppsr_core.control.kinematics import BatchFrameFK
 from ppsr_core.control.plant import Plant, PlantConfig
+from ppsr_core.control.stability import check_stable
 from ppsr_core.errors import CancelledError, DivergenceError, InvalidInputError
 
 #: Steps between two checks of the cancel event and of the state (finite, within limits).
@@ -409,7 +410,8 @@ def learn(
         The LearningResult.
 
     Raises:
-        InvalidInputError: Bad plan, gains or options.
+        InvalidInputError: Bad plan, gains or options; ``UnstableGainsError`` for feedback
+            gains whose discrete loop is unstable at the plan's rate (``control.stability``).
         DivergenceError: ``details["history"]`` (records so far), ``details["reason"]``.
         CancelledError: ``details["history"]``, ``details["iteration"]``.
     """
@@ -436,6 +438,13 @@ def learn(
         the_plant = Plant(robot, plant, dt_s=dt)
     guard = guard or DivergenceGuard()
     provider = gains_provider or (lambda: gains if gains is not None else Gains())
+    # unstable feedback at this rate would only end in a runaway: refuse before the first step
+    check_stable(
+        provider(),
+        1.0 / dt,
+        robot=robot,
+        carriage_viscous_n_s_m=the_plant.config.viscous_friction[6],
+    )
 
     u = np.zeros((n, 7)) if u_init is None else np.array(u_init, dtype=float)
     if u.shape != (n, 7) or not np.all(np.isfinite(u)):

@@ -22,6 +22,7 @@ from ppsr_core.control.gains import Gains
 from ppsr_core.control.ilc import IterationRecord, LearningResult, learn
 from ppsr_core.control.plant import Plant, PlantConfig
 from ppsr_core.control.puncture import SYNCHRONIZERS, PunctureConfig, PunctureResult, PunctureRun
+from ppsr_core.control.stability import check_stable
 from ppsr_core.control.synchronizer import SyncConfig
 from ppsr_core.errors import InvalidInputError
 
@@ -197,6 +198,20 @@ def simulate(
     plan = _as_plan(spec_or_plan, robot)
     physiology = patient_physiology(plan, breathing, seed, breathing_trace)
     gains = gains or Gains()
+    sync_cfg = sync or SyncConfig()
+    # the feedback gains at the rate(s) they will run at: learning at the plan's, the
+    # puncture at the synchronizer's when it sets its own (refused here, before any work)
+    rates = {1.0 / plan.dt_s}
+    if sync_cfg.control_rate_hz is not None:
+        rates.add(float(sync_cfg.control_rate_hz))
+    viscous = plant or (learned.plant_config if learned is not None else PlantConfig())
+    for rate in sorted(rates):
+        check_stable(
+            learned.gains if learned is not None else gains,
+            rate,
+            robot=robot,
+            carriage_viscous_n_s_m=viscous.viscous_friction[6],
+        )
     if learned is None:
         the_plant = Plant(robot, plant, plan.dt_s)
         learned = learn(
@@ -215,7 +230,6 @@ def simulate(
         from ppsr_core.physiology.sensor import LaserSensor
 
         sensor = LaserSensor(seed=seed)
-    sync_cfg = sync or SyncConfig()
     if (
         sync_cfg.control_rate_hz is not None
         and abs(1.0 / sync_cfg.control_rate_hz - plan.dt_s) > 1e-12

@@ -36,6 +36,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ppsr_core.control.gains import Gains
+from ppsr_core.control.stability import check_stable
+from ppsr_core.control.workphase import Workphase
 from ppsr_core.errors import InvalidInputError, PPSRError
 from server.traces import load_trace_file, shipped_traces
 
@@ -60,8 +62,10 @@ _log = logging.getLogger(__name__)
 
 #: Selector values naming a built-in scenario start with this (``"scenario:paper"``).
 SCENARIO_PREFIX = "scenario:"
-_INSERTION = frozenset({"inserting", "holding"})
-_BEFORE_INSERTION = frozenset({"idle", "learning", "armed", "waiting_trigger"})
+_INSERTION = frozenset({Workphase.INSERTING, Workphase.HOLDING})
+_BEFORE_INSERTION = frozenset(
+    {Workphase.IDLE, Workphase.LEARNING, Workphase.ARMED, Workphase.WAITING_TRIGGER}
+)
 _PLAN_LIST_LIMIT = 30
 _MIN_RATE_HZ, _MAX_RATE_HZ = 1.0, 120.0
 
@@ -342,22 +346,24 @@ class Dashboard:
                 "Insertion triggered",
                 f"breathing wave peak detected: inserting at t = {float(state.t_s):.2f} s",
             )
-        elif now == "done":
+        elif now == Workphase.DONE:
             distance = errors.get("tip_to_focus_final_mm", errors.get("tip_to_focus_mm"))
             tail = "" if distance is None else f": tip {float(distance):.2f} mm from the focus"
             self._once("done", "Puncture done", f"needle inserted and held{tail}")
-        elif now == "deferred":
+        elif now == Workphase.DEFERRED:
             self._once(
                 "deferred",
                 "Puncture deferred",
                 reason or "no safe moment to insert in the time allowed; the needle never moved",
             )
-        elif now == "retracting" and reason.startswith("aborted"):
+        elif now == Workphase.RETRACTING and reason.startswith("aborted"):
             self._once("abort", "Aborted", f"needle retracting to zero depth ({reason})")
-        elif now == "aborted":
+        elif now == Workphase.ABORTED:
             self._once("abort", "Aborted", reason or "the run was aborted")
-        elif now in ("retracting", "fault"):
-            what = "retracting before the fault stop" if now == "retracting" else "run stopped"
+        elif now in (Workphase.RETRACTING, Workphase.FAULT):
+            what = (
+                "retracting before the fault stop" if now == Workphase.RETRACTING else "run stopped"
+            )
             self._once("fault", "Fault", f"{what}: {reason or state.message or 'fault'}")
 
     def _once(self, kind: str, title: str, body: str) -> None:
@@ -447,4 +453,19 @@ class Dashboard:
         return "abort sent"
 
     def _update_gains(self, patch: dict[str, Any], event: Any) -> Mapping[str, Any]:
+        self._check_stable(patch)
         return self._session.update_gains(patch, self.actor(event))
+
+    def _check_stable(self, patch: Mapping[str, Any]) -> None:
+        """Refuse (``UnstableGainsError``, shown by the gains panel) a patch whose feedback
+        gains would be unstable at the control rate of the run's plan, or of the plan
+        selected for the next run. Without a stored plan there is no rate to check here."""
+        state = self._session.state
+        plan_id = state.plan_id or self.controls.selected
+        if not plan_id or str(plan_id).startswith(SCENARIO_PREFIX):
+            return
+        try:
+            _, spec = self._plans.get(str(plan_id))
+        except (KeyError, PPSRError):
+            return  # an unknown plan is the session's to refuse
+        check_stable(Gains.from_dict(state.gains or {}).replace(**patch), spec.control_rate_hz)

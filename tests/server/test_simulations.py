@@ -264,6 +264,30 @@ def test_bad_gains_are_422_with_the_domain_error(c, app, plan_id, gains, field) 
     assert c.get(f"{API}/simulations", headers=AUTH).json()["total"] == before  # nothing queued
 
 
+def test_gains_unstable_at_the_plans_rate_are_422_naming_the_limit(c: TestClient) -> None:
+    r = c.post(
+        f"{API}/plans",
+        json={"scenario": "paper", "cycles": 2, "control_rate_hz": 100.0},
+        headers=AUTH,
+    )
+    assert r.status_code == 201, r.text
+    slow = r.json()["id"]
+    before = c.get(f"{API}/simulations", headers=AUTH).json()["total"]
+    top = {"arm_kp": 1.0e4, "arm_kd": 400.0, "actuator_kp": 1.0e5, "actuator_kd": 200.0}
+    r = c.post(f"{API}/plans/{slow}/simulations", json={"gains": top}, headers=AUTH)
+    assert r.status_code == 422, r.text
+    detail = r.json()["detail"]
+    assert detail["code"] == "unstable_gains"
+    d = detail["details"]
+    assert d["field"] == "arm_kd" and d["control_rate_hz"] == 100.0 and 0 < d["limit"] < 400.0
+    assert "arm_kd" in detail["message"] and "100 Hz" in detail["message"]
+    assert f"{d['limit']:.4g}" in detail["message"]
+    # the plan's own defaults are unstable at 100 Hz too (the carriage's 55 N s/m)
+    r = c.post(f"{API}/plans/{slow}/simulations", json={}, headers=AUTH)
+    assert r.status_code == 422 and r.json()["detail"]["details"]["field"] == "actuator_kd"
+    assert c.get(f"{API}/simulations", headers=AUTH).json()["total"] == before  # nothing queued
+
+
 def test_non_finite_gain_is_422(c: TestClient, plan_id: str) -> None:
     for text in ('{"gains": {"arm_kp": NaN}}', '{"gains": {"arm_kp": [1e400, 1, 1, 1, 1, 1]}}'):
         r = c.post(

@@ -569,6 +569,24 @@ def test_invalid_gain_is_rejected_shown_and_reverted(stack):
     assert all(e.actor == "viewer:alice" for e in entries)
 
 
+def test_gains_unstable_at_the_plans_rate_are_refused_naming_the_limit(stack):
+    alice = stack.browser("alice")
+    stack.dashboard.controls.select(stack.fast_plan_id)  # the 250 Hz plan
+    g = stack.dashboard.gains
+    type_into(g.inputs["actuator_kd"][0], 200.0, alice)  # in range, unstable at 250 Hz
+    click(g.apply, alice)
+    assert "refused" in g.status.content
+    assert "actuator_kd" in g.status.content and "250 Hz" in g.status.content
+    assert "the limit there is 100.2 N s/m" in g.status.content
+    assert g.inputs["actuator_kd"][0].value == 55.0 and g.pending == ()
+    assert stack.session.state.gains["actuator_kd"] == 55.0
+    # the same gain is stable at the 1 kHz plan's rate
+    stack.dashboard.controls.select(stack.plan_id)
+    type_into(g.inputs["actuator_kd"][0], 200.0, alice)
+    click(g.apply, alice)
+    assert stack.session.state.gains["actuator_kd"] == 200.0
+
+
 def test_gains_changed_over_rest_show_in_every_browser(stack):
     alice, bob = stack.browser("alice"), stack.browser("bob")
     g = stack.dashboard.gains

@@ -8,6 +8,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Depends, Path, Query, Request, Response, status
 
 from server.api.deps import ActorDep, StoreDep, get_actor
+from server.plans import check_gains_for_source
 from server.schemas import (
     AUTH_RESPONSES,
     CONFLICT_RESPONSES,
@@ -70,15 +71,18 @@ def create_simulation(
     """Queue a simulation of the plan; poll ``GET /simulations/{id}`` for progress and result.
 
     422 ``invalid_input`` for unknown gain names or out-of-range gains (``details.unknown``,
-    ``details.known``) and for a breathing trace the core refuses (``details.field`` =
+    ``details.known``), ``unstable_gains`` for feedback gains whose discrete loop is unstable at
+    the plan's control rate (``details.field``, ``details.limit``, ``details.control_rate_hz``),
+    ``invalid_input`` for a breathing trace the core refuses (``details.field`` =
     ``breathing_trace``); 404 for an unknown plan; 409 while the server shuts down. The stored
     ``request`` keeps a summary of the trace, not its samples.
     """
     from ppsr_core.control.gains import Gains
 
-    Gains().replace(**(body.gains or {}))  # validated here, so a bad gain never queues a run
+    gains = Gains().replace(**(body.gains or {}))  # validated here: a bad gain never queues a run
     body.trace()  # and a trace the core refuses never queues one either
-    store.get_plan(plan_id)  # 404 before anything is stored
+    plan = store.get_plan(plan_id)  # 404 before anything is stored
+    check_gains_for_source(gains, plan.spec)  # nor gains unstable at the plan's control rate
     request, inputs = stored_request(body)
     record = store.create_simulation(
         plan_id=plan_id,
