@@ -11,7 +11,7 @@ checked against the IK: the guide residual at every midpoint between knots and d
 solves at seeded random instants; if the error exceeds ``MAX_INTERPOLATION_ERROR_RAD`` the grid
 is refined (doubled) up to the control rate.
 
-Actuator channel: the carriage position p_d(t) = sigma(tau) (standoff + D(t)) per timing.md
+Actuator channel: the carriage position p_d(t) = sigma(tau) (standoff + D(t)) per ``docs/timing.md``
 (see ``planning.profile``), with exact derivatives from the analytic physiology.
 
 The needle tip tip_d(t) comes from forward kinematics of q_d and equals
@@ -155,7 +155,7 @@ class Plan:
         return spline(t), spline(t, 1), spline(t, 2)
 
     def with_hold(self, hold_cycles: int = 2, robot: Any = None) -> Plan:
-        """The same plan followed by ``hold_cycles`` periods of "hold" (timing.md).
+        """The same plan followed by ``hold_cycles`` periods of "hold" (``docs/timing.md``).
 
         The insertion keeps its timing (same T', same end), after which the carriage tracks
         standoff + D(t) so the tip stays on the moving focus while the arm keeps tracking M2.

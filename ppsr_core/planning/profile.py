@@ -1,4 +1,4 @@
-"""The needle-insertion profile: when and how fast the carriage advances (timing.md).
+"""The needle-insertion profile: when and how fast the carriage advances (``docs/timing.md``).
 
 The carriage position on the planning clock is
 

@@ -1,6 +1,6 @@
 """PlanSpec: everything a two-scan puncture plan is built from, validated on construction.
 
-Timing (see ``/work/briefs/timing.md`` and the README): the plan covers the planning clock
+Timing (see ``docs/timing.md`` and the README): the plan covers the planning clock
 ``t_plan`` in [0, n T], n = ``cycles`` even and >= ``min_cycles`` (default 2: the paper's text
 says n > 2, but its 8 s learning horizon needs n = 2). ``t_plan = 0`` is the trigger, the
 laser's wave peak = END OF INHALATION, so physiology is sampled at
