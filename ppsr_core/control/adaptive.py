@@ -46,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from ppsr_core.control.synchronizer import CubicPath, SyncConfig, _blend, needle_tip
+from ppsr_core.control.synchronizer import CubicPath, SyncConfig, _blend
 from ppsr_core.errors import InvalidInputError, UnreachableError
 from ppsr_core.physiology import _checks
 from ppsr_core.planning.profile import InsertionRamp
@@ -759,12 +759,6 @@ class AdaptiveSynchronizer:
         v[6] = sig_d * reach + sig * reach_dot
         a[6] = sig_dd * reach + 2.0 * sig_d * reach_dot
         return q, v, a, u
-
-    def planned_tip(self, robot: Any, s: float) -> np.ndarray:
-        """The planned tip at breathing state s with the needle fully in [m]."""
-        pa = self.paths.at(s)[0]
-        q = np.concatenate([pa[:6], [self.standoff_m + pa[6]]])
-        return needle_tip(robot, q)
 
     def status(self) -> dict[str, Any]:
         """JSON-ready sub-state figures."""

@@ -52,6 +52,12 @@ SYNCHRONIZERS: tuple[str, ...] = ("adaptive", "fixed")
 #: once, like a non-finite state): no end stop lets a joint get there.
 RUNAWAY_MARGIN_RAD = 1.0
 RUNAWAY_MARGIN_M = 0.05
+#: The needle counts as out of tissue (no retraction needed; a retraction ends) within this of
+#: zero depth [m].
+ZERO_DEPTH_M = 5e-4
+#: Carriage limit margin per radian of ``PunctureConfig.joint_limit_margin_rad`` [m/rad]: the
+#: default 0.05 rad allows 0.5 mm past the stroke ends.
+CARRIAGE_MARGIN_M_PER_RAD = 1e-2
 #: Workphases in which the needle is being inserted or held in tissue.
 _INSERTION = frozenset({Workphase.INSERTING, Workphase.HOLDING})
 #: Workphases in which the laser is watched (the needle may be in tissue).
@@ -71,8 +77,8 @@ class PunctureConfig:
         max_noise_std_mm: Signal-quality limit: noise estimate [mm].
         quality_window_s: Window of the signal-quality monitor [s].
         speed_limit_scale: Reference speed limit as a fraction of the URDF velocity limits.
-        joint_limit_margin_rad: Fault when a joint passes its limit by more [rad] (carriage: a
-            thousandth of it in metres).
+        joint_limit_margin_rad: Fault when a joint passes its limit by more [rad] (carriage:
+            ``CARRIAGE_MARGIN_M_PER_RAD`` times it, a hundredth, in metres).
         record_every: Record the trace every this many steps.
         sensor_chunk_s: The laser is sampled ahead in chunks of this length [s].
     """
@@ -294,7 +300,7 @@ class PunctureRun:
         vel = np.asarray(robot.velocity_limit, dtype=float) * self.config.speed_limit_scale
         self._vmax = vel
         m = self.config.joint_limit_margin_rad
-        margin = np.array([m] * 6 + [m * 1e-3 * 10])
+        margin = np.array([m] * 6 + [m * CARRIAGE_MARGIN_M_PER_RAD])
         self._lo = np.asarray(robot.lower, dtype=float) - margin
         self._hi = np.asarray(robot.upper, dtype=float) + margin
         # never past the planned depth (standoff + the largest skin-to-focus distance of the
@@ -481,7 +487,7 @@ class PunctureRun:
     def _fault(self, reason: str) -> None:
         """Fault: retract first if the needle is out, else stop at once."""
         self.fault_reason = reason
-        if self.q[6] > 5e-4 or self.phase in _INSERTION:
+        if self.q[6] > ZERO_DEPTH_M or self.phase in _INSERTION:
             self._start_retract("fault")
         else:
             self._enter(Workphase.FAULT)
@@ -501,7 +507,7 @@ class PunctureRun:
             req, self._abort_requested = self._abort_requested, None
         if req is not None and self.phase != Workphase.RETRACTING:
             self.fault_reason = f"abort: {req}"
-            if self.q[6] > 5e-4 or self.phase in _INSERTION:
+            if self.q[6] > ZERO_DEPTH_M or self.phase in _INSERTION:
                 self._start_retract("aborted")
             else:
                 self._enter(Workphase.ABORTED)
@@ -558,7 +564,7 @@ class PunctureRun:
             ref[6] = self._retract_ref
             vref[6] = -c.retract_speed_m_s if self._retract_ref > 0.0 else 0.0
             aref[6] = 0.0
-            if self._retract_ref == 0.0 and abs(self.q[6]) < 5e-4:
+            if self._retract_ref == 0.0 and abs(self.q[6]) < ZERO_DEPTH_M:
                 self._enter(Workphase(self._final_reason or "aborted"))
                 return
         # 4. safety on the references: no advance before trigger + T', depth within the

@@ -1,4 +1,4 @@
-"""The synchronizer of both channels (paper section 7, Fig. 13), per timing.md.
+"""The synchronizer of both channels (paper section 7, Fig. 13), per ``docs/timing.md``.
 
 ``P_NT = D'' z^-k C_A A + P'' C_R R``: the needle tip is the arm's guide pose (from the learned
 arm path P'') composed with the actuator depth (the learned depth D'' delayed by z^-k) along
@@ -160,7 +160,7 @@ class DelayLine:
 
 @dataclass(frozen=True)
 class SyncConfig:
-    """Timing rules of the synchronizer (paper section 7, timing.md), configurable.
+    """Timing rules of the synchronizer (paper section 7, ``docs/timing.md``), configurable.
 
     Attributes:
         delay_s: T', the delay module (None: the plan's trigger delay, T/2 by default) [s].
@@ -261,7 +261,6 @@ class Synchronizer:
         self._u_start = u[0].copy()
         self._u_end = u[-1].copy()
         self.standoff_m = float(spec.standoff_m)
-        self.max_depth_m = float(np.max(q[:, 6]))
         self._physiology = spec.physiology()
         self._t_phys_offset = float(spec.t_phys_offset_s)
         self.q_hold = self.PU.at(0.0)[0][:6].copy()
@@ -425,11 +424,6 @@ class Synchronizer:
             "breathing_fraction": None,
             "period_estimate_s": self.period_s,
         }
-
-    def planned_tip(self, robot: Any, t_robot: float) -> np.ndarray:
-        """P_NT from the fitted paths at a planning-clock instant: guide(P'') + D'' axis."""
-        q = np.concatenate([self.PU.at(t_robot)[0][:6], [self.D.at(t_robot)[0][0]]])
-        return needle_tip(robot, q)
 
 
 def _blend(

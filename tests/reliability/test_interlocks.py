@@ -45,7 +45,7 @@ import pytest
 from ppsr_core.control.gains import Gains
 from ppsr_core.control.ilc import learn
 from ppsr_core.control.plant import Plant
-from ppsr_core.control.puncture import PunctureConfig, PunctureRun
+from ppsr_core.control.puncture import ZERO_DEPTH_M, PunctureConfig, PunctureRun
 from ppsr_core.control.simulation import patient_physiology
 from ppsr_core.control.synchronizer import SyncConfig
 from ppsr_core.physiology import BreathingModel
@@ -55,8 +55,6 @@ from ppsr_core.robot import PPSRRobot, default_robot
 
 pytestmark = pytest.mark.timeout(120)
 
-#: PunctureRun's "needle at zero depth" threshold [m].
-ZERO_DEPTH_M = 5e-4
 #: Servo wiggle of the carriage around its reference [m].
 SERVO_M = 2e-4
 #: Safety options of these tests: short hold, fast (but speed-limited) retraction.

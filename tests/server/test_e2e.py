@@ -26,6 +26,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 from websockets.sync.client import connect
 
+from ppsr_core.control.puncture import ZERO_DEPTH_M
 from ppsr_core.marker import MARKER_BALLS_M
 from ppsr_core.planning.scenarios import clinical_points
 
@@ -37,7 +38,6 @@ PPSR = (
     else [sys.executable, "-c", "import sys; from ppsr_cli import main; sys.exit(main())"]
 )
 TOKEN = "e2e-supervision-token-0123456789"
-ZERO_DEPTH_M = 5e-4
 
 pytestmark = pytest.mark.timeout(120)
 
