@@ -27,6 +27,7 @@ run: venv
 
 test: venv
 	$(BIN)/ruff check .
+	$(BIN)/python -m mypy
 	$(BIN)/python -m pytest -q
 
 bench: $(BENCH_STAMP)
@@ -35,6 +36,7 @@ bench: $(BENCH_STAMP)
 lint: venv
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/python -m mypy
 
 format: venv
 	$(BIN)/ruff format .

@@ -26,7 +26,7 @@ EXTRA_ROWS = 11
 WIDTH = 28
 
 
-def _jit(fn):  # type: ignore[no-untyped-def]
+def _jit(fn):
     """njit with the on-disk cache, or without it where no cache folder is writable."""
     try:
         return njit(cache=True, nogil=True)(fn)

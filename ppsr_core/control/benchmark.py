@@ -210,8 +210,12 @@ def speed_benchmark(
     plant = Plant(robot, PlantConfig(), plan.dt_s)
     n_steps = (plan.n_samples - 1) * BENCH_ITERATIONS
     learn(plan, gains, 1, robot=robot, plant=plant)  # warm-up (allocations, caches)
-    ilc_times, bare_times, iter_times, bare_passes = [], [], [], []
-    ilc_cpu, bare_cpu = [], []
+    ilc_times: list[float] = []
+    bare_times: list[float] = []
+    iter_times: list[float] = []
+    bare_passes: list[Any] = []
+    ilc_cpu: list[float] = []
+    bare_cpu: list[float] = []
     final = None
     for _ in range(int(repeats)):
         c0 = time.process_time()

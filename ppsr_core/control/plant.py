@@ -95,10 +95,10 @@ class PlantConfig:
         return cls(
             mass_error_pct=0.0,
             inertia_error_pct=0.0,
-            viscous_friction=0.0,
-            coulomb_friction=0.0,
+            viscous_friction=(0.0,) * N_JOINTS,
+            coulomb_friction=(0.0,) * N_JOINTS,
             disturbance_gravity_fraction=0.0,
-            disturbance_amplitude=0.0,
+            disturbance_amplitude=(0.0,) * N_JOINTS,
         )
 
     def to_dict(self) -> dict[str, Any]:

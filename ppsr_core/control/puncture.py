@@ -32,7 +32,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pinocchio as pin
@@ -44,6 +44,10 @@ from ppsr_core.control.plant import Plant, PlantConfig
 from ppsr_core.control.synchronizer import SyncConfig, Synchronizer
 from ppsr_core.control.workphase import FINAL, Workphase, check_transition
 from ppsr_core.errors import InvalidInputError
+from ppsr_core.protocols import PhysiologyLike, PlanLike, RobotLike, SensorLike
+
+if TYPE_CHECKING:
+    from ppsr_core.control.ilc import LearningResult
 
 #: The synchronizers a run can use: ``adaptive`` (respiration-adaptive, the default) and
 #: ``fixed`` (the paper's fixed timer, the baseline).
@@ -196,13 +200,13 @@ class PunctureRun:
 
     def __init__(
         self,
-        plan: Any,
-        learned: Any = None,
+        plan: PlanLike,
+        learned: LearningResult | None = None,
         *,
-        robot: Any = None,
+        robot: RobotLike | None = None,
         plant: Plant | PlantConfig | None = None,
-        physiology: Any = None,
-        sensor: Any = None,
+        physiology: PhysiologyLike | None = None,
+        sensor: SensorLike | None = None,
         gains: Gains | Callable[[], Gains] | None = None,
         sync: SyncConfig | None = None,
         config: PunctureConfig | None = None,
@@ -217,8 +221,8 @@ class PunctureRun:
             from ppsr_core.robot import default_robot
 
             robot = default_robot()
-        self.robot = robot
-        self.plan = plan
+        self.robot: RobotLike = robot
+        self.plan: PlanLike = plan
         self.config = config or PunctureConfig()
         if synchronizer not in SYNCHRONIZERS:
             raise InvalidInputError(
@@ -226,7 +230,7 @@ class PunctureRun:
                 field="synchronizer",
             )
         self.synchronizer = synchronizer
-        self.sensor = sensor if sensor is not None else LaserSensor()
+        self.sensor: SensorLike = sensor if sensor is not None else LaserSensor()
         plant_cfg = learned.plant_config if learned is not None else None
         self.sync: Synchronizer | AdaptiveSynchronizer
         if synchronizer == "adaptive":
@@ -253,7 +257,9 @@ class PunctureRun:
         self.controller = DualChannelController(self.plant.ctrl_model)
         fixed = gains if isinstance(gains, Gains) else Gains()
         self._gains: Callable[[], Gains] = gains if callable(gains) else (lambda: fixed)
-        self.physiology = physiology if physiology is not None else plan.spec.physiology()
+        self.physiology: PhysiologyLike = (
+            physiology if physiology is not None else plan.spec.physiology()
+        )
         travel = float(
             np.linalg.norm(
                 np.asarray(plan.spec.points.skin_marker_inhalation)
@@ -290,7 +296,7 @@ class PunctureRun:
         self._sensor_buf: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._sensor_i = 0
         self._sensor_until = 0.0
-        self._last_quality = None
+        self._last_quality: Any = None
         # one dropout the user tolerates must not fail the window's valid-fraction check
         window = self.config.quality_window_s
         self._min_valid_fraction = min(

@@ -33,7 +33,7 @@ import threading
 import time
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 from ppsr_core.control.gains import Gains
 from ppsr_core.control.stability import check_stable
@@ -54,9 +54,44 @@ from .widgets import (
 )
 
 if TYPE_CHECKING:
+    from ppsr_core.protocols import RobotLike
+    from server.plans import PlanProvider
+
     from .runtime import ViewerRuntime
 
-__all__ = ["SCENARIO_PREFIX", "Dashboard", "DashboardStats"]
+
+class SessionLike(Protocol):
+    """What the dashboard needs from the supervision session (``SupervisionSession``)."""
+
+    @property
+    def state(self) -> Any:
+        """The latest immutable snapshot (``seq``, ``workphase``, ``plan_id``, ``gains``, ...)."""
+
+    def start(
+        self,
+        plan_id: str,
+        actor: str,
+        *,
+        iterations: int = ...,
+        speed: float = ...,
+        breathing: str | None = ...,
+        seed: int = ...,
+        synchronizer: str = ...,
+        breathing_trace: Any = ...,
+    ) -> Mapping[str, Any]:
+        """Start a run (``POST /supervision/start``)."""
+        ...
+
+    def abort(self, actor: str) -> Mapping[str, Any]:
+        """Abort the run (``POST /supervision/abort``)."""
+        ...
+
+    def update_gains(self, patch: Mapping[str, Any], actor: str) -> Mapping[str, Any]:
+        """Change gains (``PATCH /supervision/gains``)."""
+        ...
+
+
+__all__ = ["SCENARIO_PREFIX", "Dashboard", "DashboardStats", "SessionLike"]
 
 _log = logging.getLogger(__name__)
 
@@ -108,9 +143,9 @@ class Dashboard:
     def __init__(
         self,
         runtime: ViewerRuntime,
-        session: Any,
-        robot: Any,
-        plans: Any,
+        session: SessionLike,
+        robot: RobotLike,
+        plans: PlanProvider,
         *,
         scenarios: tuple[str, ...] = ("paper", "clinical"),
         rate_hz: float = 30.0,

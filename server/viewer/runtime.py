@@ -206,7 +206,7 @@ class ViewerRuntime:
             kwargs["show_share_button"] = False
             configure_theme(**kwargs)
 
-        server.gui.configure_theme = configure_theme_without_share  # type: ignore[method-assign]
+        server.gui.configure_theme = configure_theme_without_share
         server.gui.configure_theme(show_logo=False)
 
         def refuse_share_url(verbose: bool = True) -> None:
@@ -217,8 +217,8 @@ class ViewerRuntime:
 
         # ViserServer dispatches ShareUrlRequest to `self.request_share_url`, looked up on the
         # instance at call time: shadowing it means the tunnel code is never reached.
-        server.request_share_url = refuse_share_url  # type: ignore[method-assign]
-        server.disconnect_share_url = lambda: None  # type: ignore[method-assign]
+        server.request_share_url = refuse_share_url
+        server.disconnect_share_url = lambda: None
 
         key = self._key.encode()
 

@@ -115,7 +115,8 @@ def ball_node_name(k: int) -> str:
 
 
 class _HasModel(Protocol):
-    model: pin.Model
+    @property
+    def model(self) -> pin.Model: ...
 
 
 def _vec(name: str, value: Any, n: int) -> np.ndarray:
@@ -238,7 +239,7 @@ def _read_visuals(urdf: Path) -> list[_Visual]:
                 path = (urdf.parent / filename).resolve()
                 scale = tuple(float(v) for v in geom.get("scale", "1 1 1").split())
                 kind = "glb" if path.suffix.lower() == ".glb" else "mesh"
-                visuals.append(_Visual(name, T, kind, path, scale, ()))  # type: ignore[arg-type]
+                visuals.append(_Visual(name, T, kind, path, scale, ()))
             elif geom.tag == "box":
                 size = tuple(float(v) for v in geom.get("size", "0 0 0").split())
                 visuals.append(_Visual(name, T, "box", None, (1.0, 1.0, 1.0), size))

@@ -175,7 +175,7 @@ class SessionControls:
         *,
         on_start: Callable[[StartRequest, Any], str],
         on_abort: Callable[[Any], str],
-        on_select: Callable[[str], None] | None = None,
+        on_select: Callable[[str], object] | None = None,
         traces: Iterable[Path] = (),
         folder: str = "Session",
     ) -> None:

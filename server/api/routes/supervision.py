@@ -172,7 +172,7 @@ def get_gains(session: SessionDep) -> dict[str, Any]:
     response_model=GainsUpdatePublic,
     responses={**AUTH_RESPONSES, **UNPROCESSABLE_RESPONSES},
 )
-def patch_gains(body: GainsPatch, session: SessionDep, actor: ActorDep) -> dict[str, Any]:  # type: ignore[valid-type]
+def patch_gains(body: GainsPatch, session: SessionDep, actor: ActorDep) -> dict[str, Any]:
     """Change some gains. Unknown names or out-of-range values: 422. The answer says which
     apply live (feedback gains) and which from the next iteration (learning gains)."""
     patch = body.model_dump(exclude_none=True)
