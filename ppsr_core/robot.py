@@ -41,6 +41,7 @@ import pinocchio as pin
 from scipy.linalg.lapack import dposv as _dposv
 from scipy.linalg.lapack import dsyevd as _dsyevd
 
+from ppsr_core import validation
 from ppsr_core._arrays import readonly_copy as _readonly
 from ppsr_core.errors import InvalidInputError, UnreachableError
 from ppsr_core.marker import BALL_FRAME_NAMES
@@ -83,17 +84,7 @@ Q_HOME.setflags(write=False)
 
 def _as_vector(x: object, n: int, name: str) -> np.ndarray:
     """``x`` as a finite float64 vector of length ``n`` (a fresh array), else InvalidInputError."""
-    try:
-        a = np.asarray(x, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise InvalidInputError(f"{name} must be numeric, got {type(x).__name__}") from exc
-    if a.shape != (n,):
-        raise InvalidInputError(
-            f"{name} must have shape ({n},), got {a.shape}", name=name, shape=list(a.shape)
-        )
-    if not np.all(np.isfinite(a)):
-        raise InvalidInputError(f"{name} contains a non-finite value", name=name)
-    return a
+    return validation.vector(name, x, n, read_only=False)
 
 
 class PPSRRobot:

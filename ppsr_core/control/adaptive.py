@@ -46,9 +46,9 @@ from typing import Any
 
 import numpy as np
 
+from ppsr_core import validation
 from ppsr_core.control.synchronizer import CubicPath, SyncConfig, _blend
 from ppsr_core.errors import InvalidInputError, UnreachableError
-from ppsr_core.physiology import _checks
 from ppsr_core.planning.profile import InsertionRamp
 
 #: Sub-states of the adaptive synchronizer, in the order a run goes through them.
@@ -120,9 +120,9 @@ class AdaptiveConfig:
         set_(
             self,
             "calibration_breaths",
-            _checks.integer("calibration_breaths", self.calibration_breaths, ge=2, le=20),
+            validation.integer("calibration_breaths", self.calibration_breaths, ge=2, le=20),
         )
-        set_(self, "history", _checks.integer("history", self.history, ge=2, le=100))
+        set_(self, "history", validation.integer("history", self.history, ge=2, le=100))
         for name, lo, hi in (
             ("fit_window_s", 0.03, 2.0),
             ("lead_s", 0.0, 0.5),
@@ -141,7 +141,7 @@ class AdaptiveConfig:
             ("settle_s", 0.0, 5.0),
             ("s_step", 1e-3, 0.5),
         ):
-            set_(self, name, _checks.real(name, getattr(self, name), ge=lo, le=hi))
+            set_(self, name, validation.real(name, getattr(self, name), ge=lo, le=hi))
         if self.pause_fraction <= self.gate_fraction:
             raise InvalidInputError(
                 "pause_fraction must exceed gate_fraction",
@@ -189,16 +189,16 @@ class BreathingStateEstimator:
         max_gap_s: float = 0.5,
         max_horizon_s: float = 0.25,
     ) -> None:
-        self.latency_s = _checks.real("sensor_latency_s", sensor_latency_s, ge=0.0)
-        self.fit_window_s = _checks.real("fit_window_s", fit_window_s, gt=0.0)
+        self.latency_s = validation.real("sensor_latency_s", sensor_latency_s, ge=0.0)
+        self.fit_window_s = validation.real("fit_window_s", fit_window_s, gt=0.0)
         self.cardiac_period_s = (
             None
             if cardiac_period_s is None
-            else _checks.real("cardiac_period_s", cardiac_period_s, gt=0.0, le=5.0)
+            else validation.real("cardiac_period_s", cardiac_period_s, gt=0.0, le=5.0)
         )
-        self.harmonics = _checks.integer("harmonics", harmonics, ge=1, le=5)
-        self.max_gap_s = _checks.real("max_gap_s", max_gap_s, gt=0.0)
-        self.max_horizon_s = _checks.real("max_horizon_s", max_horizon_s, ge=0.0)
+        self.harmonics = validation.integer("harmonics", harmonics, ge=1, le=5)
+        self.max_gap_s = validation.real("max_gap_s", max_gap_s, gt=0.0)
+        self.max_horizon_s = validation.real("max_horizon_s", max_horizon_s, ge=0.0)
         self._keep_s = max(self.fit_window_s, self.cardiac_period_s or 0.0)
         self._buf: deque[tuple[float, float]] = deque()
         self._last_valid_t: float | None = None

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
+from ppsr_core import validation
 from ppsr_core.errors import InvalidInputError
 
 N_JOINTS = 7
@@ -65,9 +66,7 @@ class PlantConfig:
 
     def __post_init__(self) -> None:
         for name in ("mass_error_pct", "inertia_error_pct"):
-            v = float(getattr(self, name))
-            if not (math.isfinite(v) and 0.0 <= v <= 50.0):
-                raise InvalidInputError(f"{name} must lie in [0, 50] %, got {v:g}", field=name)
+            v = validation.in_range(name, getattr(self, name), 0.0, 50.0, unit="%")
             object.__setattr__(self, name, v)
         for name in (
             "viscous_friction",
@@ -79,14 +78,8 @@ class PlantConfig:
         if min(eps) <= 0.0:
             raise InvalidInputError("coulomb_velocity must be > 0", field="coulomb_velocity")
         object.__setattr__(self, "coulomb_velocity", eps)
-        fg = float(self.disturbance_gravity_fraction)
-        if not (math.isfinite(fg) and 0.0 <= fg <= 0.5):
-            raise InvalidInputError("disturbance_gravity_fraction must lie in [0, 0.5]")
-        object.__setattr__(self, "disturbance_gravity_fraction", fg)
-        f = float(self.disturbance_frequency_hz)
-        if not (math.isfinite(f) and 0.0 <= f <= 50.0):
-            raise InvalidInputError("disturbance_frequency_hz must lie in [0, 50]")
-        object.__setattr__(self, "disturbance_frequency_hz", f)
+        for name, hi in (("disturbance_gravity_fraction", 0.5), ("disturbance_frequency_hz", 50.0)):
+            object.__setattr__(self, name, validation.in_range(name, getattr(self, name), 0.0, hi))
         object.__setattr__(self, "model_seed", int(self.model_seed))
 
     @classmethod

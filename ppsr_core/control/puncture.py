@@ -37,6 +37,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pinocchio as pin
 
+from ppsr_core import validation
 from ppsr_core.control.adaptive import AdaptiveConfig, AdaptiveSynchronizer
 from ppsr_core.control.controllers import DualChannelController
 from ppsr_core.control.gains import Gains
@@ -112,11 +113,7 @@ class PunctureConfig:
             ("joint_limit_margin_rad", 0.0, 1.0),
             ("sensor_chunk_s", 0.01, 60.0),
         ):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-                raise InvalidInputError(f"{name} must be a number", field=name)
-            if not lo <= v <= hi:
-                raise InvalidInputError(f"{name} must lie in [{lo:g}, {hi:g}], got {v!r}")
+            validation.in_range(name, getattr(self, name), lo, hi)
         if not (isinstance(self.record_every, int) and self.record_every >= 1):
             raise InvalidInputError("record_every must be a positive integer")
 

@@ -28,7 +28,6 @@ which for regular breathing is the same path. ``lock_peaks = 0`` triggers on the
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from dataclasses import dataclass
 from typing import Any
@@ -36,6 +35,7 @@ from typing import Any
 import numpy as np
 from scipy.interpolate import CubicSpline
 
+from ppsr_core import validation
 from ppsr_core.errors import InvalidInputError
 
 
@@ -193,13 +193,7 @@ class SyncConfig:
             v = getattr(self, name)
             if v is None and allow_none:
                 return
-            try:
-                f = float(v)
-            except (TypeError, ValueError):
-                raise InvalidInputError(f"{name} must be a number", field=name) from None
-            if not (math.isfinite(f) and lo <= f <= hi):
-                raise InvalidInputError(f"{name} must lie in [{lo:g}, {hi:g}], got {v!r}")
-            object.__setattr__(self, name, f)
+            object.__setattr__(self, name, validation.in_range(name, v, lo, hi))
 
         pos("delay_s", 0.0, 60.0, allow_none=True)
         pos("control_rate_hz", 50.0, 20000.0, allow_none=True)

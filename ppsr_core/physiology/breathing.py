@@ -28,7 +28,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from ppsr_core.physiology import _checks
+from ppsr_core import validation
 
 ArrayOrFloat = float | np.ndarray
 
@@ -197,12 +197,14 @@ class BreathingModel(BreathingWaveforms):
 
     def __post_init__(self) -> None:
         lo, hi = PERIOD_RANGE_S
-        object.__setattr__(self, "period_s", _checks.real("period_s", self.period_s, ge=lo, le=hi))
+        object.__setattr__(
+            self, "period_s", validation.real("period_s", self.period_s, ge=lo, le=hi)
+        )
         n_lo, n_hi = EXPONENT_RANGE
         object.__setattr__(
-            self, "exponent_n", _checks.integer("exponent_n", self.exponent_n, ge=n_lo, le=n_hi)
+            self, "exponent_n", validation.integer("exponent_n", self.exponent_n, ge=n_lo, le=n_hi)
         )
-        object.__setattr__(self, "phase_rad", _checks.real("phase_rad", self.phase_rad))
+        object.__setattr__(self, "phase_rad", validation.real("phase_rad", self.phase_rad))
 
     # -- phase ------------------------------------------------------------------------------
 
@@ -213,21 +215,21 @@ class BreathingModel(BreathingWaveforms):
 
     def phase(self, t: ArrayOrFloat) -> ArrayOrFloat:
         """Lujan phase ``u = pi t / T - phi`` [rad] (not wrapped)."""
-        arr, scalar = _checks.times(t)
-        return _checks.out(self.omega_rad_s * arr - self.phase_rad, scalar)
+        arr, scalar = validation.times(t)
+        return validation.out(self.omega_rad_s * arr - self.phase_rad, scalar)
 
     def _eval(self, t: ArrayOrFloat, order: int, waveform: str) -> ArrayOrFloat:
-        arr, scalar = _checks.times(t)
+        arr, scalar = validation.times(t)
         u = self.omega_rad_s * arr - self.phase_rad
         parts = lujan(u, self.exponent_n) if waveform == "fraction" else loop(u)
-        return _checks.out(parts[order] * self.omega_rad_s**order, scalar)
+        return validation.out(parts[order] * self.omega_rad_s**order, scalar)
 
     # -- baseline (none for regular breathing) ----------------------------------------------
 
     def baseline(self, t: ArrayOrFloat) -> ArrayOrFloat:
         """No drift: zeros [m], shape of ``t``."""
-        arr, scalar = _checks.times(t)
-        return _checks.out(np.zeros_like(arr), scalar)
+        arr, scalar = validation.times(t)
+        return validation.out(np.zeros_like(arr), scalar)
 
     def baseline_dot(self, t: ArrayOrFloat) -> ArrayOrFloat:
         """Zeros [m/s]."""
@@ -240,8 +242,8 @@ class BreathingModel(BreathingWaveforms):
     # -- ground-truth event times ---------------------------------------------------------------
 
     def _events(self, offset: float, t_start: float, t_end: float) -> np.ndarray:
-        t0 = _checks.real("t_start", t_start)
-        t1 = _checks.real("t_end", t_end, ge=t0)
+        t0 = validation.real("t_start", t_start)
+        t1 = validation.real("t_end", t_end, ge=t0)
         first = self.phase_rad * self.period_s / math.pi + offset * self.period_s
         k0 = math.ceil((t0 - first) / self.period_s - 1e-12)
         k1 = math.floor((t1 - first) / self.period_s + 1e-12)

@@ -20,8 +20,8 @@ from functools import lru_cache
 import numpy as np
 from scipy.optimize import minimize_scalar
 
+from ppsr_core import validation
 from ppsr_core.errors import InvalidInputError
-from ppsr_core.physiology import _checks
 from ppsr_core.physiology.breathing import ArrayOrFloat
 
 #: Default harmonics ((amplitude, phase [rad]) of harmonic k = 1, 2, 3): an asymmetric beat.
@@ -74,13 +74,15 @@ class HeartbeatModel:
 
     def __post_init__(self) -> None:
         lo, hi = RATE_RANGE_BPM
-        object.__setattr__(self, "rate_bpm", _checks.real("rate_bpm", self.rate_bpm, ge=lo, le=hi))
+        object.__setattr__(
+            self, "rate_bpm", validation.real("rate_bpm", self.rate_bpm, ge=lo, le=hi)
+        )
         object.__setattr__(
             self,
             "amplitude_mm",
-            _checks.real("amplitude_mm", self.amplitude_mm, ge=0.0, le=MAX_AMPLITUDE_MM),
+            validation.real("amplitude_mm", self.amplitude_mm, ge=0.0, le=MAX_AMPLITUDE_MM),
         )
-        object.__setattr__(self, "phase_rad", _checks.real("phase_rad", self.phase_rad))
+        object.__setattr__(self, "phase_rad", validation.real("phase_rad", self.phase_rad))
         try:
             pairs = tuple((h[0], h[1]) for h in self.harmonics)
             ok_len = all(len(h) == 2 for h in self.harmonics) and 1 <= len(pairs) <= 10
@@ -92,8 +94,8 @@ class HeartbeatModel:
             )
         cleaned = tuple(
             (
-                _checks.real(f"harmonics[{k}].amplitude", a, ge=0.0),
-                _checks.real(f"harmonics[{k}].phase_rad", p),
+                validation.real(f"harmonics[{k}].amplitude", a, ge=0.0),
+                validation.real(f"harmonics[{k}].phase_rad", p),
             )
             for k, (a, p) in enumerate(pairs)
         )
@@ -144,7 +146,7 @@ class HeartbeatModel:
         """
         if order not in (0, 1, 2):
             raise InvalidInputError("order must be 0, 1 or 2", name="order", value=order)
-        arr, scalar = _checks.times(t)
+        arr, scalar = validation.times(t)
         theta = self.omega_rad_s * arr + self.phase_rad
         total = np.zeros_like(theta)
         for k, (a, p) in enumerate(self.harmonics, start=1):
@@ -156,7 +158,7 @@ class HeartbeatModel:
                 total += a * w_k * np.cos(arg)
             else:
                 total -= a * w_k * w_k * np.sin(arg)
-        return _checks.out(total / _peak_magnitude(self.harmonics), scalar)
+        return validation.out(total / _peak_magnitude(self.harmonics), scalar)
 
     def signal(self, t: ArrayOrFloat) -> ArrayOrFloat:
         """Displacement ``amplitude_m * w(t)`` [m]; shape of ``t``."""

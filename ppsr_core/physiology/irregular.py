@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ppsr_core.physiology import _checks
+from ppsr_core import validation
 from ppsr_core.physiology.breathing import (
     EXPONENT_RANGE,
     PERIOD_RANGE_S,
@@ -177,7 +177,7 @@ class IrregularBreathing(BreathingWaveforms):
         ends = np.cumsum(periods)
         count = int(np.searchsorted(ends, self.duration_s, side="left")) + 1  # covers duration
         starts = np.concatenate(([0.0], ends[: count - 1]))
-        ro = _checks.readonly
+        ro = validation.readonly
         set_(self, "cycle_starts_s", ro(starts))
         set_(self, "cycle_periods_s", ro(periods[:count].copy()))
         set_(self, "cycle_breaths_s", ro(breaths[:count].copy()))
@@ -190,16 +190,18 @@ class IrregularBreathing(BreathingWaveforms):
     def _validate(self) -> None:
         set_ = object.__setattr__
 
-        def real(name: str, **bounds: float) -> None:
-            set_(self, name, _checks.real(name, getattr(self, name), **bounds))
+        def real(name: str, *, ge: float | None = None, gt: float | None = None, le: float) -> None:
+            set_(self, name, validation.real(name, getattr(self, name), ge=ge, gt=gt, le=le))
 
-        set_(self, "seed", _checks.integer("seed", self.seed, ge=0, le=2**63 - 1))
+        set_(self, "seed", validation.integer("seed", self.seed, ge=0, le=2**63 - 1))
         real("period_s", ge=PERIOD_RANGE_S[0], le=PERIOD_RANGE_S[1])
         real("period_cv", ge=0.0, le=MAX_CV)
         real("amplitude_cv", ge=0.0, le=MAX_CV)
         real("drift_mm_per_min", ge=-MAX_DRIFT_MM_PER_MIN, le=MAX_DRIFT_MM_PER_MIN)
         n_lo, n_hi = EXPONENT_RANGE
-        set_(self, "exponent_n", _checks.integer("exponent_n", self.exponent_n, ge=n_lo, le=n_hi))
+        set_(
+            self, "exponent_n", validation.integer("exponent_n", self.exponent_n, ge=n_lo, le=n_hi)
+        )
         real("duration_s", gt=0.0, le=MAX_DURATION_S)
         real("end_exhale_sd", ge=0.0, le=MAX_END_EXHALE_SD)
         real("sigh_rate_per_min", ge=0.0, le=MAX_SIGH_RATE_PER_MIN)
@@ -247,7 +249,7 @@ class IrregularBreathing(BreathingWaveforms):
         return tau, breath, depth, e_start, e_end
 
     def _eval(self, t: ArrayOrFloat, order: int, waveform: str) -> ArrayOrFloat:
-        arr, scalar = _checks.times(t)
+        arr, scalar = validation.times(t)
         tau, breath, depth, e_start, e_end = self._locate(arr)
         n = self.exponent_n
         omega = math.pi / breath
@@ -256,7 +258,7 @@ class IrregularBreathing(BreathingWaveforms):
         scale = omega**order
         if waveform == "lateral":
             value = np.where(in_breath, depth * loop(u)[order] * scale, 0.0)
-            return _checks.out(value, scalar)
+            return validation.out(value, scalar)
         f = lujan(u, n)[order]
         blend = (1 + n) * f - n * lujan(u, n + 1)[order]
         jump = e_end - e_start
@@ -267,31 +269,31 @@ class IrregularBreathing(BreathingWaveforms):
             value = np.where(in_breath, value, e_end)
         else:
             value = np.where(in_breath, value, 0.0)
-        return _checks.out(value, scalar)
+        return validation.out(value, scalar)
 
     # -- the Breathing interface ------------------------------------------------------------------
 
     def baseline(self, t: ArrayOrFloat) -> ArrayOrFloat:
         """End-exhale drift ``drift_m_per_s * t`` as skin displacement [m]."""
-        arr, scalar = _checks.times(t)
-        return _checks.out(self.drift_m_per_s * arr, scalar)
+        arr, scalar = validation.times(t)
+        return validation.out(self.drift_m_per_s * arr, scalar)
 
     def baseline_dot(self, t: ArrayOrFloat) -> ArrayOrFloat:
         """Drift speed [m/s] (constant)."""
-        arr, scalar = _checks.times(t)
-        return _checks.out(np.full_like(arr, self.drift_m_per_s), scalar)
+        arr, scalar = validation.times(t)
+        return validation.out(np.full_like(arr, self.drift_m_per_s), scalar)
 
     def baseline_ddot(self, t: ArrayOrFloat) -> ArrayOrFloat:
         """Zeros [m/s^2]."""
-        arr, scalar = _checks.times(t)
-        return _checks.out(np.zeros_like(arr), scalar)
+        arr, scalar = validation.times(t)
+        return validation.out(np.zeros_like(arr), scalar)
 
     # -- ground-truth event times -----------------------------------------------------------------
 
     def _events(self, offset: float, t_start: float, t_end: float) -> np.ndarray:
         """Times ``offset`` breaths past each end of expiration (offset in [0, 1))."""
-        t0 = _checks.real("t_start", t_start)
-        t1 = _checks.real("t_end", t_end, ge=t0)
+        t0 = validation.real("t_start", t_start)
+        t1 = validation.real("t_end", t_end, ge=t0)
         T, end = self.period_s, self.end_s
         before = offset * T + T * np.arange(math.floor(t0 / T) - 1, 0)
         inner = self.cycle_starts_s + offset * self.cycle_breaths_s

@@ -30,8 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from ppsr_core import validation
 from ppsr_core.errors import InvalidInputError
-from ppsr_core.physiology import _checks
 from ppsr_core.physiology.breathing import ArrayOrFloat, Breathing, BreathingModel
 from ppsr_core.physiology.heartbeat import HeartbeatModel
 
@@ -71,7 +71,7 @@ class MotionPoints:
 
     def __post_init__(self) -> None:
         for name in _NAMES:
-            object.__setattr__(self, name, _checks.vector3(name, getattr(self, name)))
+            object.__setattr__(self, name, validation.vector3(name, getattr(self, name)))
 
     @property
     def skin_marker_displacement(self) -> np.ndarray:
@@ -119,7 +119,7 @@ def _perpendicular(direction: np.ndarray, hint: np.ndarray | None) -> np.ndarray
             "hysteresis_direction is parallel to the skin-marker motion",
             name="hysteresis_direction",
         )
-    return _checks.readonly(perp / norm)
+    return validation.readonly(perp / norm)
 
 
 @dataclass(frozen=True, eq=False)
@@ -180,38 +180,42 @@ class Physiology:
                 "the skin marker does not move between its CT positions: no motion direction",
                 travel_m=travel_m,
             )
-        skin_dir = _checks.readonly(travel / travel_m)
+        skin_dir = validation.readonly(travel / travel_m)
         set_ = object.__setattr__
         set_(
             self,
             "heartbeat_direction",
-            _checks.vector3("heartbeat_direction", self.heartbeat_direction, unit=True),
+            validation.vector3("heartbeat_direction", self.heartbeat_direction, unit=True),
         )
         set_(
             self,
             "hysteresis_mm",
-            _checks.real("hysteresis_mm", self.hysteresis_mm, ge=0.0, le=MAX_HYSTERESIS_MM),
+            validation.real("hysteresis_mm", self.hysteresis_mm, ge=0.0, le=MAX_HYSTERESIS_MM),
         )
         set_(
             self,
             "skin_heartbeat_fraction",
-            _checks.real("skin_heartbeat_fraction", self.skin_heartbeat_fraction, ge=0.0, le=1.0),
+            validation.real(
+                "skin_heartbeat_fraction", self.skin_heartbeat_fraction, ge=0.0, le=1.0
+            ),
         )
         set_(
             self,
             "skin_hysteresis_fraction",
-            _checks.real("skin_hysteresis_fraction", self.skin_hysteresis_fraction, ge=0.0, le=1.0),
+            validation.real(
+                "skin_hysteresis_fraction", self.skin_hysteresis_fraction, ge=0.0, le=1.0
+            ),
         )
         if self.drift_direction is not None:
             set_(
                 self,
                 "drift_direction",
-                _checks.vector3("drift_direction", self.drift_direction, unit=True),
+                validation.vector3("drift_direction", self.drift_direction, unit=True),
             )
         hint = (
             None
             if self.hysteresis_direction is None
-            else _checks.vector3("hysteresis_direction", self.hysteresis_direction, unit=True)
+            else validation.vector3("hysteresis_direction", self.hysteresis_direction, unit=True)
         )
         set_(self, "hysteresis_direction", _perpendicular(skin_dir, hint))
         set_(self, "_skin_dir", skin_dir)
@@ -233,7 +237,7 @@ class Physiology:
 
     def _terms(self, t: ArrayOrFloat, order: int) -> tuple[np.ndarray, ...]:
         """(s, lateral, heartbeat [m], baseline [m]) derivatives of ``order``; shape of t."""
-        arr, _ = _checks.times(t)
+        arr, _ = validation.times(t)
         b = self.breathing
         fns = (
             (b.fraction, b.lateral, b.baseline),
@@ -303,7 +307,7 @@ class Physiology:
         return self._point(t, 2, "focus")
 
     def _height(self, t: ArrayOrFloat, order: int) -> ArrayOrFloat:
-        _, scalar = _checks.times(t)
+        _, scalar = validation.times(t)
         s, _, heart, base = self._terms(t, order)
         d = self.skin_marker_direction
         drift_gain = 1.0 if self.drift_direction is None else float(self.drift_direction @ d)
@@ -312,7 +316,7 @@ class Physiology:
             + self.skin_heartbeat_fraction * float(self.heartbeat_direction @ d) * heart
             + drift_gain * base
         )
-        return _checks.out(h, scalar)
+        return validation.out(h, scalar)
 
     def skin_height(self, t: ArrayOrFloat) -> ArrayOrFloat:
         """What a laser on the skin sees: M2 displacement from its expiration position along

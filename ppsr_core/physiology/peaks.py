@@ -42,8 +42,8 @@ from typing import Any
 import numpy as np
 from scipy.signal import butter, find_peaks, sosfiltfilt
 
+from ppsr_core import validation
 from ppsr_core.errors import InvalidInputError
-from ppsr_core.physiology import _checks
 
 #: Fewest valid samples a parabola fit uses.
 MIN_FIT_SAMPLES: int = 7
@@ -121,8 +121,8 @@ def _has_gap(t_valid: np.ndarray, t_lo: float, t_hi: float, dt: float) -> bool:
 def _validate_trace(
     t_s: Any, value_m: Any, valid: Any
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    t, _ = _checks.times(t_s, "t_s")
-    x, _ = _checks.times(value_m, "value_m")
+    t, _ = validation.times(t_s, "t_s")
+    x, _ = validation.times(value_m, "value_m")
     if t.ndim != 1 or x.shape != t.shape:
         raise InvalidInputError(
             "t_s and value_m must be 1-D arrays of equal length",
@@ -172,18 +172,18 @@ def detect_peaks(
             bad option.
     """
     t, x, ok = _validate_trace(t_s, value_m, valid)
-    min_period_s = _checks.real("min_period_s", min_period_s, gt=0.0)
-    fit_half_window_s = _checks.real("fit_half_window_s", fit_half_window_s, gt=0.0)
-    sensor_latency_s = _checks.real("sensor_latency_s", sensor_latency_s, ge=0.0)
+    min_period_s = validation.real("min_period_s", min_period_s, gt=0.0)
+    fit_half_window_s = validation.real("fit_half_window_s", fit_half_window_s, gt=0.0)
+    sensor_latency_s = validation.real("sensor_latency_s", sensor_latency_s, ge=0.0)
     if prominence_m is not None:
-        prominence_m = _checks.real("prominence_m", prominence_m, gt=0.0)
+        prominence_m = validation.real("prominence_m", prominence_m, gt=0.0)
     tv, xv = t[ok], x[ok]
     if tv.size < 2 * MIN_FIT_SAMPLES:
         return np.zeros(0)
     dt = float(np.median(np.diff(t)))
     fs = 1.0 / dt
     cutoff = 1.0 / min_period_s if cutoff_hz is None else cutoff_hz
-    cutoff = _checks.real("cutoff_hz", cutoff, gt=0.0)
+    cutoff = validation.real("cutoff_hz", cutoff, gt=0.0)
     n_grid = int(round((tv[-1] - tv[0]) / dt)) + 1
     grid = tv[0] + dt * np.arange(n_grid)
     xg = np.interp(grid, tv, xv)  # gaps bridged for filtering only
@@ -267,14 +267,14 @@ class PeakDetector:
         max_gap_s: float = 0.5,
         sensor_latency_s: float = 0.0,
     ) -> None:
-        self.prominence_m = _checks.real("prominence_m", prominence_m, gt=0.0)
-        self.min_period_s = _checks.real("min_period_s", min_period_s, ge=0.0)
-        self.smooth_s = _checks.real("smooth_s", smooth_s, ge=0.0, le=10.0)
-        self.fit_half_window_s = _checks.real(
+        self.prominence_m = validation.real("prominence_m", prominence_m, gt=0.0)
+        self.min_period_s = validation.real("min_period_s", min_period_s, ge=0.0)
+        self.smooth_s = validation.real("smooth_s", smooth_s, ge=0.0, le=10.0)
+        self.fit_half_window_s = validation.real(
             "fit_half_window_s", fit_half_window_s, gt=0.0, le=10.0
         )
-        self.max_gap_s = _checks.real("max_gap_s", max_gap_s, gt=0.0)
-        self.sensor_latency_s = _checks.real("sensor_latency_s", sensor_latency_s, ge=0.0)
+        self.max_gap_s = validation.real("max_gap_s", max_gap_s, gt=0.0)
+        self.sensor_latency_s = validation.real("sensor_latency_s", sensor_latency_s, ge=0.0)
         self._buffer_s = max(10.0, 4.0 * self.fit_half_window_s + self.smooth_s)
         self.reset()
 
@@ -315,7 +315,7 @@ class PeakDetector:
         Raises:
             InvalidInputError: t not increasing, or a non-finite valid value.
         """
-        t = _checks.real("t", t)
+        t = validation.real("t", t)
         if self._last_t is not None and not t > self._last_t:
             raise InvalidInputError("sample times must increase", t=t, previous_t=self._last_t)
         if self._last_t is not None:
@@ -324,7 +324,7 @@ class PeakDetector:
         self._last_t = t
         if not bool(valid):
             return None
-        x = _checks.real("value", value)
+        x = validation.real("value", value)
         if self._last_valid_t is not None and t - self._last_valid_t > self.max_gap_s:
             self._ma.clear()
             self._ma_sum_t = self._ma_sum_x = 0.0

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ppsr_core import validation
 from ppsr_core.errors import InvalidInputError, SensorFaultError
-from ppsr_core.physiology import _checks
 
 
 @dataclass(frozen=True)
@@ -61,7 +61,7 @@ class SignalQualityMonitor:
     """
 
     def __init__(self, window_s: float = 1.0) -> None:
-        self.window_s = _checks.real("window_s", window_s, gt=0.0, le=3600.0)
+        self.window_s = validation.real("window_s", window_s, gt=0.0, le=3600.0)
         self.reset()
 
     def reset(self) -> None:
@@ -83,13 +83,13 @@ class SignalQualityMonitor:
         Raises:
             InvalidInputError: t not after the previous sample, or a non-finite valid value.
         """
-        t = _checks.real("t", t)
+        t = validation.real("t", t)
         if self._last_t is not None and not t > self._last_t:
             raise InvalidInputError("sample times must increase", t=t, previous_t=self._last_t)
         valid = bool(valid)
         d2: float | None = None
         if valid:
-            value = _checks.real("value", value)
+            value = validation.real("value", value)
             if len(self._prev) == 2:
                 d2 = (value - 2.0 * self._prev[1] + self._prev[0]) ** 2
             self._prev = [*self._prev[-1:], value]

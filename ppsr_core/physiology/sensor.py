@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from ppsr_core import validation
 from ppsr_core.errors import InvalidInputError
-from ppsr_core.physiology import _checks
 from ppsr_core.physiology.quality import SignalQuality, SignalQualityMonitor
 
 #: Largest number of samples one ``sample`` call may produce.
@@ -63,8 +63,8 @@ class SensorTrace:
     latency_s: float = 0.0
 
     def __post_init__(self) -> None:
-        t, _ = _checks.times(self.t_s, "t_s")
-        v, _ = _checks.times(self.value_m, "value_m")
+        t, _ = validation.times(self.t_s, "t_s")
+        v, _ = validation.times(self.value_m, "value_m")
         ok = np.asarray(self.valid)
         if t.ndim != 1 or v.shape != t.shape or ok.shape != t.shape:
             raise InvalidInputError(
@@ -79,13 +79,13 @@ class SensorTrace:
         if rate is None:
             rate = 1.0 / float(np.median(np.diff(t))) if t.size > 1 else 0.0
         else:
-            rate = _checks.real("rate_hz", rate, gt=0.0)
+            rate = validation.real("rate_hz", rate, gt=0.0)
         set_ = object.__setattr__
-        set_(self, "t_s", _checks.readonly(t.copy()))
-        set_(self, "value_m", _checks.readonly(v.copy()))
-        set_(self, "valid", _checks.readonly(ok.copy()))
+        set_(self, "t_s", validation.readonly(t.copy()))
+        set_(self, "value_m", validation.readonly(v.copy()))
+        set_(self, "valid", validation.readonly(ok.copy()))
         set_(self, "rate_hz", rate)
-        set_(self, "latency_s", _checks.real("latency_s", self.latency_s, ge=0.0))
+        set_(self, "latency_s", validation.real("latency_s", self.latency_s, ge=0.0))
 
     def __len__(self) -> int:
         return int(self.t_s.size)
@@ -118,7 +118,7 @@ class SensorTrace:
             np.array([getattr(s, name) for s in stats], dtype=np.float64)
             for name in ("valid_fraction", "noise_std_m", "dropout_s")
         )
-        return SignalQuality(self.t_s, *(_checks.readonly(a) for a in arrays), monitor.window_s)
+        return SignalQuality(self.t_s, *(validation.readonly(a) for a in arrays), monitor.window_s)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict of lists."""
@@ -163,19 +163,23 @@ class LaserSensor:
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        set_(self, "rate_hz", _checks.real("rate_hz", self.rate_hz, gt=0.0, le=10000.0))
-        set_(self, "noise_std_mm", _checks.real("noise_std_mm", self.noise_std_mm, ge=0.0, le=10.0))
-        set_(self, "latency_s", _checks.real("latency_s", self.latency_s, ge=0.0, le=5.0))
-        set_(self, "seed", _checks.integer("seed", self.seed, ge=0, le=2**63 - 1))
+        set_(self, "rate_hz", validation.real("rate_hz", self.rate_hz, gt=0.0, le=10000.0))
+        set_(
+            self,
+            "noise_std_mm",
+            validation.real("noise_std_mm", self.noise_std_mm, ge=0.0, le=10.0),
+        )
+        set_(self, "latency_s", validation.real("latency_s", self.latency_s, ge=0.0, le=5.0))
+        set_(self, "seed", validation.integer("seed", self.seed, ge=0, le=2**63 - 1))
         set_(
             self,
             "dropout_rate_hz",
-            _checks.real("dropout_rate_hz", self.dropout_rate_hz, ge=0.0, le=10.0),
+            validation.real("dropout_rate_hz", self.dropout_rate_hz, ge=0.0, le=10.0),
         )
         set_(
             self,
             "dropout_mean_s",
-            _checks.real("dropout_mean_s", self.dropout_mean_s, gt=0.0, le=60.0),
+            validation.real("dropout_mean_s", self.dropout_mean_s, gt=0.0, le=60.0),
         )
         try:
             pairs = [tuple(p) for p in self.dropouts]
@@ -189,13 +193,15 @@ class LaserSensor:
                 raise InvalidInputError(
                     "dropouts must be (start_s, end_s) pairs", name="dropouts", index=i
                 )
-            start = _checks.real(f"dropouts[{i}].start_s", pair[0])
-            end = _checks.real(f"dropouts[{i}].end_s", pair[1], gt=start)
+            start = validation.real(f"dropouts[{i}].start_s", pair[0])
+            end = validation.real(f"dropouts[{i}].end_s", pair[1], gt=start)
             cleaned.append((start, end))
         cleaned.sort()
         set_(self, "dropouts", tuple(cleaned))
         set_(
-            self, "_intervals", _checks.readonly(np.array(cleaned, dtype=np.float64).reshape(-1, 2))
+            self,
+            "_intervals",
+            validation.readonly(np.array(cleaned, dtype=np.float64).reshape(-1, 2)),
         )
 
     @property
@@ -235,7 +241,7 @@ class LaserSensor:
 
     def in_dropout(self, t_s: np.ndarray) -> np.ndarray:
         """Whether each time lies in an explicit or random dropout. Shape of ``t_s``, bool."""
-        t, _ = _checks.times(t_s, "t_s")
+        t, _ = validation.times(t_s, "t_s")
         flat = t.ravel()
         hit = np.zeros(flat.shape, dtype=bool)
         if flat.size == 0:
@@ -304,8 +310,8 @@ class LaserSensor:
             InvalidInputError: bad times, too many samples, or a signal_fn that fails or
                 returns NaN/inf or the wrong shape.
         """
-        t0 = _checks.real("t_start", t_start)
-        t1 = _checks.real("t_end", t_end, ge=t0)
+        t0 = validation.real("t_start", t_start)
+        t1 = validation.real("t_end", t_end, ge=t0)
         k0 = math.ceil(t0 * self.rate_hz - 1e-9)
         k1 = max(k0, math.ceil(t1 * self.rate_hz - 1e-9))
         if k1 - k0 > MAX_SAMPLES:

@@ -42,8 +42,8 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 from scipy.signal import butter, sosfiltfilt
 
+from ppsr_core import validation
 from ppsr_core.errors import BreathingTraceError
-from ppsr_core.physiology import _checks
 from ppsr_core.physiology.breathing import ArrayOrFloat, BreathingWaveforms
 from ppsr_core.physiology.irregular import IrregularBreathing
 from ppsr_core.physiology.peaks import detect_peaks
@@ -151,8 +151,8 @@ class BreathingTrace:
             )
         _check_samples(t, d)
         set_ = object.__setattr__
-        set_(self, "t_s", _checks.readonly(t))
-        set_(self, "displacement_mm", _checks.readonly(d))
+        set_(self, "t_s", validation.readonly(t))
+        set_(self, "displacement_mm", validation.readonly(d))
         grid, smooth = _smooth(t, d)
         spline = CubicSpline(grid, smooth)
         peaks = detect_peaks(t, d * 1e-3)
@@ -166,8 +166,8 @@ class BreathingTrace:
         troughs = _trough_times(spline, grid, smooth, peaks)
         if troughs.size < 2:
             raise _fail("too few ends of expiration between the breaths", "breaths")
-        set_(self, "peak_times_s", _checks.readonly(peaks))
-        set_(self, "trough_times_s", _checks.readonly(troughs))
+        set_(self, "peak_times_s", validation.readonly(peaks))
+        set_(self, "trough_times_s", validation.readonly(troughs))
         set_(self, "end_exhale_level_mm", float(np.median(spline(troughs))))
         set_(self, "end_inhale_level_mm", float(np.median(spline(peaks))))
         set_(self, "breath_count", int(peaks.size))
@@ -423,7 +423,7 @@ class RecordedBreathing(BreathingWaveforms):
             raise _fail("trace must be a BreathingTrace", "trace")
         lo, hi = RATE_RANGE_HZ
         set_ = object.__setattr__
-        set_(self, "rate_hz", _checks.real("rate_hz", self.rate_hz, ge=lo, le=hi))
+        set_(self, "rate_hz", validation.real("rate_hz", self.rate_hz, ge=lo, le=hi))
         tr = self.trace
         t0 = float(tr.t_s[0])
         grid, smooth = _smooth(tr.t_s, tr.displacement_mm)
@@ -438,8 +438,8 @@ class RecordedBreathing(BreathingWaveforms):
         set_(self, "loop_end_s", b - t0)
         set_(self, "period_s", tr.period_s)
         peaks = tr.peak_times_s[(tr.peak_times_s > a) & (tr.peak_times_s < b)] - t0
-        set_(self, "inhalation_peaks_s", _checks.readonly(peaks))
-        set_(self, "_troughs", _checks.readonly(tr.trough_times_s - t0))
+        set_(self, "inhalation_peaks_s", validation.readonly(peaks))
+        set_(self, "_troughs", validation.readonly(tr.trough_times_s - t0))
         span = tr.end_inhale_level_mm - tr.end_exhale_level_mm
         speed = np.abs(spline(uniform - t0, 1)) / span
         set_(
@@ -468,28 +468,28 @@ class RecordedBreathing(BreathingWaveforms):
         return value
 
     def _eval(self, t: ArrayOrFloat, order: int, waveform: str) -> ArrayOrFloat:
-        arr, scalar = _checks.times(t)
+        arr, scalar = validation.times(t)
         tr = self.trace
         span = tr.end_inhale_level_mm - tr.end_exhale_level_mm
         if waveform == "fraction":
             d = self._displacement(arr, order)
             if order == 0:
                 d = d - tr.end_exhale_level_mm
-            return _checks.out(d / span, scalar)
+            return validation.out(d / span, scalar)
         v = self._displacement(arr, 1) / span / self._lateral_speed
         g = 1.0 / np.sqrt(1.0 + v * v)
         if order == 0:
-            return _checks.out(v * g, scalar)
+            return validation.out(v * g, scalar)
         dv = self._displacement(arr, 2) / span / self._lateral_speed
         if order == 1:
-            return _checks.out(g**3 * dv, scalar)
+            return validation.out(g**3 * dv, scalar)
         d2v = self._displacement(arr, 3) / span / self._lateral_speed
-        return _checks.out(g**3 * d2v - 3.0 * v * g**5 * dv * dv, scalar)
+        return validation.out(g**3 * d2v - 3.0 * v * g**5 * dv * dv, scalar)
 
     def baseline(self, t: ArrayOrFloat) -> ArrayOrFloat:
         """Zeros [m]: the drift is in the recording itself."""
-        arr, scalar = _checks.times(t)
-        return _checks.out(np.zeros_like(arr), scalar)
+        arr, scalar = validation.times(t)
+        return validation.out(np.zeros_like(arr), scalar)
 
     def baseline_dot(self, t: ArrayOrFloat) -> ArrayOrFloat:
         """Zeros [m/s]."""
@@ -502,9 +502,9 @@ class RecordedBreathing(BreathingWaveforms):
     def _events(self, offset: float, t_start: float, t_end: float) -> np.ndarray:
         """Offset 0: ends of expiration (troughs); 0.5: peaks; in between, interpolated
         between the trough and its peak (< 0.5) or the peak and the next trough (> 0.5)."""
-        t0 = _checks.real("t_start", t_start)
-        t1 = _checks.real("t_end", t_end, ge=t0)
-        o = _checks.real("offset", offset, ge=0.0, lt=1.0)
+        t0 = validation.real("t_start", t_start)
+        t1 = validation.real("t_end", t_end, ge=t0)
+        o = validation.real("offset", offset, ge=0.0, lt=1.0)
         troughs, peaks = self._troughs, self.inhalation_peaks_s
         inner_troughs = troughs[:-1]  # the loop is [troughs[0], troughs[-1])
         mids = []
@@ -570,9 +570,9 @@ def make_example_trace(
     """
     if kind not in EXAMPLE_KINDS:
         raise _fail(f"kind must be one of {', '.join(EXAMPLE_KINDS)}, got {kind!r}", "kind")
-    seed = _checks.integer("seed", seed, ge=0, le=2**63 - 1)
-    duration_s = _checks.real("duration_s", duration_s, gt=0.0)
-    rate_hz = _checks.real("rate_hz", rate_hz, gt=0.0)
+    seed = validation.integer("seed", seed, ge=0, le=2**63 - 1)
+    duration_s = validation.real("duration_s", duration_s, gt=0.0)
+    rate_hz = validation.real("rate_hz", rate_hz, gt=0.0)
     breathing = IrregularBreathing(seed, duration_s=duration_s + 10.0, **EXAMPLE_KINDS[kind])
     t = np.arange(int(round(duration_s * rate_hz)) + 1) / rate_hz
     noise = np.random.default_rng([seed, 99]).normal(0.0, noise_mm, t.size)

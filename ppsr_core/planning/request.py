@@ -17,11 +17,11 @@ errors).
 
 from __future__ import annotations
 
-import math
 from typing import Any, NoReturn
 
 import numpy as np
 
+from ppsr_core import validation
 from ppsr_core.errors import InvalidInputError
 from ppsr_core.physiology import BreathingModel, HeartbeatModel, MotionPoints
 from ppsr_core.planning.spec import PlanSpec, check_coordinate_range, plan_spec_from_ct
@@ -82,18 +82,11 @@ def _check_keys(obj: Any, allowed: set[str], where: str) -> dict[str, Any]:
 
 
 def _number(value: Any, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        _fail(f"{where} must be a number")
-    f = float(value)
-    if not math.isfinite(f):
-        _fail(f"{where} must be finite")
-    return f
+    return validation.real(where, value)
 
 
 def _integer(value: Any, where: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        _fail(f"{where} must be an integer")
-    return int(value)
+    return validation.integer(where, value, whole_floats=False)
 
 
 def _array(value: Any, shape: tuple[int, ...], where: str) -> np.ndarray:

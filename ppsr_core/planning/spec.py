@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ppsr_core import validation
 from ppsr_core.errors import InvalidInputError, InvalidPlanError
 from ppsr_core.physiology import BreathingModel, HeartbeatModel, MotionPoints, Physiology
 
@@ -83,30 +84,15 @@ def check_coordinate_range(name: str, point: Any, *, units: str = "m") -> None:
 
 
 def _finite_float(name: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
-        raise InvalidPlanError(f"{name} must be a number, got {type(value).__name__}", field=name)
-    f = float(value)
-    if not math.isfinite(f):
-        raise InvalidPlanError(f"{name} must be finite, got {f}", field=name, value=str(f))
-    return f
+    return validation.real(name, value, error=InvalidPlanError, key="field")
 
 
 def _positive(name: str, value: Any) -> float:
-    f = _finite_float(name, value)
-    if f <= 0.0:
-        raise InvalidPlanError(f"{name} must be > 0, got {f:g}", field=name, value=f)
-    return f
+    return validation.real(name, value, gt=0.0, error=InvalidPlanError, key="field")
 
 
 def _vec3(name: str, value: Any, *, units: str = "m") -> np.ndarray:
-    try:
-        a = np.array(value, dtype=float)
-    except (TypeError, ValueError):
-        raise InvalidInputError(f"{name} must be 3 numbers", field=name) from None
-    if a.shape != (3,):
-        raise InvalidInputError(f"{name} must have shape (3,), got {a.shape}", field=name)
-    if not np.all(np.isfinite(a)):
-        raise InvalidInputError(f"{name} must be finite", field=name)
+    a = validation.vector(name, value, 3, read_only=False, key="field")
     check_coordinate_range(name, a, units=units)
     return a
 

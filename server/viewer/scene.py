@@ -47,6 +47,7 @@ import numpy as np
 import pinocchio as pin
 import trimesh
 
+from ppsr_core import validation
 from ppsr_core.control.workphase import Workphase
 from ppsr_core.errors import InvalidInputError
 from ppsr_core.marker import BALL_FRAME_NAMES, BALL_RADIUS_M
@@ -120,18 +121,7 @@ class _HasModel(Protocol):
 
 
 def _vec(name: str, value: Any, n: int) -> np.ndarray:
-    try:
-        arr = np.array(value, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
-        raise InvalidInputError(f"{name} must be {n} numbers", field=name) from None
-    if arr.shape != (n,):
-        raise InvalidInputError(
-            f"{name} must have shape ({n},), got {np.shape(value)}", field=name, shape=arr.shape
-        )
-    if not np.all(np.isfinite(arr)):
-        raise InvalidInputError(f"{name} must be finite", field=name)
-    arr.setflags(write=False)
-    return arr
+    return validation.vector(name, value, n, flatten=True, key="field")
 
 
 def _points(name: str, value: Any) -> np.ndarray:
