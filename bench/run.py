@@ -268,6 +268,10 @@ def main(argv: list[str] | None = None) -> int:
         out["speed"] = speed_benchmark(
             repeats=args.repeats, rtb_steps=args.rtb_steps, urdf_dir=RESULTS
         )
+    print("guide IK ...", file=sys.stderr)
+    from bench import ik_latency
+
+    out["ik"] = ik_latency.run()
     if not args.no_server:
         out["server"] = _server(args.quick)
     out["wall_s"] = time.perf_counter() - t0

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -396,13 +394,14 @@ def test_solve_guide_path_reports_failing_index(robot):
         robot.solve_guide_path(entries[:, :2], targets[:, :2], STANDOFF_M)
 
 
-def test_warm_started_ik_is_fast(robot):
+def test_warm_started_ik_follows_the_path(robot):
+    # its speed is a figure of `make bench` (bench/ik_latency.py, target median 2 ms)
     entries, targets = _paper_path(401)
     q = robot.solve_guide_ik(entries[0], targets[0], STANDOFF_M, robot.q_home)
-    times = []
+    steps = []
     for entry, target in zip(entries[1:], targets[1:], strict=True):
-        t0 = time.perf_counter()
-        q = robot.solve_guide_ik(entry, target, STANDOFF_M, q)
-        times.append(time.perf_counter() - t0)
-    # ~0.15-0.2 ms on an idle core; generous bound for a loaded CI machine
-    assert np.median(times) < 2e-3
+        q_next = robot.solve_guide_ik(entry, target, STANDOFF_M, q)
+        steps.append(float(np.max(np.abs(q_next - q))))
+        q = q_next
+    assert np.isfinite(q).all()
+    assert max(steps) < 0.1  # warm-started: neighbouring instants stay on one branch
