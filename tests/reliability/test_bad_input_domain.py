@@ -93,7 +93,8 @@ def _bad_shapes() -> st.SearchStrategy[Any]:
     num = st.floats(-1.0, 1.0)
     return st.one_of(
         st.lists(st.lists(num, min_size=0, max_size=6).filter(lambda r: len(r) != 3), min_size=1),
-        st.lists(num, min_size=0, max_size=12),  # flat
+        # flat; 3 numbers are a valid point (and 12 are 4 valid balls' worth only as (4, 3))
+        st.lists(num, min_size=0, max_size=12).filter(lambda r: len(r) != 3),
         st.lists(st.lists(st.lists(num, min_size=3, max_size=3), min_size=1, max_size=3)),
         st.just([[0.0, 0.0, 0.0], [1.0, 0.0]]),  # ragged
         st.just([]),

@@ -201,8 +201,9 @@ def _run_states(states: list[SessionState], run_id: str) -> list[SessionState]:
 
 def test_20_supervised_aborts_at_random_instants(tmp_path: Path, plan500) -> None:
     rng = np.random.default_rng(6002)
-    # nominal session timing (simulated seconds of the puncture): trigger ~1.6 s, needle at
-    # ~2.0 s, holding ~5.0-6.0 s; aborts are drawn over [0, 5.5] s, or during learning
+    # nominal session timing of the paper's fixed timer (simulated seconds of the puncture):
+    # trigger ~1.6 s, needle at ~2.0 s, holding ~5.0-6.0 s; aborts are drawn over [0, 5.5] s,
+    # or during learning (the adaptive synchronizer's aborts: tests/test_control_adaptive.py)
     t_last = 5.5
     hit: Counter[str] = Counter()
     acks = []
@@ -212,7 +213,9 @@ def test_20_supervised_aborts_at_random_instants(tmp_path: Path, plan500) -> Non
         try:
             for k in range(N_SESSION_ABORTS):
                 last_id = _last_audit_id(store)
-                started = session.start("p", "operator", iterations=3, speed=20.0, seed=k)
+                started = session.start(
+                    "p", "operator", iterations=3, speed=20.0, seed=k, synchronizer="fixed"
+                )
                 assert started["from"] in ("idle", "aborted") and started["to"] == "learning"
                 run_id = started["run_id"]
                 if rng.uniform() < 0.2:

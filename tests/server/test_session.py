@@ -323,8 +323,9 @@ def test_gains_patch_during_the_puncture_applies_live(session: SupervisionSessio
 
 
 def test_sensor_loss_while_inserting_faults_after_retracting(store, short_plan) -> None:
-    # Trigger at the first peak (~2 s of patient time), insertion from ~4 s: the laser goes
-    # dark from 5 s on, mid-insertion.
+    # The paper's fixed timer (its timing is what this scenario is built on): trigger at the
+    # first peak (~2 s of patient time), insertion from ~4 s: the laser goes dark from 5 s on,
+    # mid-insertion.
     session = _session(
         store,
         short_plan,
@@ -332,7 +333,7 @@ def test_sensor_loss_while_inserting_faults_after_retracting(store, short_plan) 
     )
     try:
         sub = session.subscribe(maxsize=100_000)
-        _start(session)
+        _start(session, synchronizer="fixed")
         final = _wait(session, FINAL)
         assert final.workphase == "fault"
         assert "sensor" in final.reason

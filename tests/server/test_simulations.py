@@ -113,7 +113,14 @@ def test_short_run_reaches_done_with_the_simulate_contract(app, done_run: dict) 
     for key in ("joint_positions_rad", "expected_joint_positions_rad", "joint_errors_rad"):
         assert len(sim["final"][key]) == 6
     assert result["wall_s"] > 0 and result["plan"]["n_samples"] == 8001
-    assert sim["request"] == {"iterations": 2, "gains": None, "breathing": "regular", "seed": 0}
+    assert sim["request"] == {
+        "iterations": 2,
+        "gains": None,
+        "breathing": "regular",
+        "seed": 0,
+        "synchronizer": "adaptive",
+        "breathing_trace": None,
+    }
     # The worker ran the real learner: its records equal an in-process run on the same plan.
     plan, _ = app.state.plans.get(sim["plan_id"])
     here = learn(plan, Gains(), 2)
