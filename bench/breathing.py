@@ -191,8 +191,12 @@ def _regular(robot: Any, iterations: int) -> dict[str, Any]:
         plan = build_plan(PlanSpec.scenario(name), robot)
         first = simulate(plan, iterations=iterations, synchronizer="fixed", robot=robot, seed=0)
         learned = first.learning
+        history = learned.history()
         entry: dict[str, Any] = {
-            "tip_error_max_mm_last": learned.history()[-1]["tip_error_max_mm"],
+            "iterations": len(history),
+            "tip_error_max_mm_first": history[0]["tip_error_max_mm"],
+            "tip_error_max_mm_last": history[-1]["tip_error_max_mm"],
+            "actuator_error_max_mm_last": history[-1]["actuator_error_max_mm"],
             "learning_wall_s": learned.wall_s,
         }
         for sync in SYNCHRONIZERS:
@@ -301,6 +305,138 @@ def verdicts(
     }
     v = every["wall_ratio"]["median_of_ratios"]
     out["all.wall_ratio"] = {"value": v, "verdict": verdict("wall_ratio", v)}
+    return out
+
+
+_MARK = {"goal": "meets goal", "must reach": "meets must-reach", "falls short": "FALLS SHORT"}
+
+
+def _fmt(value: Any, fmt: str) -> str:
+    return "n/a" if value is None else fmt.format(value)
+
+
+def _target(key: str, fmt: str) -> str:
+    _, must, goal, direction = TARGETS[key]
+    return f"{direction} {fmt.format(must)} (goal {fmt.format(goal)})"
+
+
+def _worst(*verdicts_: str) -> str:
+    order = ("falls short", "must reach", "goal")
+    return min(verdicts_, key=order.index)
+
+
+def rows(res: dict[str, Any]) -> list[tuple[str, str, str, str]]:
+    """(figure, fixed, adaptive, target) rows of a :func:`run` result, verdicts inline.
+
+    A section that failed (``{"error": ...}``) gives one row that says so.
+    """
+    if "error" in res:
+        err = "error: " + str(res["error"])[:80]
+        return [("issue 9: fixed vs adaptive synchronizer", err, err, "")]
+    out: list[tuple[str, str, str, str]] = []
+    names = {
+        "irregular": f"{res['seeds']} irregular seeds",
+        "neurokit": f"{res['traces']} neurokit2 traces",
+    }
+    for k in SETS:
+        sm = res["sets"][k]
+        cells = []
+        for sync in SYNCHRONIZERS:
+            d = sm[sync]
+            p50, p95 = d["tip_to_focus_p50_mm"], d["tip_to_focus_p95_mm"]
+            v = _worst(verdict("tip_to_focus_p50_mm", p50), verdict("tip_to_focus_p95_mm", p95))
+            cells.append(
+                f"{_fmt(p50, '{:.2f}')} / {_fmt(p95, '{:.2f}')} mm ({d['done']} done), {_MARK[v]}"
+            )
+        out.append(
+            (
+                f"clinical, {names[k]}: tip to focus at end of insertion p50 / p95",
+                *cells,
+                "<= 1.0 / <= 2.5 mm (goal 0.5 / 1.0)",
+            )
+        )
+    for k in SETS:
+        sm = res["sets"][k]
+        cells = []
+        for sync in SYNCHRONIZERS:
+            d = sm[sync]
+            v = d["done_within_60s"]
+            n_ok = round(v * d["punctures"]) if v is not None else 0
+            cells.append(
+                f"{_fmt(v and 100 * v, '{:.0f}')} % ({n_ok}/{d['punctures']}), "
+                f"{_MARK[verdict('done_within_60s', v)]}"
+            )
+        out.append(
+            (
+                f"clinical, {names[k]}: insertions done within 60 s of arming",
+                *cells,
+                ">= 90 % (goal 98 %)",
+            )
+        )
+    every = res["all"]
+    out.append(
+        (
+            "clinical, all patients: M2 axis error max during insertion, p95",
+            *(
+                f"{_fmt(every[s]['m2_axis_error_p95_mm'], '{:.2f}')} mm, "
+                f"{_MARK[verdict('m2_axis_error_p95_mm', every[s]['m2_axis_error_p95_mm'])]}"
+                for s in SYNCHRONIZERS
+            ),
+            _target("m2_axis_error_p95_mm", "{:.1f} mm"),
+        )
+    )
+    out.append(
+        (
+            "clinical, all patients: tip path error max during insertion, p95",
+            *(_fmt(every[s]["tip_path_error_p95_mm"], "{:.2f} mm") for s in SYNCHRONIZERS),
+            "",
+        )
+    )
+    out.append(
+        (
+            "clinical, all patients: outcomes",
+            *(
+                ", ".join(f"{o} {n}" for o, n in sorted(every[s]["outcomes"].items()))
+                for s in SYNCHRONIZERS
+            ),
+            "",
+        )
+    )
+    wr = every["wall_ratio"]
+    out.append(
+        (
+            "wall time of one puncture, adaptive / fixed (median of per-patient ratios; "
+            "ratio of sums)",
+            f"median {_fmt(every['fixed']['wall_p50_s'], '{:.2f}')} s per puncture",
+            f"{_fmt(wr['median_of_ratios'], '{:.2f}')}; {_fmt(wr['ratio_of_sums'], '{:.2f}')}, "
+            f"{_MARK[verdict('wall_ratio', wr['median_of_ratios'])]}",
+            _target("wall_ratio", "{:.1f}"),
+        )
+    )
+    paper = res["regular"]["paper"]
+    tip = paper["tip_error_max_mm_last"]
+    cell = f"{_fmt(tip, '{:.2e}')} mm, {_MARK[verdict('paper_tip_error_last_mm', tip)]}"
+    out.append(
+        (
+            f"paper, regular breathing, {paper['iterations']} iterations: tip error max, "
+            "last iteration (learning does not depend on the synchronizer)",
+            cell,
+            cell,
+            "<= 0.05 mm (goal: no worse than fixed)",
+        )
+    )
+    for name in ("paper", "clinical"):
+        reg = res["regular"][name]
+        out.append(
+            (
+                f"{name}, regular breathing: tip to focus at end of insertion",
+                *(
+                    f"{_fmt(reg[s]['tip_to_focus_mm'], '{:.3f}')} mm ({reg[s]['outcome']})"
+                    for s in SYNCHRONIZERS
+                ),
+                "",
+            )
+        )
     return out
 
 

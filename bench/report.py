@@ -31,8 +31,7 @@ def _part(srv: dict[str, Any], key: str) -> dict[str, Any]:
 
 def rows(d: dict[str, Any]) -> list[tuple[str, str, str]]:
     """(figure, measured, target) rows from a ``make bench`` result."""
-    p, cl, s = d["paper"], d["clinical"], d["speed"]
-    irr = cl["irregular"]
+    p, s = d["paper"], d["speed"]
     out = [
         (
             "paper, 20 iterations: tip error max, last iteration",
@@ -49,17 +48,6 @@ def rows(d: dict[str, Any]) -> list[tuple[str, str, str]]:
             "paper: tip to focus at the end of insertion (regular)",
             _f(p["tip_to_focus_mm_regular"], "{:.2e} mm"),
             "",
-        ),
-        (
-            "clinical: tip to focus, regular breathing",
-            _f(cl["tip_to_focus_mm_regular"], "{:.3f} mm"),
-            "",
-        ),
-        (
-            f"clinical, irregular breathing, {irr['completed']}/{irr['seeds']} seeds, "
-            "fixed-timer synchronizer: tip to focus p50 / p95",
-            f"{_f(irr['p50_mm'], '{:.2f}')} / {_f(irr['p95_mm'], '{:.2f}')} mm",
-            "baseline",
         ),
         (
             "speed: ilc_wall_s / bare_wall_s (160,000 steps)",
@@ -114,9 +102,26 @@ def rows(d: dict[str, Any]) -> list[tuple[str, str, str]]:
     return out
 
 
+def breathing_rows(d: dict[str, Any]) -> list[tuple[str, str, str, str]]:
+    """(figure, fixed, adaptive, target) rows of issue 9 (``bench.breathing``)."""
+    from bench.breathing import rows as _rows
+
+    return _rows(d.get("breathing") or {"error": "not measured"})
+
+
 def markdown(d: dict[str, Any]) -> str:
+    """The README's results: the main table, then fixed vs adaptive side by side (issue 9)."""
     lines = ["| figure | measured | target |", "| --- | --- | --- |"]
     lines += [f"| {a} | {b} | {c} |" for a, b, c in rows(d)]
+    lines += [
+        "",
+        "Fixed-timer (the paper's) vs adaptive synchronizer on the same patients; a figure that "
+        "misses its must-reach target is marked FALLS SHORT.",
+        "",
+        "| figure | fixed | adaptive | target |",
+        "| --- | --- | --- | --- |",
+    ]
+    lines += [f"| {a} | {b} | {c} | {t} |" for a, b, c, t in breathing_rows(d)]
     return "\n".join(lines)
 
 

@@ -5,17 +5,20 @@ Prints a table and writes ``bench/results/latest.json``:
 * ``paper``: 20 ILC iterations of the paper scenario (model error, friction and disturbance
   on): per-iteration tip / actuator / joint errors, the fall from iteration 1 to 20, the
   final state (paper Tables 1-3) and the regular-breathing tip-to-focus distance;
-* ``clinical``: the clinical scenario learned once (20 iterations), then phase 2 with regular
-  breathing and with ``IrregularBreathing(seed)`` for ``--seeds`` seeds under the paper's
-  fixed-timer synchronizer (the baseline): tip-to-focus p50 / p95 / max;
+* ``breathing`` (issue 9, :mod:`bench.breathing`): the clinical scenario learned once
+  (20 iterations), then the fixed-timer (the paper's, the baseline) and the adaptive
+  synchronizer back to back on the same patients: ``--seeds`` irregular-generator seeds and
+  ``--traces`` neurokit2 traces, in ``--workers`` processes; tip-to-focus p50 / p95, insertions
+  done within 60 s of arming, M2 axis error, wall-time ratio, and the regular-breathing
+  figures of ``paper`` and ``clinical`` per synchronizer;
 * ``speed``: ``ppsr bench`` (ILC vs bare pinocchio loop, pinocchio vs roboticstoolbox);
 * ``server``: against the real app on loopback — ``POST /plans`` latency (paper, p50/p99),
   abort latency (abort request -> first ``retracting`` stream frame, p99 over >= 50 aborts),
   the dashboard's CPU at 30 Hz with one browser, and a 30 s load run (20 REST clients +
   2 stream clients), each from its module in ``bench/``.
 
-Usage: ``python -m bench.run [--seeds 20] [--repeats 3] [--rtb-steps 200] [--quick]
-[--no-server]``.
+Usage: ``python -m bench.run [--seeds 50] [--traces 20] [--workers 2] [--repeats 3]
+[--rtb-steps 200] [--quick] [--no-server]``.
 """
 
 from __future__ import annotations
@@ -28,8 +31,6 @@ import time
 import warnings
 from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -65,49 +66,14 @@ def _paper(iterations: int) -> dict[str, Any]:
     }
 
 
-def _clinical(iterations: int, seeds: int) -> dict[str, Any]:
-    from ppsr_core.control import simulate
-    from ppsr_core.planning import PlanSpec, build_plan
+def _breathing(seeds: int, traces: int, workers: int, iterations: int) -> dict[str, Any]:
+    """Issue 9 (``bench.breathing``); a failure is reported in the table, not hidden."""
+    from bench import breathing
 
-    plan = build_plan(PlanSpec.scenario("clinical"))
-    regular = simulate(plan, iterations=iterations, breathing="regular", seed=0)
-    learned = regular.learning
-    per_seed = []
-    for seed in range(seeds):
-        r = simulate(plan, learned=learned, breathing="irregular", seed=seed)
-        p = r.puncture
-        per_seed.append(
-            {
-                "seed": seed,
-                "phase": p.phase,
-                "fault_reason": p.fault_reason,
-                "tip_to_focus_mm": p.tip_to_focus_mm,
-                "trigger_error_s": None
-                if p.trigger_s is None or p.true_peak_s is None
-                else p.trigger_s - p.true_peak_s,
-            }
-        )
-        print(
-            f"  clinical irregular seed {seed:2d}: {p.phase:6s} "
-            f"tip-to-focus {p.tip_to_focus_mm if p.tip_to_focus_mm is not None else 'n/a'}",
-            file=sys.stderr,
-        )
-    ttf = np.array([s["tip_to_focus_mm"] for s in per_seed if s["tip_to_focus_mm"] is not None])
-    last = learned.records[-1]
-    return {
-        "learning_tip_error_max_mm_first": learned.records[0].tip_error_max_mm,
-        "learning_tip_error_max_mm_last": last.tip_error_max_mm,
-        "learning_actuator_error_max_mm_last": last.actuator_error_max_mm,
-        "tip_to_focus_mm_regular": regular.puncture.tip_to_focus_mm,
-        "irregular": {
-            "seeds": seeds,
-            "completed": int(ttf.size),
-            "p50_mm": float(np.percentile(ttf, 50)) if ttf.size else None,
-            "p95_mm": float(np.percentile(ttf, 95)) if ttf.size else None,
-            "max_mm": float(ttf.max()) if ttf.size else None,
-            "per_seed": per_seed,
-        },
-    }
+    try:
+        return breathing.run(seeds=seeds, traces=traces, workers=workers, iterations=iterations)
+    except Exception as exc:  # reported in the table and the JSON
+        return {"error": f"{type(exc).__name__}: {exc}"}
 
 
 def _server(quick: bool) -> dict[str, Any]:
@@ -201,8 +167,6 @@ def _table(out: dict[str, Any]) -> None:
         )
     c.print(t)
     s = out["speed"]
-    cl = out["clinical"]
-    irr = cl["irregular"]
     summary = Table(title="summary")
     summary.add_column("figure")
     summary.add_column("value", justify="right")
@@ -216,17 +180,6 @@ def _table(out: dict[str, Any]) -> None:
         ),
         ("paper tip error fall 1 -> last", f"{p['tip_fall']:.0f}x", ">= 10x"),
         ("paper tip-to-focus, regular", f"{p['tip_to_focus_mm_regular']:.2e} mm", ""),
-        ("clinical tip-to-focus, regular", f"{cl['tip_to_focus_mm_regular']:.2e} mm", ""),
-        (
-            f"clinical irregular p50 ({irr['completed']}/{irr['seeds']} seeds)",
-            f"{irr['p50_mm']:.2f} mm" if irr["p50_mm"] is not None else "n/a",
-            "baseline",
-        ),
-        (
-            "clinical irregular p95",
-            f"{irr['p95_mm']:.2f} mm" if irr["p95_mm"] is not None else "n/a",
-            "baseline",
-        ),
         ("ilc_wall_s / bare_wall_s", f"{s['ilc_wall_s']:.2f} / {s['bare_wall_s']:.2f} s", ""),
         ("ratio (wall)", f"{s['ratio']:.3f}", "<= 1.5"),
         ("ratio (cpu)", f"{s['ratio_cpu']:.3f}", ""),
@@ -238,20 +191,33 @@ def _table(out: dict[str, Any]) -> None:
     for r in rows:
         summary.add_row(*r)
     c.print(summary)
+    from bench.breathing import rows as breathing_rows
+
+    b = out["breathing"]
+    t9 = Table(title="issue 9: fixed vs adaptive synchronizer, same patients")
+    for col in ("figure", "fixed", "adaptive", "target"):
+        t9.add_column(col)
+    for r in breathing_rows(b):
+        t9.add_row(*r)
+    c.print(t9)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.run", description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--seeds", type=int, default=50)
+    ap.add_argument("--traces", type=int, default=20)
+    ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--iterations", type=int, default=20)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--rtb-steps", type=int, default=200)
-    ap.add_argument("--quick", action="store_true", help="5 seeds, 1 repeat, 30 rtb steps")
+    ap.add_argument(
+        "--quick", action="store_true", help="4 seeds, 2 traces, 1 repeat, 30 rtb steps"
+    )
     ap.add_argument("--no-server", action="store_true", help="skip the server benchmarks")
     ap.add_argument("--out", default=str(RESULTS / "latest.json"))
     args = ap.parse_args(argv)
     if args.quick:
-        args.seeds, args.repeats, args.rtb_steps = 5, 1, 30
+        args.seeds, args.traces, args.repeats, args.rtb_steps = 4, 2, 1, 30
     from ppsr_core.control.benchmark import speed_benchmark
 
     t0 = time.perf_counter()
@@ -260,8 +226,10 @@ def main(argv: list[str] | None = None) -> int:
     }
     print("paper scenario ...", file=sys.stderr)
     out["paper"] = _paper(args.iterations)
-    print("clinical scenario ...", file=sys.stderr)
-    out["clinical"] = _clinical(args.iterations, args.seeds)
+    print("breathing: fixed vs adaptive synchronizer ...", file=sys.stderr)
+    t_b = time.perf_counter()
+    out["breathing"] = _breathing(args.seeds, args.traces, args.workers, args.iterations)
+    out["breathing_wall_s"] = time.perf_counter() - t_b
     print("speed ...", file=sys.stderr)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
