@@ -15,9 +15,14 @@ and synchronizer it summarises them (:func:`summarise`) and holds them against :
 The regular-breathing ``paper`` scenario (20 iterations) gives the learning figure and each
 synchronizer's regular tip-to-focus.
 
-Workers get the plan and the learning pickled once (a few MB, < 10 ms to load) and rebuild
-only the robot: rebuilding would cost ~0.5 s for the plan and ~4 s for the learning per
-worker. Usage: ``python -m bench.breathing [--seeds 50] [--traces 20] [--workers 2]``.
+Workers get the plan and the learning pickled once (~9 MB, < 10 ms to load) and rebuild only
+the robot (~4 ms): rebuilding would cost 0.5-1.3 s for the plan and ~4 s for the learning per
+worker. The pool forks where it can: measured with 2 workers, a forked pool has run its first
+tasks 0.04 s after it starts, a spawned one 7 s after (each child imports the project and loads
+the compiled kernels again), and a forked child inherits the kernels the regular runs compiled,
+so no puncture pays a compilation in its wall time.
+
+Usage: ``python -m bench.breathing [--seeds 50] [--traces 20] [--workers 2]``.
 """
 
 from __future__ import annotations
@@ -216,7 +221,7 @@ def run(
     traces: int = 20,
     workers: int = 2,
     iterations: int = 20,
-    start_method: str = "spawn",
+    start_method: str | None = None,
 ) -> dict[str, Any]:
     """Both synchronizers on ``seeds`` irregular and ``traces`` neurokit2 patients.
 
@@ -225,7 +230,8 @@ def run(
         traces: neurokit2 patients (trace seeds ``0 .. traces-1``).
         workers: Worker processes (1: in this process, no pool).
         iterations: ILC iterations of the learning.
-        start_method: ``"spawn"`` or ``"fork"`` for the pool.
+        start_method: ``"fork"``, ``"spawn"`` or ``"forkserver"`` for the pool (default fork
+            where the platform has it, else spawn).
 
     Returns:
         ``{"regular": ..., "sets": {set: summary}, "all": summary, "patients": [...],
@@ -233,6 +239,8 @@ def run(
     """
     from ppsr_core.robot import default_robot
 
+    if start_method is None:
+        start_method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
     t0 = time.perf_counter()
     robot = default_robot()
     regular = _regular(robot, iterations)
@@ -473,7 +481,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=50)
     ap.add_argument("--traces", type=int, default=20)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--start-method", default="spawn", choices=("spawn", "fork", "forkserver"))
+    ap.add_argument("--start-method", default=None, choices=("spawn", "fork", "forkserver"))
     ap.add_argument("--out", default=None, help="write the result JSON here")
     args = ap.parse_args(argv)
     res = run(args.seeds, args.traces, args.workers, start_method=args.start_method)
