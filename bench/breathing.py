@@ -439,7 +439,7 @@ def rows(res: dict[str, Any]) -> list[tuple[str, str, str, str]]:
             (
                 f"{name}, regular breathing: tip to focus at end of insertion",
                 *(
-                    f"{_fmt(reg[s]['tip_to_focus_mm'], '{:.3f}')} mm ({reg[s]['outcome']})"
+                    f"{_fmt(reg[s]['tip_to_focus_mm'], '{:.3g}')} mm ({reg[s]['outcome']})"
                     for s in SYNCHRONIZERS
                 ),
                 "",
