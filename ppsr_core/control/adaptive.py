@@ -74,7 +74,10 @@ class AdaptiveConfig:
         lead_s: Extra prediction horizon beyond the sensor latency (control delay) [s].
         gate_fraction: The needle may start once the state is within this fraction of the
             breath's depth above its end-exhale level, on the way down.
-        pause_fraction: The advance pauses while the state is above this fraction.
+        pause_fraction: The advance pauses while the state is above this fraction (once the
+            tip is through the skin).
+        start_fraction: The needle does not start while the state is above this fraction
+            (its first ``standoff_m`` are outside the body).
         insertion_speed_m_s: Cruise speed of the carriage during the insertion [m/s].
         insertion_blend_s: Smooth start and end of the insertion ramp [s].
         period_tolerance: A normal breath's period is within this fraction of the median.
@@ -100,17 +103,18 @@ class AdaptiveConfig:
     lead_s: float = 0.002
     gate_fraction: float = 0.3
     pause_fraction: float = 0.45
-    insertion_speed_m_s: float = 0.12
+    start_fraction: float = 0.75
+    insertion_speed_m_s: float = 0.14
     insertion_blend_s: float = 0.12
     period_tolerance: float = 0.3
     depth_tolerance: float = 0.3
     level_tolerance: float = 0.2
-    min_delay_fraction: float = 0.25
+    min_delay_fraction: float = 0.15
     gate_timeout_fraction: float = 0.9
     max_wait_s: float = 60.0
     max_calibration_s: float = 60.0
     track_blend_s: float = 1.0
-    settle_s: float = 0.15
+    settle_s: float = 0.2
     history: int = 8
     s_range: tuple[float, float] = (-0.6, 3.2)
     s_step: float = 0.02
@@ -128,6 +132,7 @@ class AdaptiveConfig:
             ("lead_s", 0.0, 0.5),
             ("gate_fraction", 0.01, 0.9),
             ("pause_fraction", 0.02, 2.0),
+            ("start_fraction", 0.02, 2.0),
             ("insertion_speed_m_s", 1e-3, 1.0),
             ("insertion_blend_s", 0.0, 2.0),
             ("period_tolerance", 0.01, 1.0),
@@ -290,12 +295,15 @@ class Breath:
     Attributes:
         peak_s: Inhalation peak [s]; ``period_s`` since the previous peak [s] (None first).
         peak_m: Height at the peak [m]; ``trough_m`` the end-exhale level before it [m].
+        exhale_s: From the previous peak to the middle of the end-exhale dwell before this
+            peak (where the height is within 10 % of the depth of its minimum) [s], or None.
     """
 
     peak_s: float
     period_s: float | None
     peak_m: float
     trough_m: float
+    exhale_s: float | None = None
 
     @property
     def depth_m(self) -> float:
@@ -497,6 +505,7 @@ class AdaptiveSynchronizer:
         self.breaths: list[Breath] = []
         self._seg_min = math.inf
         self._seg_max = -math.inf
+        self._seg: list[tuple[float, float]] = []  # (t, breathing height) since the last peak
         self.state = "calibrating"
         self.armed_s: float | None = None
         self.trigger_s: float | None = None
@@ -507,6 +516,7 @@ class AdaptiveSynchronizer:
         self._gate_level_m = 0.0
         self._gate_depth_m = 0.0
         self._tau = 0.0  # active insertion time (pauses excluded) [s]
+        self._reach_s_m = 0.0  # skin-to-focus depth when the insertion started [m]
         self._ramp: InsertionRamp | None = None
         self.insertion_end_s: float | None = None
         self._hold_start_s: float | None = None
@@ -525,19 +535,24 @@ class AdaptiveSynchronizer:
         if est is not None:
             self._seg_min = min(self._seg_min, est[1])
             self._seg_max = max(self._seg_max, est[1])
+            if len(self._seg) < 100_000:
+                self._seg.append((t - self.estimator.latency_s, est[1]))
 
     def on_peak(self, peak_s: float, now_s: float) -> str | None:
         """Take a confirmed inhalation peak; returns the sub-state it leads to, or None."""
         prev = self.breaths[-1].peak_s if self.breaths else None
+        dwell = self._dwell_centre_s()
         breath = Breath(
             peak_s=float(peak_s),
             period_s=None if prev is None else float(peak_s) - prev,
             peak_m=self._seg_max,
             trough_m=self._seg_min,
+            exhale_s=None if (prev is None or dwell is None or dwell <= prev) else dwell - prev,
         )
         est = self.estimator.estimate(now_s)
         # the next breath's segment starts now (on the way down from this peak)
         self._seg_min = self._seg_max = est[1] if est is not None else -math.inf
+        self._seg = []
         if not (math.isfinite(breath.peak_m) and math.isfinite(breath.trough_m)):
             return None
         self.breaths.append(breath)
@@ -560,6 +575,27 @@ class AdaptiveSynchronizer:
                 self.trigger_s = None
             return self.state
         return None
+
+    def _dwell_centre_s(self) -> float | None:
+        """Middle of the end-exhale dwell of the segment since the last peak [s], or None."""
+        if len(self._seg) < 3 or not math.isfinite(self._seg_max - self._seg_min):
+            return None
+        seg = np.asarray(self._seg)
+        h = seg[:, 1]
+        i = int(np.argmin(h))
+        low = h <= h[i] + 0.1 * (self._seg_max - self._seg_min)
+        lo = i
+        while lo > 0 and low[lo - 1]:
+            lo -= 1
+        hi = i
+        while hi < h.size - 1 and low[hi + 1]:
+            hi += 1
+        return 0.5 * float(seg[lo, 0] + seg[hi, 0])
+
+    def exhale_estimate_s(self) -> float | None:
+        """Median time from a peak to the middle of the following end-exhale dwell [s]."""
+        values = [b.exhale_s for b in self._recent() if b.exhale_s is not None]
+        return float(np.median(values)) if values else None
 
     # --- the patient's statistics ---------------------------------------------------------
 
@@ -629,14 +665,15 @@ class AdaptiveSynchronizer:
         if self.state == "gate_armed" and self.trigger_s is not None:
             est = self.estimator.estimate(t)
             period = self.period_estimate_s()
-            if t - self.trigger_s > c.gate_timeout_fraction * period:
+            exhale = self.exhale_estimate_s() or 0.5 * period
+            if t - self.trigger_s > exhale + c.gate_timeout_fraction * 0.5 * period:
                 self.state = "waiting_normal_breath"  # this exhale never reached the gate
                 self.trigger_s = None
             elif (
                 est is not None
                 and self.estimator.reliable(t)
                 and t >= self.trigger_s + self.delay_s
-                and self._relative(est[1]) <= c.gate_fraction
+                and self._gate_open(t, est)
                 and est[3] <= 0.25 * self._gate_depth_m / period
             ):
                 self._start_insertion(t, est)
@@ -650,17 +687,36 @@ class AdaptiveSynchronizer:
             return "deferred"
         return None
 
+    def _insertion_length_s(self, s: float) -> float:
+        """Length of the insertion ramp from state s, settling included [s]."""
+        c = self.config
+        reach = self.standoff_m + float(self.paths.at(s)[0][6])
+        return reach / c.insertion_speed_m_s + c.insertion_blend_s + c.settle_s
+
+    def _gate_open(self, t: float, est: tuple[float, ...]) -> bool:
+        """The moment to start: the insertion (settling included) then ends at the predicted
+        middle of this exhale's end-exhale dwell; without that prediction yet, once the
+        state is down to ``gate_fraction``. Never above ``pause_fraction``."""
+        rel = self._relative(est[1])
+        exhale = self.exhale_estimate_s()
+        if self.trigger_s is None or rel > self.config.start_fraction:
+            return False
+        if exhale is None:
+            return rel <= self.config.gate_fraction
+        length = self._insertion_length_s(est[1] / self.paths.travel_m)
+        return t >= self.trigger_s + exhale - length
+
     def calibration_timed_out(self, t: float) -> bool:
         """True while still calibrating past ``max_calibration_s``."""
         return self.state == "calibrating" and t > self.config.max_calibration_s
 
-    def _start_insertion(self, t: float, est: tuple[float, float, float]) -> None:
+    def _start_insertion(self, t: float, est: tuple[float, ...]) -> None:
         c = self.config
         s = est[1] / self.paths.travel_m
-        reach = self.standoff_m + float(self.paths.at(s)[0][6])
-        length = reach / c.insertion_speed_m_s + c.insertion_blend_s
+        length = self._insertion_length_s(s) - c.settle_s
         self._ramp = InsertionRamp(0.0, length, min(c.insertion_blend_s, 0.5 * length))
         self.insertion_start_s = t
+        self._reach_s_m = float(self.paths.at(s)[0][6])
         self.state = "inserting"
         self._tau = 0.0
 
@@ -668,7 +724,8 @@ class AdaptiveSynchronizer:
         c = self.config
         est = self.estimator.estimate(t)
         ok = est is not None and self.estimator.reliable(t)
-        if ok and self._relative(est[1]) <= c.pause_fraction:
+        outside = self._sigma()[0] * (self.standoff_m + self._reach_s_m) < self.standoff_m
+        if ok and (outside or self._relative(est[1]) <= c.pause_fraction):
             if self.state == "paused":
                 self.state = "inserting"
             self._tau += self.dt_s

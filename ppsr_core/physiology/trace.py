@@ -72,9 +72,9 @@ MIN_BREATHS: int = 5
 SMOOTH_CUTOFF_HZ: float = 3.0
 #: Accepted resampling rates of RecordedBreathing [Hz].
 RATE_RANGE_HZ: tuple[float, float] = (5.0, 2000.0)
-#: The hysteresis waveform of a recorded trace is x / sqrt(1 + x^2), x = (ds/dt) / (this x
-#: the 95th percentile of |ds/dt|).
-LATERAL_SPEED_SCALE: float = 0.5
+#: The hysteresis waveform of a recorded trace is (x / sqrt(1 + x^2))^3, x = (ds/dt) / (this x
+#: the 95th percentile of |ds/dt|): largest mid-breath, zero with zero slope at the turns.
+LATERAL_SPEED_SCALE: float = 0.35
 
 
 def _fail(message: str, field_name: str, **details: Any) -> BreathingTraceError:
@@ -476,15 +476,21 @@ class RecordedBreathing(BreathingWaveforms):
             if order == 0:
                 d = d - tr.end_exhale_level_mm
             return _checks.out(d / span, scalar)
+        # w = c^3 with c = v / sqrt(1 + v^2): bounded by 1, the sign of ds/dt, and zero with
+        # zero slope at the turns like the generator's sin^3(2u)
         v = self._displacement(arr, 1) / span / self._lateral_speed
-        g = 1.0 / np.sqrt(1.0 + v * v)
+        r = 1.0 / np.sqrt(1.0 + v * v)
+        c = v * r
         if order == 0:
-            return _checks.out(v * g, scalar)
+            return _checks.out(c**3, scalar)
         dv = self._displacement(arr, 2) / span / self._lateral_speed
+        c1 = r**3  # dc/dv
         if order == 1:
-            return _checks.out(g**3 * dv, scalar)
+            return _checks.out(3.0 * c * c * c1 * dv, scalar)
         d2v = self._displacement(arr, 3) / span / self._lateral_speed
-        return _checks.out(g**3 * d2v - 3.0 * v * g**5 * dv * dv, scalar)
+        c2 = -3.0 * v * r**5  # d2c/dv2
+        w2 = 3.0 * (2.0 * c * c1 * c1 + c * c * c2)  # d2w/dv2
+        return _checks.out(w2 * dv * dv + 3.0 * c * c * c1 * d2v, scalar)
 
     def baseline(self, t: ArrayOrFloat) -> ArrayOrFloat:
         """Zeros [m]: the drift is in the recording itself."""
