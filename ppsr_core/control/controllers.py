@@ -8,7 +8,7 @@
   ``F = Kp e + Kd e' + u``.
 
 The learning loop (``ilc._FusedLoop``) evaluates exactly these laws in a fused matrix form;
-``tests/test_control_ilc.py`` checks the two agree to rounding.
+``tests/core/test_control_ilc.py`` checks the two agree to rounding.
 """
 
 from __future__ import annotations

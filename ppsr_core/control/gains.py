@@ -59,7 +59,7 @@ Kd_motor            -10                     ``actuator_ilc_kd``          55 (see
 3. The paper's arm ILC vectors span five decades (0.05 ... 4000) and have no unit; read as
    acceleration-level gains against arm_kp they diverge at DC on joints 3, 5 and 6
    (``|1 - Kp_ilc / Kp| > 1``) and learn nothing on joint 1 (measured: with PID 20 / 5 they
-   leave the joint limits in iteration 2; ``tests/test_control_ilc.py`` keeps that check).
+   leave the joint limits in iteration 2; ``tests/core/test_control_ilc.py`` keeps that check).
    The learning filter is set equal to the feedback (``L = C``), the classical choice with
    the bound of note 1.
 4. Kp_motor = 0.1 N/m against a 3000 N/m loop learns ~3e-5 of the error per iteration, and a

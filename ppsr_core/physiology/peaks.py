@@ -21,7 +21,7 @@ sensor's time base) is ``max(fit_half_window_s, t_fall) + smooth_s / 2``, ``t_fa
 time the smoothed signal needs to fall by ``prominence_m`` after the peak (for a Lujan peak of
 amplitude a, exponent n, period T: ``t_fall ~ (T / pi) sqrt(p / (n a))``, 0.29 s for T = 4 s,
 n = 2, a = 6 mm, p = 1 mm). With the defaults (0.7 s, 0.3 s) that is ~0.86 s, well inside the
-synchronizer's T/2 = 2 s delay. Measured (tests/test_sensor.py, 100 Hz, 0.1 mm noise, 6 mm
+synchronizer's T/2 = 2 s delay. Measured (tests/core/test_sensor.py, 100 Hz, 0.1 mm noise, 6 mm
 skin travel, regular and irregular breathing, with and without a human heartbeat): peak-time
 error at most ~7 ms (rms ~2-3 ms), i.e. below one sample period. A shorter window gives a
 shorter latency and a larger error (error ~ W^-1.5); setting ``smooth_s`` to the cardiac

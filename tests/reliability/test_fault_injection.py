@@ -203,7 +203,7 @@ def test_20_supervised_aborts_at_random_instants(tmp_path: Path, plan500) -> Non
     rng = np.random.default_rng(6002)
     # nominal session timing of the paper's fixed timer (simulated seconds of the puncture):
     # trigger ~1.6 s, needle at ~2.0 s, holding ~5.0-6.0 s; aborts are drawn over [0, 5.5] s,
-    # or during learning (the adaptive synchronizer's aborts: tests/test_control_adaptive.py)
+    # or during learning (the adaptive synchronizer's aborts: tests/core/test_control_adaptive.py)
     t_last = 5.5
     hit: Counter[str] = Counter()
     acks = []

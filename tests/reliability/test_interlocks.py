@@ -1,6 +1,6 @@
 """Interlocks of the synchronized puncture (issue 6 §1), on the core ``PunctureRun``.
 
-What ``tests/test_control_sync.py`` already checks (regular breathing, first-peak trigger): the
+What ``tests/core/test_control_sync.py`` already checks (regular breathing, first-peak trigger): the
 needle reference is exactly 0 before trigger + T' and never above the planned depth; an abort
 while inserting retracts at the safe speed; an abort while waiting stops at once; a dropout
 while waiting or inserting faults; no trigger faults. This file adds the rest:

@@ -20,7 +20,7 @@ from ppsr_core.physiology import (
 )
 from ppsr_core.physiology import trace as trace_mod
 
-ASSETS = Path(__file__).resolve().parents[1] / "ui_assets" / "traces"
+ASSETS = Path(__file__).resolve().parents[2] / "ui_assets" / "traces"
 PERIOD_S = 4.0
 EXHALE_MM, INHALE_MM = 2.0, 12.0
 
