@@ -300,3 +300,101 @@ def test_abort_while_inserting_retracts(clinical, learned, robot) -> None:
         phases.append(run.phase)
     assert "retracting" in phases and run.phase == "aborted"
     assert abs(run.q[6]) < 5e-4
+
+
+# --- the interlocks with the adaptive synchronizer ----------------------------------------------
+
+
+def record(run: PunctureRun) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """Step to the end: per step the workphase, the reference let through (7) and q (7)."""
+    phases, refs, qs = [], [], []
+    while not run.done:
+        run.step()
+        phases.append(run.phase)
+        refs.append(np.array(run._q_ref_prev))
+        qs.append(np.array(run.q))
+    return phases, np.array(refs), np.array(qs)
+
+
+def test_reference_speeds_and_depth_stay_within_the_limits(clinical, learned, robot) -> None:
+    breathing = IrregularBreathing(seed=8, sigh_rate_per_min=6.0)  # sighs while in tissue too
+    physiology = dataclasses.replace(clinical.spec.physiology(), breathing=breathing)
+    run = run_patient(clinical, learned, robot, physiology, 8, config=PunctureConfig(hold_s=3.0))
+    phases, refs, _ = record(run)
+    assert run.phase in ("done", "deferred"), run.fault_reason
+    speed = np.abs(np.diff(refs, axis=0)) / run.dt_s
+    assert np.all(speed <= np.asarray(robot.velocity_limit) + 1e-9)
+    assert refs[:, 6].max() <= run._depth_cap + 1e-12
+    assert refs[:, 6].min() >= 0.0
+    waiting = np.array([p == "waiting_trigger" for p in phases])
+    assert np.all(refs[waiting, 6] == 0.0)
+
+
+@pytest.mark.parametrize(
+    "sub_state", ["calibrating", "waiting_normal_breath", "inserting", "holding"]
+)
+def test_abort_in_every_sub_state_retracts(clinical, learned, robot, sub_state) -> None:
+    physiology = patient_physiology(clinical, "irregular", 6)
+    run = run_patient(
+        clinical, learned, robot, physiology, 6, config=PunctureConfig(retract_speed_m_s=0.12)
+    )
+    while run.sync.state != sub_state or (sub_state == "inserting" and run.q[6] < 0.01):
+        run.step()
+        assert not run.done, run.phase
+    run.abort("operator")
+    phases, refs, _ = record(run)
+    assert run.phase == "aborted" and abs(run.q[6]) < 5e-4
+    assert np.all(np.diff(refs[:, 6]) <= 1e-12)  # the carriage reference never rises again
+    assert (sub_state in ("inserting", "holding")) == ("retracting" in phases)
+
+
+def test_a_short_dropout_mid_insertion_pauses_the_advance(clinical, learned, robot) -> None:
+    """Shorter than the tolerance: no fault, and the needle does not advance while the state
+    estimate is unreliable (it holds its place in the tissue)."""
+    physiology = patient_physiology(clinical, "irregular", 0)
+    probe = run_patient(clinical, learned, robot, physiology, 0)
+    while not (probe.phase == "inserting" and probe.q[6] > 0.06):
+        probe.step()
+    t0 = probe.t_s
+    window = (t0, t0 + 0.4)
+    sensor = LaserSensor(seed=0, dropouts=[window])
+    run = PunctureRun(
+        clinical,
+        learned,
+        robot=robot,
+        physiology=physiology,
+        sensor=sensor,
+        gains=learned.gains,
+        synchronizer="adaptive",
+        config=PunctureConfig(max_dropout_s=0.5),
+    )
+    taus = []
+    while not run.done:
+        run.step()
+        if window[0] + 0.1 <= run.t_s <= window[1]:  # the estimate's gap tolerance passed
+            taus.append(run.sync._tau)
+    assert run.phase == "done", run.fault_reason
+    assert run.sync.pauses >= 1
+    assert taus and max(taus) - min(taus) <= run.dt_s + 1e-12
+
+
+def test_a_long_dropout_mid_insertion_retracts_and_faults(clinical, learned, robot) -> None:
+    physiology = patient_physiology(clinical, "irregular", 0)
+    probe = run_patient(clinical, learned, robot, physiology, 0)
+    while not (probe.phase == "inserting" and probe.q[6] > 0.06):
+        probe.step()
+    t0 = probe.t_s
+    run = PunctureRun(
+        clinical,
+        learned,
+        robot=robot,
+        physiology=physiology,
+        sensor=LaserSensor(seed=0, dropouts=[(t0, t0 + 10.0)]),
+        gains=learned.gains,
+        synchronizer="adaptive",
+        config=PunctureConfig(max_dropout_s=0.5, retract_speed_m_s=0.12),
+    )
+    phases, _, _ = record(run)
+    assert "retracting" in phases
+    assert run.phase == "fault" and run.fault_reason == "sensor_dropout"
+    assert abs(run.q[6]) < 5e-4

@@ -91,6 +91,8 @@ class AdaptiveConfig:
         max_wait_s: Deferred when no insertion has started this long after arming [s].
         max_calibration_s: Fault (``no_trigger``) when calibration has not ended by then [s].
         track_blend_s: Blend from the initial pose onto the state-indexed arm path [s].
+        reliable_gap_s: The state estimate is unreliable (the advance pauses, the gate stays
+            shut) once the newest valid laser sample is older than this [s].
         settle_s: After the ramp, the carriage settles this long at full depth before the
             insertion counts as ended (the tip at its final place) [s].
         history: Breaths the medians are taken over.
@@ -114,6 +116,7 @@ class AdaptiveConfig:
     max_wait_s: float = 60.0
     max_calibration_s: float = 60.0
     track_blend_s: float = 1.0
+    reliable_gap_s: float = 0.1
     settle_s: float = 0.2
     history: int = 8
     s_range: tuple[float, float] = (-0.6, 3.2)
@@ -143,6 +146,7 @@ class AdaptiveConfig:
             ("max_wait_s", 0.1, 3600.0),
             ("max_calibration_s", 1.0, 3600.0),
             ("track_blend_s", 0.0, 10.0),
+            ("reliable_gap_s", 0.01, 5.0),
             ("settle_s", 0.0, 5.0),
             ("s_step", 1e-3, 0.5),
         ):
@@ -180,7 +184,8 @@ class BreathingStateEstimator:
         fit_window_s: Window of the line fit without heartbeat [s].
         cardiac_period_s: The heart's period [s], or None.
         harmonics: Cardiac harmonics fitted.
-        max_gap_s: The estimate is unreliable once the newest valid sample is older [s].
+        max_gap_s: A gap in valid samples longer than this restarts the fit [s].
+        reliable_gap_s: The estimate is unreliable once the newest valid sample is older [s].
         max_horizon_s: Longest extrapolation; beyond it the estimate holds [s].
     """
 
@@ -192,6 +197,7 @@ class BreathingStateEstimator:
         cardiac_period_s: float | None = None,
         harmonics: int = 2,
         max_gap_s: float = 0.5,
+        reliable_gap_s: float = 0.1,
         max_horizon_s: float = 0.25,
     ) -> None:
         self.latency_s = _checks.real("sensor_latency_s", sensor_latency_s, ge=0.0)
@@ -203,6 +209,7 @@ class BreathingStateEstimator:
         )
         self.harmonics = _checks.integer("harmonics", harmonics, ge=1, le=5)
         self.max_gap_s = _checks.real("max_gap_s", max_gap_s, gt=0.0)
+        self.reliable_gap_s = _checks.real("reliable_gap_s", reliable_gap_s, gt=0.0)
         self.max_horizon_s = _checks.real("max_horizon_s", max_horizon_s, ge=0.0)
         self._keep_s = max(self.fit_window_s, self.cardiac_period_s or 0.0)
         self._buf: deque[tuple[float, float]] = deque()
@@ -249,7 +256,7 @@ class BreathingStateEstimator:
         return (
             self._fit is not None
             and self._last_valid_t is not None
-            and t - self._last_valid_t <= self.max_gap_s
+            and t - self._last_valid_t <= min(self.reliable_gap_s, self.max_gap_s)
         )
 
     def estimate(self, t: float) -> tuple[float, float, float, float, float] | None:
@@ -492,6 +499,7 @@ class AdaptiveSynchronizer:
             fit_window_s=c.fit_window_s,
             cardiac_period_s=None if heartbeat is None else 60.0 / float(heartbeat.rate_bpm),
             max_gap_s=max_gap_s,
+            reliable_gap_s=c.reliable_gap_s,
         )
         self._u_time = (
             None
