@@ -25,14 +25,16 @@ the sensor and control latency, and inserts where breathing is most reproducible
   ``calibration_breaths`` measure the patient (the plan's period is not used); then every
   peak is judged: a breath whose period, depth and end-exhale level are within tolerance of
   the recent median is *normal* and triggers; a sigh, a pause or a skipped breath does not.
-* **Gated insertion in the end-exhale phase.** After a normal peak and the delay module's
-  least wait (``min_delay_fraction`` of the measured period: the z^-k of the paper), the
-  needle starts when the estimated state comes down to ``gate_fraction`` of the breath's
-  depth above its end-exhale level, and advances evenly (``insertion_speed_m_s``) so that
-  the insertion ends in the long, stable end-exhale dwell; while it advances it follows the
-  tissue (depth and guide from the live state). If the state leaves the band (an early
-  breath), or the estimate becomes unreliable (dropout), the advance pauses: the needle holds
-  its place in the tissue and resumes when the state is back.
+* **An insertion timed to end in the end-exhale dwell.** Each breath also measures the time
+  from its peak to the middle of the end-exhale dwell that follows. After a normal peak and the
+  delay module's least wait (``min_delay_fraction`` of the measured period: the z^-k of the
+  paper), the needle starts so that the insertion, settling included, ends at the predicted
+  middle of this exhale's dwell (before any dwell is measured: once the state is down to
+  ``gate_fraction`` of the breath's depth), and advances evenly (``insertion_speed_m_s``);
+  while it advances it follows the tissue (depth and guide from the live state). Once the tip
+  is through the skin, an early breath (the state above ``pause_fraction``) or an unreliable
+  estimate (dropout) pauses the advance: the needle holds its place in the tissue and resumes
+  when the state is back.
 * **It may wait, and says so.** No normal breath for ``max_wait_s`` after arming: the run
   ends ``deferred`` with the needle never moved.
 """
