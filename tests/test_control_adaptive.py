@@ -14,6 +14,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from ppsr_core.assets import assets_dir
 from ppsr_core.control.adaptive import (
@@ -173,6 +175,39 @@ def test_breath_depth_and_config_validation() -> None:
         AdaptiveConfig(calibration_breaths=1)
     with pytest.raises(InvalidInputError, match="insertion_speed_m_s"):
         AdaptiveConfig(insertion_speed_m_s=math.nan)
+
+
+@settings(max_examples=6, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 10_000), period_s=st.floats(3.0, 7.0))
+def test_breaths_and_period_follow_the_patient_over_seeds(clinical, robot, seed, period_s) -> None:
+    """Any seeded patient, any mean period: the laser-driven breath record finds its breaths,
+    the period estimate is the patient's (not the plan's 4 s), and every figure is finite."""
+    from ppsr_core.physiology import PeakDetector
+
+    breathing = IrregularBreathing(seed=seed, period_s=period_s, duration_s=120.0)
+    physiology = dataclasses.replace(clinical.spec.physiology(), breathing=breathing)
+    sensor = LaserSensor(seed=seed)
+    trace = sensor.sample(physiology.skin_height, 0.0, 90.0)
+    sync = AdaptiveSynchronizer(clinical, robot, None, sensor_latency_s=sensor.latency_s)
+    detector = PeakDetector(
+        prominence_m=1.5e-3,
+        min_period_s=1.2,
+        fit_half_window_s=0.5,
+        smooth_s=0.2,
+        sensor_latency_s=sensor.latency_s,
+    )
+    for t, v, ok in zip(trace.t_s, trace.value_m, trace.valid, strict=True):
+        sync.on_sample(float(t), float(v), bool(ok))
+        peak = detector.update(float(t), float(v), bool(ok))
+        if peak is not None:
+            sync.on_peak(peak, float(t))
+    true_periods = np.diff(breathing.inhalation_peaks(0.0, 90.0))
+    assert len(sync.breaths) >= 0.7 * true_periods.size
+    assert sync.period_estimate_s() == pytest.approx(float(np.median(true_periods)), rel=0.2)
+    exhale = sync.exhale_estimate_s()
+    assert exhale is not None and 0.2 * period_s < exhale < 0.9 * period_s
+    status = sync.status()
+    assert all(math.isfinite(v) for v in status.values() if isinstance(v, float))
 
 
 # --- end to end -------------------------------------------------------------------------------
