@@ -25,14 +25,16 @@ the sensor and control latency, and inserts where breathing is most reproducible
   ``calibration_breaths`` measure the patient (the plan's period is not used); then every
   peak is judged: a breath whose period, depth and end-exhale level are within tolerance of
   the recent median is *normal* and triggers; a sigh, a pause or a skipped breath does not.
-* **Gated insertion in the end-exhale phase.** After a normal peak and the delay module's
-  least wait (``min_delay_fraction`` of the measured period: the z^-k of the paper), the
-  needle starts when the estimated state comes down to ``gate_fraction`` of the breath's
-  depth above its end-exhale level, and advances evenly (``insertion_speed_m_s``) so that
-  the insertion ends in the long, stable end-exhale dwell; while it advances it follows the
-  tissue (depth and guide from the live state). If the state leaves the band (an early
-  breath), or the estimate becomes unreliable (dropout), the advance pauses: the needle holds
-  its place in the tissue and resumes when the state is back.
+* **An insertion timed to end in the end-exhale dwell.** Each breath also measures the time
+  from its peak to the middle of the end-exhale dwell that follows. After a normal peak and the
+  delay module's least wait (``min_delay_fraction`` of the measured period: the z^-k of the
+  paper), the needle starts so that the insertion, settling included, ends at the predicted
+  middle of this exhale's dwell (before any dwell is measured: once the state is down to
+  ``gate_fraction`` of the breath's depth), and advances evenly (``insertion_speed_m_s``);
+  while it advances it follows the tissue (depth and guide from the live state). Once the tip
+  is through the skin, an early breath (the state above ``pause_fraction``) or an unreliable
+  estimate (dropout) pauses the advance: the needle holds its place in the tissue and resumes
+  when the state is back.
 * **It may wait, and says so.** No normal breath for ``max_wait_s`` after arming: the run
   ends ``deferred`` with the needle never moved.
 """
@@ -91,6 +93,8 @@ class AdaptiveConfig:
         max_wait_s: Deferred when no insertion has started this long after arming [s].
         max_calibration_s: Fault (``no_trigger``) when calibration has not ended by then [s].
         track_blend_s: Blend from the initial pose onto the state-indexed arm path [s].
+        reliable_gap_s: The state estimate is unreliable (the advance pauses, the gate stays
+            shut) once the newest valid laser sample is older than this [s].
         settle_s: After the ramp, the carriage settles this long at full depth before the
             insertion counts as ended (the tip at its final place) [s].
         history: Breaths the medians are taken over.
@@ -114,6 +118,7 @@ class AdaptiveConfig:
     max_wait_s: float = 60.0
     max_calibration_s: float = 60.0
     track_blend_s: float = 1.0
+    reliable_gap_s: float = 0.1
     settle_s: float = 0.2
     history: int = 8
     s_range: tuple[float, float] = (-0.6, 3.2)
@@ -143,6 +148,7 @@ class AdaptiveConfig:
             ("max_wait_s", 0.1, 3600.0),
             ("max_calibration_s", 1.0, 3600.0),
             ("track_blend_s", 0.0, 10.0),
+            ("reliable_gap_s", 0.01, 5.0),
             ("settle_s", 0.0, 5.0),
             ("s_step", 1e-3, 0.5),
         ):
@@ -180,7 +186,8 @@ class BreathingStateEstimator:
         fit_window_s: Window of the line fit without heartbeat [s].
         cardiac_period_s: The heart's period [s], or None.
         harmonics: Cardiac harmonics fitted.
-        max_gap_s: The estimate is unreliable once the newest valid sample is older [s].
+        max_gap_s: A gap in valid samples longer than this restarts the fit [s].
+        reliable_gap_s: The estimate is unreliable once the newest valid sample is older [s].
         max_horizon_s: Longest extrapolation; beyond it the estimate holds [s].
     """
 
@@ -192,6 +199,7 @@ class BreathingStateEstimator:
         cardiac_period_s: float | None = None,
         harmonics: int = 2,
         max_gap_s: float = 0.5,
+        reliable_gap_s: float = 0.1,
         max_horizon_s: float = 0.25,
     ) -> None:
         self.latency_s = validation.real("sensor_latency_s", sensor_latency_s, ge=0.0)
@@ -203,6 +211,7 @@ class BreathingStateEstimator:
         )
         self.harmonics = validation.integer("harmonics", harmonics, ge=1, le=5)
         self.max_gap_s = validation.real("max_gap_s", max_gap_s, gt=0.0)
+        self.reliable_gap_s = validation.real("reliable_gap_s", reliable_gap_s, gt=0.0)
         self.max_horizon_s = validation.real("max_horizon_s", max_horizon_s, ge=0.0)
         self._keep_s = max(self.fit_window_s, self.cardiac_period_s or 0.0)
         self._buf: deque[tuple[float, float]] = deque()
@@ -249,7 +258,7 @@ class BreathingStateEstimator:
         return (
             self._fit is not None
             and self._last_valid_t is not None
-            and t - self._last_valid_t <= self.max_gap_s
+            and t - self._last_valid_t <= min(self.reliable_gap_s, self.max_gap_s)
         )
 
     def estimate(self, t: float) -> tuple[float, float, float, float, float] | None:
@@ -492,6 +501,7 @@ class AdaptiveSynchronizer:
             fit_window_s=c.fit_window_s,
             cardiac_period_s=None if heartbeat is None else 60.0 / float(heartbeat.rate_bpm),
             max_gap_s=max_gap_s,
+            reliable_gap_s=c.reliable_gap_s,
         )
         self._u_time = (
             None
