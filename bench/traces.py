@@ -14,8 +14,8 @@ Per seed, a respiratory rate is drawn in :data:`RATE_RANGE_BPM` and a breath dep
 end-of-inhale minus median end-of-exhale) in :data:`DEPTH_RANGE_MM`; the displacement grows
 with inhalation and its median end-of-exhale level is 0. Nothing is cached on disk.
 
-:func:`trace_stats` gives the cycle-to-cycle figures to compare with
-``/work/shared/research/breathing.md`` (neurokit2's public call: period CV ~10 %, amplitude
+:func:`trace_stats` gives the cycle-to-cycle figures to compare with the published ones
+(neurokit2's public call: period CV ~10 %, amplitude
 CV ~23 % after integration; recorded volunteers: 11 % and 13 %). Measured by ``python -m
 bench.traces`` over traces 0-19 (medians): period CV 14 % trough to trough (the pauses after
 exhalation add to it), 11 % peak to peak; amplitude CV 22 %; end-of-exhale level SD 0.22 mm
