@@ -23,7 +23,15 @@ def _finite(obj) -> bool:
 
 
 def test_simulate_json_contract(capsys):
-    code = main(["simulate", "--scenario", "paper", "--iterations", "2", "--json", "--quiet"])
+    # the paper's own scenario with the paper's fixed timer (its reproduction); the default
+    # synchronizer is checked below
+    code = main(
+        [
+            "simulate",
+            *("--scenario", "paper", "--iterations", "2", "--synchronizer", "fixed"),
+            *("--json", "--quiet"),
+        ]
+    )
     out = capsys.readouterr().out
     assert code == 0
     assert out.count("\n") == 1  # one JSON object, nothing else on stdout
@@ -42,6 +50,21 @@ def test_simulate_json_contract(capsys):
     assert f["tip_to_focus_mm"] is not None and f["tip_to_focus_mm"] < 1.0
     assert d["wall_s"] > 0
     assert d["puncture"]["phase"] == "done"
+    assert d["synchronizer"] == d["puncture"]["synchronizer"] == "fixed"
+
+
+def test_simulate_defaults_to_the_adaptive_synchronizer(capsys):
+    code = main(
+        ["simulate", "--scenario", "clinical", "--breathing", "irregular", "--seed", "2"]
+        + ["--iterations", "2", "--json", "--quiet"]
+    )
+    assert code == 0
+    d = json.loads(capsys.readouterr().out)
+    p = d["puncture"]
+    assert d["synchronizer"] == p["synchronizer"] == "adaptive"
+    assert p["outcome"] == "done" and p["wait_s"] is not None
+    assert d["final"]["tip_to_focus_mm"] < 2.5
+    assert p["m2_axis_error_max_mm"] is not None and p["tip_path_error_max_mm"] is not None
 
 
 def test_simulate_rejects_unknown_gain_and_bad_values(capsys):
