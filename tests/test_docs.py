@@ -26,5 +26,6 @@ def test_no_note_is_cited_by_a_bare_name_or_a_machine_path() -> None:
     for p in SOURCES:
         text = p.read_text(encoding="utf-8")
         bad += [(p.name, m) for m in re.findall(r"(?<![\w/])[\w-]+\.md\b", text)]
-        bad += [(p.name, m) for m in re.findall(r"/work/\S+\.md", text)]
+        # a machine's absolute path (the pattern is split so this file does not match itself)
+        bad += [(p.name, m) for m in re.findall("/" + r"work/\S+\.md", text)]
     assert [b for b in bad if b[1] != "README.md"] == []

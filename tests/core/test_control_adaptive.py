@@ -218,18 +218,31 @@ def learned(robot, clinical):
     return learn(clinical, Gains(), iterations=4, robot=robot)
 
 
-def run_patient(plan, learned, robot, physiology, seed: int, **kwargs) -> PunctureRun:
-    run = PunctureRun(
+def run_patient(plan, learned, robot, physiology, seed: int, dropouts=(), **kwargs) -> PunctureRun:
+    """An adaptive run on ``physiology``, its laser seeded and dark over ``dropouts``."""
+    return PunctureRun(
         plan,
         learned,
         robot=robot,
         physiology=physiology,
-        sensor=LaserSensor(seed=seed),
+        sensor=LaserSensor(seed=seed, dropouts=list(dropouts)),
         gains=learned.gains,
         synchronizer="adaptive",
         **kwargs,
     )
-    return run
+
+
+def instant(plan, learned, robot, physiology, seed: int, until) -> float:
+    """When an undisturbed run on the same patient first satisfies ``until(run)`` [s]."""
+    probe = run_patient(plan, learned, robot, physiology, seed)
+    while not until(probe):
+        probe.step()
+        assert not probe.done, probe.phase
+    return probe.t_s
+
+
+def deep_in_tissue(run: PunctureRun) -> bool:
+    return run.phase == "inserting" and run.q[6] > 0.06
 
 
 def drive(run: PunctureRun) -> np.ndarray:
@@ -297,19 +310,14 @@ def test_no_normal_breath_in_time_defers_without_moving_the_needle(
 
 def test_losing_the_laser_while_holding_retracts_and_faults(clinical, learned, robot) -> None:
     physiology = patient_physiology(clinical, "irregular", 0)
-    probe = run_patient(clinical, learned, robot, physiology, 0)
-    while probe.phase != "holding":
-        probe.step()
-    t_hold = probe.t_s
-    sensor = LaserSensor(seed=0, dropouts=[(t_hold + 0.1, t_hold + 5.0)])
-    run = PunctureRun(
+    t_hold = instant(clinical, learned, robot, physiology, 0, lambda r: r.phase == "holding")
+    run = run_patient(
         clinical,
         learned,
-        robot=robot,
-        physiology=physiology,
-        sensor=sensor,
-        gains=learned.gains,
-        synchronizer="adaptive",
+        robot,
+        physiology,
+        0,
+        dropouts=[(t_hold + 0.1, t_hold + 5.0)],
         config=PunctureConfig(hold_s=3.0, retract_speed_m_s=0.12),
     )
     phases = []
@@ -387,20 +395,15 @@ def test_a_short_dropout_mid_insertion_pauses_the_advance(clinical, learned, rob
     """Shorter than the tolerance: no fault, and the needle does not advance while the state
     estimate is unreliable (it holds its place in the tissue)."""
     physiology = patient_physiology(clinical, "irregular", 0)
-    probe = run_patient(clinical, learned, robot, physiology, 0)
-    while not (probe.phase == "inserting" and probe.q[6] > 0.06):
-        probe.step()
-    t0 = probe.t_s
+    t0 = instant(clinical, learned, robot, physiology, 0, deep_in_tissue)
     window = (t0, t0 + 0.4)
-    sensor = LaserSensor(seed=0, dropouts=[window])
-    run = PunctureRun(
+    run = run_patient(
         clinical,
         learned,
-        robot=robot,
-        physiology=physiology,
-        sensor=sensor,
-        gains=learned.gains,
-        synchronizer="adaptive",
+        robot,
+        physiology,
+        0,
+        dropouts=[window],
         config=PunctureConfig(max_dropout_s=0.5),
     )
     taus = []
@@ -415,18 +418,14 @@ def test_a_short_dropout_mid_insertion_pauses_the_advance(clinical, learned, rob
 
 def test_a_long_dropout_mid_insertion_retracts_and_faults(clinical, learned, robot) -> None:
     physiology = patient_physiology(clinical, "irregular", 0)
-    probe = run_patient(clinical, learned, robot, physiology, 0)
-    while not (probe.phase == "inserting" and probe.q[6] > 0.06):
-        probe.step()
-    t0 = probe.t_s
-    run = PunctureRun(
+    t0 = instant(clinical, learned, robot, physiology, 0, deep_in_tissue)
+    run = run_patient(
         clinical,
         learned,
-        robot=robot,
-        physiology=physiology,
-        sensor=LaserSensor(seed=0, dropouts=[(t0, t0 + 10.0)]),
-        gains=learned.gains,
-        synchronizer="adaptive",
+        robot,
+        physiology,
+        0,
+        dropouts=[(t0, t0 + 10.0)],
         config=PunctureConfig(max_dropout_s=0.5, retract_speed_m_s=0.12),
     )
     phases, _, _ = record(run)
