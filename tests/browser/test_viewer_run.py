@@ -142,7 +142,8 @@ def test_start_then_abort_mid_puncture_retracts_the_needle(browser, run_server) 
         assert body["iterations_total"] == ITERATIONS and body["speed"] == SPEED, body
         assert body["run_id"] and body["plan_id"]
 
-        phases.wait({"inserting"}, timeout_s=40.0)
+        # the adaptive synchronizer first measures ~3 breaths (~12 s of patient time, 30 s at x0.4)
+        phases.wait({"inserting"}, timeout_s=90.0)
         timings["inserting_seen"] = time.monotonic() - t0
         # Mid-puncture: the needle is some way in before the picture and the abort.
         deadline = time.monotonic() + 10.0
@@ -150,20 +151,20 @@ def test_start_then_abort_mid_puncture_retracts_the_needle(browser, run_server) 
             assert time.monotonic() < deadline, f"depth stuck at {depth} mm"
             assert phases.read() == "inserting", phases.seen
             page.wait_for_timeout(40)
-        ARTIFACTS_DIR.mkdir(parents=True, exist_ok=True)
-        page.screenshot(path=str(SCREENSHOT), timeout=20_000)
-        timings["screenshot_s"] = time.monotonic() - t0 - timings["inserting_seen"]
-        assert phases.read() == "inserting", (
-            f"the insertion ended before Abort (screenshot took {timings['screenshot_s']:.1f} s)"
-        )
+        assert phases.read() == "inserting", phases.seen
         depth_at_abort_mm = _depth_mm(page)
 
         # A DOM click (React's handler runs at once), not a mouse click whose actionability
-        # checks wait for animation frames.
+        # checks wait for animation frames. The adaptive synchronizer's insertion is short
+        # (~1 s of patient time), so the abort comes first and the picture (seconds of
+        # software GL) right after it, the needle still in.
         abort = gui_button(page, "Abort")
         assert abort.count() == 1 and abort.is_enabled(timeout=5_000)
         abort.dispatch_event("click")
         timings["abort_clicked"] = time.monotonic() - t0
+        ARTIFACTS_DIR.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(SCREENSHOT), timeout=20_000)
+        timings["screenshot_s"] = time.monotonic() - t0 - timings["abort_clicked"]
         phases.wait({"retracting", "aborted"}, timeout_s=10.0)
         # The safe retraction speed is simulated time: at x0.4 it takes a while of wall time.
         phases.wait({"aborted"}, timeout_s=90.0)
