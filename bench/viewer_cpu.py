@@ -7,7 +7,7 @@ the token cookie and the page's Origin, as the Viser client does, and reads and 
 frame.
 
 The snapshots come from :class:`PlanPlayback`, a load generator that publishes real
-``server.session.SessionState`` objects along the paper plan at ``publish_hz`` (the session's
+``server.supervision.SessionState`` objects along the paper plan at ``publish_hz`` (the session's
 own rate) in wall-clock time, so the robot, needle, M2 and focus move every frame as in a
 puncture. It is used instead of a session because the session's own simulation is not the
 viewer's cost; its thread's CPU time is measured and subtracted.
@@ -52,7 +52,7 @@ class PlanPlayback:
         import numpy as np
 
         from ppsr_core.control.gains import Gains
-        from server.session import SessionState
+        from server.supervision import SessionState
 
         self._plan = plan
         self._period_s = 1.0 / publish_hz

@@ -10,7 +10,7 @@ while the lifespan runs also ``plans`` (:class:`~server.plans.PlanProvider`) and
 first creates the plan named "demo" from it when the store has none (its id is in the
 ``server.start`` audit entry).
 
-Supervision: the lifespan creates the one :class:`~server.session.SupervisionSession`
+Supervision: the lifespan creates the one :class:`~server.supervision.SupervisionSession`
 (``app.state.session``) and, unless ``PPSR_VIEWER=0``, starts the Viser runtime behind the
 ``/viewer/`` proxy (``app.state.viewer``, mounted by :func:`create_app`) and its dashboard
 (``app.state.dashboard``); shutdown closes the dashboard, the viewer and the session (each
@@ -191,7 +191,7 @@ def _open_supervision(app: FastAPI, store: Store) -> None:
     error is logged and ``/viewer/`` answers 502).
     """
     from ppsr_core.robot import default_robot
-    from server.session import SupervisionSession
+    from server.supervision import SupervisionSession
 
     plans = app.state.plans
     if plans is None:

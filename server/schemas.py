@@ -673,7 +673,7 @@ class SimulationPage(ResponseModel):
 
 # --- supervision --------------------------------------------------------------------------
 
-#: The workphases of the supervision session (``server.session.Workphase``).
+#: The workphases of the supervision session (``server.supervision.Workphase``).
 WorkphaseName = Literal[
     "idle",
     "learning",

@@ -11,7 +11,7 @@ Public names:
   update (node names documented in :mod:`server.viewer.scene`).
 
 The dashboard itself, :class:`server.viewer.dashboard.Dashboard` (scene + the GUI widgets of
-:mod:`server.viewer.widgets`, driven by ``server.session.SupervisionSession``), is imported from
+:mod:`server.viewer.widgets`, driven by ``server.supervision.SupervisionSession``), is imported from
 its module: it pulls in the session and the control code, which the proxy does not need.
 """
 

@@ -2,7 +2,7 @@
 
 :class:`Dashboard` composes :class:`~server.viewer.scene.SupervisionScene` and the widgets of
 :mod:`server.viewer.widgets` on the runtime's Viser server and keeps them in step with the
-``SupervisionSession`` (``server/session.py``) the REST API drives too:
+``SupervisionSession`` (``server/supervision/``) the REST API drives too:
 
 * commands: Start calls ``session.start(plan_id, "viewer:<token name>", ...)`` (the call
   ``POST /supervision/start`` makes), Abort ``session.abort(actor)``, a gain edit

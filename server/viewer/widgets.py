@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ppsr_core.errors import InvalidInputError, PPSRError
-from server.session import (
+from server.supervision import (
     BREATHING_MODES,
     ITERATIONS_RANGE,
     MAX_SEED,
@@ -58,9 +58,9 @@ __all__ = [
 
 _log = logging.getLogger(__name__)
 
-#: Workphases in which something moves (``server.session.MOVING``): Abort is enabled.
+#: Workphases in which something moves (``server.supervision.MOVING``): Abort is enabled.
 ABORTABLE_WORKPHASES: frozenset[str] = frozenset(w.value for w in MOVING)
-#: Workphases from which a run may start (``server.session.STARTABLE``): Start is enabled.
+#: Workphases from which a run may start (``server.supervision.STARTABLE``): Start is enabled.
 STARTABLE_WORKPHASES: frozenset[str] = frozenset(w.value for w in STARTABLE)
 
 #: Folder title -> gains shown in it (every other gain of ``Gains.limits()`` goes to "Other").
@@ -137,7 +137,7 @@ class StartRequest:
         speed: Playback speed factor of the simulation (1 = real time).
         breathing: ``"regular"``, ``"irregular"`` or ``"trace"``.
         seed: Seed of the irregular breathing.
-        synchronizer: One of ``server.session.SYNCHRONIZERS``.
+        synchronizer: One of ``server.supervision.SYNCHRONIZERS``.
         trace_path: The recorded trace (CSV) of ``breathing == "trace"``, else None.
     """
 

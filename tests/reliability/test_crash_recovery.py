@@ -12,7 +12,7 @@ run is started and SIGKILLed mid-insertion with the needle out. Third process: a
 intact again, ``supervision.recovered`` before ``inserting`` with ``needle_may_be_inserted``,
 and a new supervised run goes to done.
 
-Policy (documented in ``server/session.py``): a supervision run cannot write its own end when
+Policy (documented in ``server/supervision/``): a supervision run cannot write its own end when
 the process dies; the next start finds its last ``supervision.workphase`` entry not final and
 appends one ``supervision.recovered`` entry (run and plan ids, last audited workphase, time
 and depth). The server restarts idle: nothing moves until an operator starts a new run.

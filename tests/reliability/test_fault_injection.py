@@ -27,6 +27,7 @@ The whole file takes ~60-80 s on a quiet 2-core machine.
 from __future__ import annotations
 
 import copy
+import functools
 import json
 import math
 import threading
@@ -56,8 +57,8 @@ from ppsr_core.control.puncture import PunctureConfig, PunctureRun
 from ppsr_core.errors import InvalidInputError
 from ppsr_core.physiology.sensor import LaserSensor
 from ppsr_core.robot import default_robot
-from server.session import SessionState, SupervisionSession
 from server.store import Store
+from server.supervision import SessionState, SupervisionSession
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -197,6 +198,13 @@ def _finite(state: SessionState) -> bool:
 
 def _run_states(states: list[SessionState], run_id: str) -> list[SessionState]:
     return [s for s in states if s.run_id == run_id]
+
+
+def _dropout_sensor(table: dict[int, tuple[float, float]], seed: int) -> LaserSensor:
+    """The laser of ``seed`` dark over ``table[seed]`` = (onset, length) [s] (module level:
+    the controller process unpickles it)."""
+    onset, length = table[seed]
+    return LaserSensor(seed=seed, dropouts=[(onset, onset + length)])
 
 
 def test_20_supervised_aborts_at_random_instants(tmp_path: Path, plan500) -> None:
@@ -366,9 +374,7 @@ def test_supervised_dropouts_fault_with_the_reason_and_restart(tmp_path: Path, p
         seed: (float(rng.uniform(0.3, 4.0)), float(rng.uniform(1.0, 3.0))) for seed in range(4)
     }
 
-    def sensor(seed: int) -> LaserSensor:
-        onset, length = table[seed]
-        return LaserSensor(seed=seed, dropouts=[(onset, onset + length)])
+    sensor = functools.partial(_dropout_sensor, table)
 
     reasons = Counter()
     with Store.open(tmp_path / "data") as store:

@@ -572,8 +572,8 @@ class _OnePlan:
 
 
 def test_ilc_divergence_ends_the_supervised_run_in_fault(robot, plan) -> None:
-    from server.session import SupervisionSession
     from server.store import Store
+    from server.supervision import SupervisionSession
 
     with tempfile.TemporaryDirectory() as tmp, Store.open(Path(tmp)) as store:
         session = SupervisionSession(store=store, plans=_OnePlan(plan), robot=robot)

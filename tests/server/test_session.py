@@ -27,8 +27,8 @@ from ppsr_core.errors import InvalidInputError, WorkphaseConflictError
 from ppsr_core.physiology.sensor import LaserSensor
 from ppsr_core.planning import build_plan, scenarios
 from ppsr_core.robot import default_robot
-from server.session import MOVING, SessionState, SupervisionSession, Workphase
 from server.store import NotFoundError, Store
+from server.supervision import MOVING, SessionState, SupervisionSession, Workphase
 
 PLAN_ID = "short"
 FINAL = {"done", "deferred", "aborted", "fault"}
@@ -322,13 +322,18 @@ def test_gains_patch_during_the_puncture_applies_live(session: SupervisionSessio
 # --- faults, shutdown ---------------------------------------------------------------------
 
 
+def _dark_from_5s(seed: int) -> LaserSensor:
+    """A laser that goes dark from 5 s on (module level: the controller process unpickles it)."""
+    return LaserSensor(seed=seed, dropouts=((5.0, 60.0),))
+
+
 def test_sensor_loss_while_inserting_faults_after_retracting(store, short_plan) -> None:
     # Trigger at the first peak (~2 s of patient time), insertion from ~4 s: the laser goes
     # dark from 5 s on, mid-insertion.
     session = _session(
         store,
         short_plan,
-        sensor_factory=lambda seed: LaserSensor(seed=seed, dropouts=((5.0, 60.0),)),
+        sensor_factory=_dark_from_5s,
     )
     try:
         sub = session.subscribe(maxsize=100_000)
@@ -469,14 +474,15 @@ def test_the_puncture_snapshot_carries_the_sync_status(session: SupervisionSessi
 
 
 def test_deferred_is_a_final_startable_workphase() -> None:
-    from server.session import _FINAL, STARTABLE
+    from server.supervision.state import FINAL as _FINAL
+    from server.supervision.state import STARTABLE
 
     assert Workphase.DEFERRED in STARTABLE and Workphase.DEFERRED in _FINAL
     assert Workphase.DEFERRED not in MOVING
 
 
 def test_snapshot_keeps_only_finite_sync_numbers() -> None:
-    from server.session import _finite_or_none
+    from server.supervision.controller import _finite_or_none
 
     assert _finite_or_none(float("nan")) is None and _finite_or_none(float("inf")) is None
     assert _finite_or_none(True) is None and _finite_or_none("1") is None

@@ -1,6 +1,6 @@
 """Headless tests of the dashboard: real session, real Viser, real proxy, websocket "browsers".
 
-Every test runs the real ``SupervisionSession`` (``server/session.py``) over a stored paper plan,
+Every test runs the real ``SupervisionSession`` (``server/supervision/``) over a stored paper plan,
 a real ``ViserServer`` (``ViewerRuntime``) with the dashboard on it, the real ``/viewer`` proxy
 on uvicorn with a ``TokenRegistry`` (tokens named ``alice`` and ``bob``), and websocket clients
 that connect through the proxy the way a browser does and decode every frame they receive.
@@ -37,8 +37,8 @@ from server.api.routes import supervision as supervision_routes
 from server.auth import TokenRegistry
 from server.errors import install_exception_handlers
 from server.plans import PlanProvider, scenario_source
-from server.session import SupervisionSession
 from server.store import Store
+from server.supervision import SupervisionSession
 from server.viewer import ViewerRuntime, mount_viewer
 from server.viewer.dashboard import SCENARIO_PREFIX, Dashboard
 from server.viewer.scene import link_node_name
@@ -807,7 +807,7 @@ def test_learned_path_is_published_once_per_run_and_drawn(stack):
 def test_learned_path_strides_to_the_bound_and_keeps_both_ends(robot):
     from types import SimpleNamespace
 
-    from server.session import LearnedPath
+    from server.supervision import LearnedPath
 
     n = 2503
     t = np.arange(n) * 0.004
@@ -836,7 +836,7 @@ def test_learned_path_strides_to_the_bound_and_keeps_both_ends(robot):
 
 
 def test_breathing_and_synchronizer_dropdowns_list_models_and_shipped_traces(stack):
-    from server.session import SYNCHRONIZERS
+    from server.supervision import SYNCHRONIZERS
     from server.traces import shipped_traces
 
     c = stack.dashboard.controls

@@ -1,6 +1,6 @@
 """``/supervision``: the one online supervision session (REST commands and the live stream).
 
-Thin routes over :class:`server.session.SupervisionSession` (``app.state.session``); the
+Thin routes over :class:`server.supervision.SupervisionSession` (``app.state.session``); the
 dashboard drives the same object.
 
 Stream: ``WS /api/v1/supervision/stream``. Authentication, checked before the handshake is
@@ -55,7 +55,7 @@ from server.schemas import (
     SupervisionStartPublic,
     SupervisionStatePublic,
 )
-from server.session import SessionState, SupervisionSession
+from server.supervision import SessionState, SupervisionSession
 
 logger = logging.getLogger("ppsr.server")
 

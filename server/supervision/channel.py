@@ -1,0 +1,178 @@
+"""The channel between the server and its controller process (``server.supervision.controller``).
+
+Three parts, each chosen so that neither side can make the other wait:
+
+* **Commands, server -> controller**: a ``multiprocessing`` pipe (``start``, ``abort``,
+  ``gains``, ``close``). After writing a command the server bumps a counter in shared memory
+  (:class:`SharedFlags`); the controller reads that counter at EVERY control step (one load from
+  shared memory, no system call) and drains the pipe only when it changed. While it sleeps
+  between ticks it waits on the pipe itself, so a command wakes it at once.
+* **Heartbeat, server -> controller**: the server writes ``time.monotonic()`` (system-wide on
+  Linux) into the same shared block every :data:`HEARTBEAT_PERIOD_S`; the controller checks its
+  age every tick (and during learning every ``ilc.CHECK_EVERY`` steps).
+* **Events, controller -> server**: a raw OS pipe whose write end is NON-BLOCKING
+  (:class:`EventWriter`): length-prefixed pickles go into a local buffer that is flushed as far
+  as the pipe takes it; nothing ever blocks the controller. When the server does not drain
+  (it is stopped, or far behind) state frames are dropped (counted) once the buffer holds more
+  than :data:`MAX_PENDING_BYTES`, while events that must not be lost (workphase changes,
+  iteration records, the end of a run) are always kept. The server drains the pipe in its own
+  thread (:class:`EventReader`, ``select`` with a timeout, so it also notices a silent
+  controller).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+import pickle
+import select
+import struct
+import time
+from collections.abc import Iterator
+from typing import Any
+
+#: How often the server writes its heartbeat [s].
+HEARTBEAT_PERIOD_S = 0.05
+#: Default silence of the server after which the controller aborts the run [s].
+HEARTBEAT_TIMEOUT_S = 0.2
+#: Default silence of the controller after which the server faults the run [s].
+CONTROLLER_TIMEOUT_S = 0.5
+#: How often an idle or learning controller says it is alive [s].
+ALIVE_PERIOD_S = 0.05
+#: Bytes buffered in the controller beyond which state frames are dropped.
+MAX_PENDING_BYTES = 1 << 20
+#: Pipe capacity asked for (Linux ``F_SETPIPE_SZ``; the default 64 KiB is kept elsewhere).
+PIPE_BYTES = 1 << 20
+
+_HEADER = struct.Struct("<I")
+_F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031)
+
+# Indices into the shared block.
+_HEARTBEAT = 0
+_COMMANDS = 1
+_SLOTS = 2
+
+
+class SharedFlags:
+    """The shared-memory block: the server's heartbeat and the command counter.
+
+    Args:
+        block: A ``multiprocessing`` ``RawArray("d", 2)`` made by the server's context and
+            handed to the controller process at spawn.
+    """
+
+    SLOTS = _SLOTS
+
+    def __init__(self, block: Any) -> None:
+        self.block = block
+
+    def beat(self) -> None:
+        """Server: the heartbeat, now."""
+        self.block[_HEARTBEAT] = time.monotonic()
+
+    def heartbeat_age(self) -> float:
+        """Controller: seconds since the server's last heartbeat."""
+        return time.monotonic() - self.block[_HEARTBEAT]
+
+    def bump(self) -> None:
+        """Server: a command was written to the command pipe."""
+        self.block[_COMMANDS] += 1.0
+
+    def commands(self) -> float:
+        """Controller: the command counter (compare with the last value seen)."""
+        return self.block[_COMMANDS]
+
+
+def enlarge_pipe(fd: int) -> None:
+    """Ask for :data:`PIPE_BYTES` of pipe capacity (Linux; elsewhere the default stays)."""
+    with contextlib.suppress(OSError):
+        fcntl.fcntl(fd, _F_SETPIPE_SZ, PIPE_BYTES)
+
+
+class EventWriter:
+    """Controller side of the event pipe: framed pickles, never blocking.
+
+    Args:
+        fd: The pipe's write end (set non-blocking here).
+    """
+
+    def __init__(self, fd: int) -> None:
+        os.set_blocking(fd, False)
+        self._fd = fd
+        self._out = bytearray()
+        #: State frames dropped because the server did not drain the pipe.
+        self.dropped = 0
+        #: True once the reader is gone (the server process died).
+        self.broken = False
+
+    @property
+    def pending(self) -> int:
+        """Bytes buffered, not yet in the pipe."""
+        return len(self._out)
+
+    def send(self, message: Any, *, droppable: bool = False) -> None:
+        """Queue ``message`` and push as much as the pipe takes.
+
+        Args:
+            message: Any picklable object.
+            droppable: A state frame: dropped when the buffer is already full.
+        """
+        if droppable and len(self._out) > MAX_PENDING_BYTES:
+            self.dropped += 1
+            return
+        data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
+        self._out += _HEADER.pack(len(data))
+        self._out += data
+        self.flush()
+
+    def flush(self) -> None:
+        """Write what the pipe takes now (never waits)."""
+        while self._out and not self.broken:
+            try:
+                n = os.write(self._fd, self._out)
+            except BlockingIOError:
+                return
+            except (BrokenPipeError, OSError):
+                self.broken = True
+                return
+            del self._out[:n]
+
+
+class EventReader:
+    """Server side of the event pipe: reassembles the frames the controller wrote.
+
+    Args:
+        fd: The pipe's read end (blocking; :meth:`read` waits with ``select``).
+    """
+
+    def __init__(self, fd: int) -> None:
+        self._fd = fd
+        self._buf = bytearray()
+        #: True once the write end is closed (the controller exited or died).
+        self.eof = False
+
+    def fileno(self) -> int:
+        return self._fd
+
+    def read(self, timeout: float) -> Iterator[Any]:
+        """Messages available within ``timeout`` seconds (none on timeout; sets :attr:`eof`)."""
+        if self.eof:
+            return
+        ready, _, _ = select.select([self._fd], [], [], timeout)
+        if not ready:
+            return
+        try:
+            chunk = os.read(self._fd, 1 << 20)
+        except OSError:
+            chunk = b""
+        if not chunk:
+            self.eof = True
+        self._buf += chunk
+        while len(self._buf) >= _HEADER.size:
+            (size,) = _HEADER.unpack_from(self._buf)
+            if len(self._buf) < _HEADER.size + size:
+                break
+            data = bytes(self._buf[_HEADER.size : _HEADER.size + size])
+            del self._buf[: _HEADER.size + size]
+            yield pickle.loads(data)

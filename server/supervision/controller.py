@@ -1,0 +1,969 @@
+"""The controller process: learning and the paced puncture of a supervised run, away from the
+API process's GIL.
+
+Process model: one controller process per session (i.e. per server), started with the
+``forkserver`` method (the server has threads; the fork server preloads numpy, pinocchio and
+the control modules once, so a (re)start costs tens of milliseconds instead of the seconds a
+``spawn`` takes to import them) and reused across runs; it is started again only after it died
+or was killed for hanging. The channel is ``server.supervision.channel`` (commands and the
+heartbeat in, events out; neither side ever waits on the other).
+
+In the controller (:func:`controller_main`):
+
+* idle: waits on the command pipe, says it is alive every ``channel.ALIVE_PERIOD_S``;
+* learning as fast as the machine allows (at the ordinary policy, niced), cancellable every
+  ``ilc.CHECK_EVERY`` steps, one ``iteration`` event per finished iteration;
+* the puncture paced against the monotonic clock: every tick of ``1 / publish_hz`` it steps
+  the 1 kHz ``PunctureRun`` up to the tick's simulated target, publishes one state frame and
+  sleeps until the next deadline (waiting on the command pipe, so a command wakes it). It never
+  spins: a tick that runs behind still sleeps :data:`MIN_IDLE_FRACTION` of a period. The
+  command counter is read at every control step, so an abort is acted on within one step.
+  Raised priority during the puncture (``SCHED_FIFO`` :data:`RT_PRIORITY` where allowed);
+* deadlines: a tick is LATE when it finishes (steps done, frame published) after its deadline;
+  late ticks and the steps done in them are counted and sent with every frame. At speed <= 1
+  (real time is expected) :data:`DEADLINE_FAULT_TICKS` late ticks in a row fault the run;
+* dead-man: no server heartbeat for ``heartbeat_timeout_s``, or the command pipe closed (the
+  server died): the needle retracts at once (``PunctureRun.abort``, stepped without pacing), the
+  run ends in ``fault`` and a JSON record goes to ``record_dir`` (the next server start audits
+  it: ``server.supervision.audit.record_interrupted_run``). With the server gone the process
+  then exits.
+
+The store is never touched here: every event goes to the server, the only writer.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import gc
+import json
+import logging
+import math
+import os
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ppsr_core.control.gains import Gains
+from ppsr_core.errors import CancelledError, PPSRError
+from server.supervision.audit import RECORD_PREFIX
+from server.supervision.channel import (
+    ALIVE_PERIOD_S,
+    HEARTBEAT_PERIOD_S,
+    HEARTBEAT_TIMEOUT_S,
+    EventReader,
+    EventWriter,
+    SharedFlags,
+    enlarge_pipe,
+)
+from server.supervision.state import LEARNED_PATH_MAX_POINTS, Workphase, _vec
+
+logger = logging.getLogger("ppsr.controller")
+
+#: Real-time priority of the paced puncture (``SCHED_FIFO``; modest: 1..99).
+RT_PRIORITY = 10
+#: Niceness asked for when a real-time policy is refused.
+NICE = -10
+#: Least sleep of a tick that runs behind, as a fraction of the tick period.
+MIN_IDLE_FRACTION = 0.2
+#: Late ticks in a row that fault a run paced at speed <= 1.
+DEADLINE_FAULT_TICKS = 50
+#: Window over which ``realtime_factor`` is measured [s of wall time].
+PACE_WINDOW_S = 0.5
+#: Modules the fork server imports once for every controller it starts.
+PRELOAD = (
+    "numpy",
+    "pinocchio",
+    "ppsr_core.robot",
+    "ppsr_core.control.ilc",
+    "ppsr_core.control.puncture",
+    "ppsr_core.control.simulation",
+    "ppsr_core.control.kinematics",
+    "server.supervision.controller",
+)
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """What a controller process keeps for its whole life (pickled once, at start).
+
+    Attributes:
+        robot: The ``PPSRRobot``; every run works on its own ``robot.copy()``.
+        publish_hz: Tick rate of the paced puncture [Hz].
+        plant: ``PlantConfig`` or None.
+        puncture_config: ``PunctureConfig`` or None.
+        sync_config: ``SyncConfig`` or None.
+        sensor_factory: ``seed -> LaserSensor`` (picklable) or None.
+        heartbeat_timeout_s: Server silence that aborts the run [s].
+        record_dir: Where dead-man records go (None: not written).
+        deadline_fault_ticks: Late ticks in a row that fault a run at speed <= 1 (0: never).
+        realtime: Ask for ``SCHED_FIFO`` during the puncture.
+    """
+
+    robot: Any
+    publish_hz: float = 100.0
+    plant: Any = None
+    puncture_config: Any = None
+    sync_config: Any = None
+    sensor_factory: Callable[[int], Any] | None = None
+    heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S
+    record_dir: str | None = None
+    deadline_fault_ticks: int = DEADLINE_FAULT_TICKS
+    realtime: bool = True
+
+
+@dataclass(frozen=True)
+class RunOrder:
+    """One run, as the ``start`` command carries it."""
+
+    run_id: str
+    plan_id: str
+    plan: Any
+    iterations: int
+    speed: float
+    breathing: str
+    seed: int
+    synchronizer: str
+    trace: Any
+    gains: Gains
+
+
+@dataclass
+class TickStats:
+    """Deadline bookkeeping of the paced puncture (cumulative over the process's life)."""
+
+    ticks: int = 0
+    late_ticks: int = 0
+    steps: int = 0
+    late_steps: int = 0
+    consecutive_late: int = 0
+    worst_late_ms: float = 0.0
+    dropped_frames: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "ticks": self.ticks,
+            "deadline_misses": self.late_ticks,
+            "steps": self.steps,
+            "late_steps": self.late_steps,
+            "late_step_fraction": (self.late_steps / self.steps) if self.steps else 0.0,
+            "worst_late_ms": self.worst_late_ms,
+            "dropped_frames": self.dropped_frames,
+        }
+
+
+def priority_info(realtime: bool) -> dict[str, Any]:
+    """Raise this process's priority where the OS allows it; what it got.
+
+    ``SCHED_FIFO`` is only tried here (and dropped again at once): the controller switches to
+    it for each paced puncture (:class:`_Priority`), never while learning flat out. The niceness
+    (:data:`NICE`) is kept for the process's life.
+    """
+    info: dict[str, Any] = {"pid": os.getpid(), "realtime": False, "rt_priority": None}
+    try:
+        os.nice(NICE - os.nice(0))
+    except (PermissionError, OSError):
+        pass
+    info["nice"] = os.nice(0)
+    if realtime and hasattr(os, "sched_setscheduler"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(RT_PRIORITY))
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            info.update(realtime=True, rt_priority=RT_PRIORITY)
+        except (PermissionError, OSError) as exc:
+            info["realtime_refused"] = str(exc)
+    info["priority"] = (
+        f"SCHED_FIFO {RT_PRIORITY} during the puncture, nice {info['nice']} otherwise"
+        if info["realtime"]
+        else f"nice {info['nice']} (no real-time policy: {info.get('realtime_refused', 'off')})"
+    )
+    return info
+
+
+class _Priority:
+    """``SCHED_FIFO`` for the duration of a ``with`` block (no-op where refused)."""
+
+    def __init__(self, enabled: bool) -> None:
+        self._enabled = enabled
+
+    def __enter__(self) -> None:
+        if self._enabled:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(RT_PRIORITY))
+
+    def __exit__(self, *exc: object) -> None:
+        if self._enabled:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+def controller_main(config: ControllerConfig, commands: Any, events: Any, block: Any) -> None:
+    """Entry point of the controller process (``multiprocessing`` target).
+
+    Args:
+        config: The process's :class:`ControllerConfig`.
+        commands: Read end of the command pipe (``multiprocessing.connection.Connection``).
+        events: Write end of the event pipe (its file descriptor is written raw).
+        block: The shared ``RawArray`` of :class:`~server.supervision.channel.SharedFlags`.
+    """
+    _Controller(config, commands, events, block).serve()
+
+
+class _Stop(Exception):
+    """The run must stop now (raised out of learning's cancel check)."""
+
+
+class _Controller:
+    def __init__(self, config: ControllerConfig, commands: Any, events: Any, block: Any) -> None:
+        self.config = config
+        self.cmd = commands
+        self._events_conn = events  # keeps the descriptor open
+        self.out = EventWriter(events.fileno())
+        self.flags = SharedFlags(block)
+        self.seen = self.flags.commands()
+        self.gains = Gains()
+        self.stats = TickStats()
+        self.info = priority_info(config.realtime)
+        self.order: RunOrder | None = None
+        self.pending: RunOrder | None = None
+        self.abort_actor: str | None = None
+        self.closing = False
+        self.server_gone = False
+        self.workphase = Workphase.IDLE.value
+        self.last_alive = 0.0
+
+    # --- channel ------------------------------------------------------------------------------
+
+    def drain(self, timeout: float = 0.0) -> None:
+        """Read every pending command (waiting up to ``timeout`` for the first)."""
+        self.seen = self.flags.commands()
+        try:
+            while self.cmd.poll(timeout):
+                timeout = 0.0
+                self.on_command(self.cmd.recv())
+        except (EOFError, OSError):
+            self.server_gone = True
+
+    def check(self) -> None:
+        """At every control step: one shared-memory read; the pipe only when it changed."""
+        if self.flags.commands() != self.seen:
+            self.drain()
+
+    def on_command(self, message: tuple[Any, ...]) -> None:
+        kind = message[0]
+        if kind == "start":
+            self.pending = message[1]
+        elif kind == "abort":
+            order = self.order
+            if order is not None and message[1] == order.run_id and self.abort_actor is None:
+                self.abort_actor = str(message[2])
+        elif kind == "gains":
+            self.gains = message[1]
+        elif kind == "close":
+            self.closing = True
+
+    def lost(self) -> str | None:
+        """Why the server counts as gone (pipe closed, heartbeat too old), else None."""
+        if self.server_gone or self.out.broken:
+            return "server process gone"
+        age = self.flags.heartbeat_age()
+        if age > self.config.heartbeat_timeout_s:
+            return (
+                f"server heartbeat lost ({1e3 * age:.0f} ms > "
+                f"{1e3 * self.config.heartbeat_timeout_s:.0f} ms)"
+            )
+        return None
+
+    def send(self, *message: Any, droppable: bool = False) -> None:
+        self.out.send(message, droppable=droppable)
+        self.stats.dropped_frames = self.out.dropped
+
+    def alive(self) -> None:
+        now = time.monotonic()
+        if now - self.last_alive >= ALIVE_PERIOD_S:
+            self.last_alive = now
+            self.send("alive", self.stats.to_dict(), droppable=True)
+        else:
+            self.out.flush()
+
+    # --- life ---------------------------------------------------------------------------------
+
+    def serve(self) -> None:
+        logger.info("controller %d: %s", os.getpid(), self.info["priority"])
+        self.send("hello", self.info)
+        while not self.closing and not self.server_gone:
+            self.drain(ALIVE_PERIOD_S)
+            self.alive()
+            order, self.pending = self.pending, None
+            if order is not None and not self.closing:
+                self.run(order)
+            if self.out.broken:
+                break
+        self.send("bye", self.stats.to_dict())
+        deadline = time.monotonic() + 1.0
+        while self.out.pending and not self.out.broken and time.monotonic() < deadline:
+            time.sleep(0.001)
+            self.out.flush()
+
+    def run(self, order: RunOrder) -> None:
+        self.order, self.abort_actor = order, None
+        self.gains = order.gains
+        self.workphase = Workphase.LEARNING.value
+        self.depth_m, self.t_s = 0.0, 0.0
+        try:
+            learned = self.learn(order)
+            if learned is not None:
+                self.puncture(order, learned)
+        except PPSRError as exc:
+            self.change(Workphase.FAULT, cause=exc.code, reason=exc.message)
+        except Exception as exc:  # a bug must end in fault with a reason, never a dead process
+            traceback.print_exc()
+            self.change(
+                Workphase.FAULT,
+                cause="internal",
+                reason=f"internal error: {type(exc).__name__}: {exc}",
+            )
+        finally:
+            self.send("ended", order.run_id, self.stats.to_dict())
+            self.order = None
+
+    # --- events -------------------------------------------------------------------------------
+
+    def change(
+        self,
+        workphase: Workphase,
+        *,
+        cause: str,
+        actor: str | None = None,
+        reason: str | None = None,
+        message: str | None = None,
+        **changes: Any,
+    ) -> None:
+        """A workphase change: sent at once, never dropped."""
+        run_id = self.order.run_id if self.order is not None else None
+        self.workphase = workphase.value
+        self.send(
+            "change",
+            run_id,
+            {
+                "workphase": workphase.value,
+                "cause": cause,
+                "actor": actor,
+                "reason": reason,
+                "message": message,
+                "changes": changes,
+            },
+        )
+
+    def publish(self, **changes: Any) -> None:
+        """A state frame (dropped when the server does not drain)."""
+        run_id = self.order.run_id if self.order is not None else None
+        self.send("publish", run_id, changes, self.stats.to_dict(), droppable=True)
+
+    def end_stopped(self, where: str, why: str | None) -> None:
+        """The run stopped without moving the needle out (learning or set-up)."""
+        if self.abort_actor is not None and why is None:
+            self.change(
+                Workphase.ABORTED,
+                actor=self.abort_actor,
+                cause="abort",
+                reason=f"aborted by {self.abort_actor} during {where}",
+            )
+        elif why is None:
+            self.change(
+                Workphase.ABORTED, cause="shutdown", reason=f"server shutdown during {where}"
+            )
+        else:
+            self.dead_man(f"{why} during {where}", needle_retracted=True)
+
+    def dead_man(self, reason: str, *, needle_retracted: bool, **changes: Any) -> None:
+        """End the run in fault for the server's loss, and leave the record."""
+        last = self.workphase
+        self.change(Workphase.FAULT, cause="heartbeat", reason=reason, **changes)
+        self.write_record(reason, last, needle_retracted)
+
+    def write_record(self, reason: str, last: str, needle_retracted: bool) -> None:
+        directory = self.config.record_dir
+        order = self.order
+        if directory is None or order is None:
+            return
+        record = {
+            "run_id": order.run_id,
+            "plan_id": order.plan_id,
+            "last_workphase": last,
+            "workphase": Workphase.FAULT.value,
+            "reason": reason,
+            "t_s": self.t_s,
+            "depth_m": self.depth_m,
+            "needle_retracted": needle_retracted,
+            "controller_pid": os.getpid(),
+            "at": time.time(),
+        }
+        try:
+            path = Path(directory)
+            path.mkdir(parents=True, exist_ok=True)
+            tmp = path / f".{RECORD_PREFIX}{order.run_id}.tmp"
+            tmp.write_text(json.dumps(record, allow_nan=False))
+            os.replace(tmp, path / f"{RECORD_PREFIX}{order.run_id}.json")
+        except (OSError, ValueError):
+            traceback.print_exc()
+
+    # --- learning -----------------------------------------------------------------------------
+
+    def learn(self, order: RunOrder) -> Any:
+        from ppsr_core.control.ilc import learn
+
+        history_len = 0
+
+        def on_iteration(record: Any) -> None:
+            nonlocal history_len
+            d = record.to_dict()
+            history_len += 1
+            self.send(
+                "iteration",
+                order.run_id,
+                d,
+                {
+                    "iteration": int(d["iteration"]),
+                    "errors": _finite_errors(
+                        {
+                            "tip_error_mm": d["tip_error_max_mm"],
+                            "actuator_error_mm": d["actuator_error_max_mm"],
+                            "joint_error_rad": d["joint_error_max_rad"],
+                        }
+                    ),
+                    "message": (
+                        f"iteration {d['iteration']}/{order.iterations}: tip error "
+                        f"{d['tip_error_max_mm']:.3f} mm, actuator error "
+                        f"{d['actuator_error_max_mm']:.3f} mm"
+                    ),
+                },
+            )
+
+        why: list[str] = []
+
+        class _Cancel:
+            @staticmethod
+            def is_set() -> bool:
+                self.check()
+                self.alive()
+                lost = self.lost()
+                if lost is not None:
+                    why.append(lost)
+                return bool(why) or self.abort_actor is not None or self.closing
+
+        robot = self.config.robot
+        robot = robot.copy() if hasattr(robot, "copy") else robot
+        self.robot = robot
+        try:
+            learned = learn(
+                order.plan,
+                iterations=order.iterations,
+                robot=robot,
+                plant=self.config.plant,
+                on_iteration=on_iteration,
+                cancel=_Cancel(),  # type: ignore[arg-type]
+                gains_provider=lambda: self.gains,
+            )
+        except CancelledError:
+            self.end_stopped("learning", why[0] if why else None)
+            return None
+        return learned
+
+    # --- the puncture -------------------------------------------------------------------------
+
+    def puncture(self, order: RunOrder, learned: Any) -> None:
+        from ppsr_core.control.puncture import PunctureRun
+        from ppsr_core.control.simulation import patient_physiology
+
+        self.check()
+        lost = self.lost()
+        if self.closing or self.abort_actor is not None or lost:
+            self.end_stopped("learning", lost)
+            return
+        model = getattr(self.robot, "model", None)
+        if model is not None:
+            try:
+                from server.supervision.state import LearnedPath
+
+                path = LearnedPath.from_learning(
+                    order.run_id, order.plan_id, learned, model, max_points=LEARNED_PATH_MAX_POINTS
+                )
+                self.send(
+                    "learned_path",
+                    order.run_id,
+                    path.iterations,
+                    np.array(path.t_s),
+                    np.array(path.tip_path),
+                )
+            except PPSRError as exc:  # the path is for display; the run goes on without it
+                logger.warning("run %s: learned path not published: %s", order.run_id, exc)
+        sensor_factory = self.config.sensor_factory or _default_sensor
+        puncture = PunctureRun(
+            order.plan,
+            learned,
+            robot=self.robot,
+            physiology=patient_physiology(
+                order.plan, order.breathing, order.seed, trace=order.trace
+            ),
+            sensor=sensor_factory(order.seed),
+            gains=lambda: self.gains,
+            sync=self.config.sync_config,
+            config=self.config.puncture_config,
+            synchronizer=order.synchronizer,
+        )
+        # Collect the learning's garbage now, while nothing moves; no collection during the
+        # paced loop (a full one would delay an abort by tens of milliseconds).
+        gc.collect()
+        self.check()
+        lost = self.lost()
+        if self.closing or self.abort_actor is not None or lost:
+            self.end_stopped("learning", lost)
+            return
+        tracker = _PunctureView(order.plan, puncture)
+        self.change(
+            Workphase(puncture.phase),
+            cause="learned",
+            message=f"armed after {learned.iterations} iteration(s): waiting for the breathing "
+            "wave peak",
+            **tracker.snapshot(),
+        )
+        gc.disable()
+        try:
+            with _Priority(bool(self.info.get("realtime"))):
+                self.paced_loop(order, puncture, tracker)
+        finally:
+            gc.enable()
+
+    def paced_loop(self, order: RunOrder, puncture: Any, tracker: _PunctureView) -> None:
+        """Step the puncture in monotonic-clock ticks until it ends (module docstring)."""
+        period = 1.0 / float(self.config.publish_hz)
+        dt = float(puncture.dt_s)
+        speed = float(order.speed)
+        stats = self.stats
+        limit = self.config.deadline_fault_ticks if speed <= 1.0 else 0
+        abort_sent = False
+        phase = puncture.phase
+        sim_target = puncture.t_s
+        clock = time.monotonic
+        next_tick = clock() + period
+        pace_wall, pace_sim, pace = clock(), puncture.t_s, speed
+        while True:
+            self.check()
+            lost = self.lost()
+            if self.closing or lost is not None:
+                self.stop_unpaced(puncture, tracker, lost)
+                return
+            if self.abort_actor is not None and not abort_sent:
+                abort_sent = True
+                puncture.abort(f"by {self.abort_actor}")
+                phase = self.step_and_report(puncture, tracker, phase, abort_sent)
+                if puncture.done:
+                    return
+            sim_target += period * speed
+            steps = 0
+            while puncture.t_s + 0.5 * dt < sim_target and not puncture.done:
+                phase = self.step_and_report(puncture, tracker, phase, abort_sent)
+                steps += 1
+                if self.flags.commands() != self.seen:
+                    self.drain()
+                    if (self.abort_actor is not None and not abort_sent) or self.closing:
+                        break
+                if clock() >= next_tick:  # publish on time even when behind
+                    break
+            if puncture.done:
+                return
+            # Behind schedule: catch up by at most one tick's worth, else fall behind (a slow
+            # machine slows the puncture down; it never bursts through it).
+            sim_target = min(sim_target, puncture.t_s + period * speed)
+            now = clock()
+            if now - pace_wall >= PACE_WINDOW_S:
+                pace = (puncture.t_s - pace_sim) / (now - pace_wall)
+                pace_wall, pace_sim = now, puncture.t_s
+            snap = tracker.snapshot()
+            self.t_s, self.depth_m = snap["t_s"], snap["depth_m"]
+            self.publish(realtime_factor=pace, **snap)
+            now = clock()
+            stats.ticks += 1
+            stats.steps += steps
+            if now > next_tick:
+                stats.late_ticks += 1
+                stats.late_steps += steps
+                stats.consecutive_late += 1
+                stats.worst_late_ms = max(stats.worst_late_ms, 1e3 * (now - next_tick))
+            else:
+                stats.consecutive_late = 0
+            if limit and stats.consecutive_late >= limit:
+                self.stop_unpaced(
+                    puncture,
+                    tracker,
+                    f"controller missed its deadlines: {stats.consecutive_late} ticks in a row "
+                    f"finished late (limit {limit})",
+                    dead_man=False,
+                )
+                return
+            if now < next_tick:
+                self.drain(next_tick - now)  # sleeps; a command wakes it at once
+                next_tick += period
+            else:
+                self.drain(MIN_IDLE_FRACTION * period)  # never spin, even when behind
+                next_tick = clock() + period
+
+    def step_and_report(
+        self, puncture: Any, tracker: _PunctureView, phase: str, abort_sent: bool
+    ) -> str:
+        """One control step; a workphase change is sent at once."""
+        new = puncture.step(1)
+        if new == phase:
+            return phase
+        cause, actor, reason = _cause(
+            phase, new, puncture, self.abort_actor if abort_sent else None
+        )
+        message = _MESSAGES.get(new, new)
+        if new == Workphase.HOLDING.value and puncture.tip_to_focus_mm is not None:
+            message += f" (tip to focus {puncture.tip_to_focus_mm:.2f} mm)"
+        if reason:
+            message += f": {reason}"
+        snap = tracker.snapshot()
+        self.t_s, self.depth_m = snap["t_s"], snap["depth_m"]
+        self.change(
+            Workphase(new), actor=actor, cause=cause, reason=reason, message=message, **snap
+        )
+        return new
+
+    def stop_unpaced(
+        self, puncture: Any, tracker: _PunctureView, why: str | None, *, dead_man: bool = True
+    ) -> None:
+        """Retract at the run's safe speed without pacing (bounded in wall time), then end:
+        ``aborted`` on a server shutdown, ``fault`` when the server is lost (with the record)
+        or the deadlines were missed."""
+        puncture.abort(why or "server shutdown")
+        deadline = time.monotonic() + 2.0
+        while not puncture.done and time.monotonic() < deadline:
+            puncture.step(50)
+            self.out.flush()
+        snap = tracker.snapshot()
+        self.t_s, self.depth_m = snap["t_s"], snap["depth_m"]
+        short = "" if puncture.done else " (retraction cut short)"
+        if why is None:
+            final = Workphase(puncture.phase) if puncture.done else Workphase.ABORTED
+            self.change(final, cause="shutdown", reason="server shutdown" + short, **snap)
+        elif dead_man:
+            self.dead_man(f"{why}: needle retracted{short}", needle_retracted=puncture.done, **snap)
+        else:
+            self.change(Workphase.FAULT, cause="deadline", reason=why + short, **snap)
+
+
+def _default_sensor(seed: int) -> Any:
+    from ppsr_core.physiology.sensor import LaserSensor
+
+    return LaserSensor(seed=seed)
+
+
+_MESSAGES = {
+    "waiting_trigger": "waiting for the breathing wave peak (trigger)",
+    "inserting": "triggered on the wave peak: inserting after the delay",
+    "holding": "insertion complete: holding the tip on the focus",
+    "done": "done",
+    "deferred": "deferred: no safe moment to insert in the time allowed; the needle never moved",
+    "retracting": "retracting the needle to zero depth; the arm tracks the skin marker",
+    "aborted": "aborted: needle at zero depth, the arm holds",
+    "fault": "fault",
+}
+
+
+def _cause(
+    old: str, new: str, puncture: Any, abort_actor: str | None
+) -> tuple[str, str | None, str | None]:
+    """``(cause, actor, reason)`` of a core workphase change (actor None: the system)."""
+    fault = puncture.fault_reason
+    if new == "retracting":
+        if abort_actor is not None and (fault or "").startswith("abort"):
+            return "abort", abort_actor, f"aborted by {abort_actor} while {old}"
+        return f"fault:{fault}", None, f"{fault}: retracting before the fault stop"
+    if new == "aborted":
+        who = abort_actor or "system"
+        return (
+            ("retracted" if old == "retracting" else "abort"),
+            abort_actor,
+            (f"aborted by {who} while {old}" if old != "retracting" else f"aborted by {who}"),
+        )
+    if new == "fault":
+        return f"fault:{fault}", None, str(fault or "fault")
+    if new == "deferred":
+        return "deferred", None, str(fault) if fault else None
+    return (
+        {
+            "waiting_trigger": "armed",
+            "inserting": "trigger",
+            "holding": "insertion_complete",
+            "done": "hold_complete",
+        }.get(new, new),
+        None,
+        None,
+    )
+
+
+def _finite_errors(errors: dict[str, Any]) -> dict[str, Any]:
+    """Errors with every non-finite number dropped (they must never reach the wire)."""
+    out: dict[str, Any] = {}
+    for key, value in errors.items():
+        if isinstance(value, list | tuple | np.ndarray):
+            seq = [float(v) for v in np.asarray(value, dtype=float).reshape(-1)]
+            if all(math.isfinite(v) for v in seq):
+                out[key] = tuple(seq)
+        elif isinstance(value, int | float | np.floating | np.integer) and not isinstance(
+            value, bool
+        ):
+            if math.isfinite(float(value)):
+                out[key] = float(value)
+    return out
+
+
+class _PunctureView:
+    """Snapshot fields of a running ``PunctureRun`` (robot frame, SI; errors all finite)."""
+
+    def __init__(self, plan: Any, puncture: Any) -> None:
+        self._plan = plan
+        self._run = puncture
+        self._dt = float(plan.dt_s)
+        self._n = int(plan.n_samples)
+
+    def snapshot(self) -> dict[str, Any]:
+        run = self._run
+        status = run.status()
+        t = float(run.t_s)
+        ts = np.array([t])
+        q = np.asarray(run.q, dtype=float)
+        tip = np.asarray(status["tip_m"], dtype=float)
+        errors: dict[str, Any] = {"tip_to_focus_mm": status["tip_to_focus_now_mm"]}
+        if status.get("tip_to_focus_mm") is not None:
+            errors["tip_to_focus_final_mm"] = status["tip_to_focus_mm"]
+        if status.get("m2_axis_error_mm") is not None:
+            errors["m2_axis_error_mm"] = status["m2_axis_error_mm"]
+        if status.get("depth_ref_m") is not None:
+            errors["actuator_error_mm"] = 1e3 * abs(float(status["depth_ref_m"]) - float(q[6]))
+        t_robot = status.get("t_robot_s")
+        if t_robot is not None and 0.0 <= t_robot <= self._plan.duration_s:
+            i = min(int(round(t_robot / self._dt)), self._n - 1)
+            errors["tip_error_mm"] = 1e3 * float(np.linalg.norm(tip - self._plan.tip_d[i]))
+            errors["joint_error_rad"] = np.abs(self._plan.q_d[i, :6] - q[:6])
+            if "actuator_error_mm" not in errors:
+                errors["actuator_error_mm"] = 1e3 * abs(float(self._plan.q_d[i, 6] - q[6]))
+        out: dict[str, Any] = {
+            "t_s": t,
+            "q": _vec(q, 7),
+            "tip": _vec(tip, 3),
+            "skin_marker": _vec(run.physiology.skin_marker(ts)[0], 3),
+            "focus": _vec(run.physiology.focus(ts)[0], 3),
+            "depth_m": float(q[6]),
+            "errors": _finite_errors(errors),
+        }
+        if "sync_state" in status:
+            state = status["sync_state"]
+            out["sync_state"] = None if state is None else str(state)
+        for key in _SYNC_NUMBERS:
+            if key in status:
+                out[key] = _finite_or_none(status[key])
+        return out
+
+
+#: Numbers of ``PunctureRun.status()`` copied into the snapshot as they are (finite or None).
+_SYNC_NUMBERS = ("breathing_fraction", "period_estimate_s")
+
+
+def _finite_or_none(value: Any) -> float | None:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
+        return None
+    f = float(value)
+    return f if math.isfinite(f) else None
+
+
+@dataclass
+class ControllerInfo:
+    """What the server knows of its controller process (``GET /supervision``'s ``controller``)."""
+
+    pid: int | None = None
+    alive: bool = False
+    ready: bool = False
+    start_latency_ms: float | None = None
+    restarts: int = 0
+    priority: dict[str, Any] = field(default_factory=dict)
+    stats: dict[str, Any] = field(default_factory=dict)
+    last_fault: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        p = self.priority
+        return {
+            "pid": self.pid,
+            "alive": self.alive,
+            "ready": self.ready,
+            "start_latency_ms": self.start_latency_ms,
+            "restarts": self.restarts,
+            "priority": p.get("priority"),
+            "realtime": bool(p.get("realtime", False)),
+            "rt_priority": p.get("rt_priority"),
+            "nice": p.get("nice"),
+            "deadline_misses": int(self.stats.get("deadline_misses", 0)),
+            "ticks": int(self.stats.get("ticks", 0)),
+            "steps": int(self.stats.get("steps", 0)),
+            "late_steps": int(self.stats.get("late_steps", 0)),
+            "late_step_fraction": float(self.stats.get("late_step_fraction", 0.0)),
+            "worst_late_ms": float(self.stats.get("worst_late_ms", 0.0)),
+            "dropped_frames": int(self.stats.get("dropped_frames", 0)),
+            "last_fault": self.last_fault,
+        }
+
+
+class ControllerLink:
+    """The server's side of one controller process: spawn, heartbeat, event drain, watchdog.
+
+    Two threads of the server: the heartbeat (writes shared memory every
+    ``channel.HEARTBEAT_PERIOD_S``) and the drain (reads the event pipe with a timeout and
+    hands every message to ``on_event``; calls ``on_lost(why)`` once when the controller died,
+    or, while ``busy()`` is true, sent nothing for ``hang_timeout_s``; a hung process is then
+    killed so that it can never resume a run the server has already ended).
+
+    Args:
+        config: The controller's :class:`ControllerConfig`.
+        on_event: Called on the drain thread with every message (a tuple).
+        on_lost: Called on the drain thread when the controller is lost.
+        busy: The silence that counts as a hang now [s], or None (no run in flight).
+    """
+
+    def __init__(
+        self,
+        config: ControllerConfig,
+        on_event: Callable[[tuple[Any, ...]], None],
+        on_lost: Callable[[str], None],
+        busy: Callable[[], float | None],
+    ) -> None:
+        import multiprocessing as mp
+        import threading
+
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(list(PRELOAD))
+        self._on_event, self._on_lost, self._busy = on_event, on_lost, busy
+        self.flags = SharedFlags(ctx.RawArray("d", SharedFlags.SLOTS))
+        self.flags.beat()
+        cmd_r, self._cmd = ctx.Pipe(duplex=False)
+        ev_r, ev_w = ctx.Pipe(duplex=False)
+        enlarge_pipe(ev_w.fileno())
+        self._reader = EventReader(ev_r.fileno())
+        self._ev_r = ev_r  # keeps the descriptor open
+        self._send_lock = threading.Lock()
+        self._halt = threading.Event()
+        self._closing = False
+        self.lost: str | None = None
+        self.ready = threading.Event()
+        self.hello: dict[str, Any] = {}
+        self.t_spawn = time.perf_counter()
+        self.start_latency_s: float | None = None
+        self.last_event = time.monotonic()
+        self.process = ctx.Process(
+            target=controller_main,
+            args=(config, cmd_r, ev_w, self.flags.block),
+            name="ppsr-controller",
+            daemon=True,
+        )
+        self.process.start()
+        cmd_r.close()
+        ev_w.close()
+        self._beat = threading.Thread(target=self._heartbeat, name="ppsr-heartbeat", daemon=True)
+        self._drain = threading.Thread(target=self._drain_loop, name="ppsr-ctl-drain", daemon=True)
+        self._beat.start()
+        self._drain.start()
+
+    @property
+    def pid(self) -> int | None:
+        return self.process.pid
+
+    @property
+    def alive(self) -> bool:
+        return self.lost is None and self.process.is_alive()
+
+    def send(self, *message: Any) -> bool:
+        """Write a command and bump the counter the controller reads every step."""
+        with self._send_lock:
+            if self.lost is not None:
+                return False
+            try:
+                self._cmd.send(message)
+            except (OSError, ValueError):
+                return False
+            self.flags.bump()
+            return True
+
+    def _heartbeat(self) -> None:
+        while not self._halt.wait(HEARTBEAT_PERIOD_S):
+            self.flags.beat()
+
+    def _drain_loop(self) -> None:
+        reader = self._reader
+        while True:
+            got = False
+            for message in reader.read(HEARTBEAT_PERIOD_S):
+                got = True
+                self.last_event = time.monotonic()
+                if message[0] == "hello":
+                    self.hello = dict(message[1])
+                    self.start_latency_s = time.perf_counter() - self.t_spawn
+                    self.ready.set()
+                try:
+                    self._on_event(message)
+                except Exception:
+                    logger.exception("controller event %r could not be handled", message[0])
+            if reader.eof:
+                self.process.join(1.0)
+                code = self.process.exitcode
+                if not self._closing:
+                    self._lose(f"controller process died (exit code {code})")
+                return
+            if self._halt.is_set() and not got:
+                return
+            silence = time.monotonic() - self.last_event
+            limit = self._busy()
+            if self.ready.is_set() and limit is not None and silence > limit:
+                self._lose(
+                    f"controller stopped responding (no frame for {1e3 * silence:.0f} ms > "
+                    f"{1e3 * limit:.0f} ms); killed"
+                )
+                self.kill()
+                return
+
+    def _lose(self, why: str) -> None:
+        with self._send_lock:
+            if self.lost is not None:
+                return
+            self.lost = why
+        logger.error("%s", why)
+        self._halt.set()
+        try:
+            self._on_lost(why)
+        except Exception:
+            logger.exception("the loss of the controller could not be handled")
+
+    def kill(self) -> None:
+        with contextlib.suppress(OSError, ValueError, AttributeError):
+            self.process.kill()
+
+    def close(self, timeout: float) -> None:
+        """Ask the controller to stop (it ends a run in flight first), then join it."""
+        self.send("close")
+        self._closing = True
+        self.process.join(timeout)
+        if self.process.is_alive():
+            logger.error("the controller did not stop within %.1f s; killed", timeout)
+            self.kill()
+            self.process.join(1.0)
+        self._halt.set()
+        self._drain.join(timeout)
+        self._beat.join(1.0)
+        with contextlib.suppress(OSError):
+            self._cmd.close()
+        with contextlib.suppress(OSError):
+            self._ev_r.close()

@@ -1,0 +1,352 @@
+"""Immutable snapshots of the supervision session: the workphases, :class:`SessionState` (what
+every face reads and the stream sends) and :class:`LearnedPath` (published once per run).
+
+Part of :mod:`server.supervision` (its package docstring has the state machine).
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import math
+import time
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from functools import cached_property
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+
+from ppsr_core.control.gains import Gains
+from ppsr_core.control.simulation import BREATHING_KINDS
+from ppsr_core.control.simulation import SYNCHRONIZERS as _CORE_SYNCHRONIZERS
+from ppsr_core.errors import InvalidInputError
+
+
+class Workphase(enum.StrEnum):
+    """Workphases of the supervision session (the core run's, plus idle and learning)."""
+
+    IDLE = "idle"
+    LEARNING = "learning"
+    ARMED = "armed"
+    WAITING_TRIGGER = "waiting_trigger"
+    INSERTING = "inserting"
+    HOLDING = "holding"
+    RETRACTING = "retracting"
+    ABORTED = "aborted"
+    DONE = "done"
+    DEFERRED = "deferred"
+    FAULT = "fault"
+
+
+#: Workphases in which ``start`` is accepted.
+STARTABLE: frozenset[Workphase] = frozenset(
+    {Workphase.IDLE, Workphase.ABORTED, Workphase.DONE, Workphase.DEFERRED, Workphase.FAULT}
+)
+#: Workphases in which something moves (the dashboard enables Abort in these).
+MOVING: frozenset[Workphase] = frozenset(
+    {
+        Workphase.LEARNING,
+        Workphase.ARMED,
+        Workphase.WAITING_TRIGGER,
+        Workphase.INSERTING,
+        Workphase.HOLDING,
+        Workphase.RETRACTING,
+    }
+)
+#: Workphases in which ``abort`` acts (elsewhere it is a no-op that says so).
+ABORTABLE: frozenset[Workphase] = MOVING - {Workphase.RETRACTING}
+#: Puncture workphases that ``abort`` turns into a retraction.
+PUNCTURE_ABORTABLE = frozenset(
+    {Workphase.ARMED, Workphase.WAITING_TRIGGER, Workphase.INSERTING, Workphase.HOLDING}
+)
+#: Workphases a run ends in (its worker thread then exits).
+FINAL = frozenset({Workphase.ABORTED, Workphase.DONE, Workphase.DEFERRED, Workphase.FAULT})
+
+#: Breathing of the patient during the puncture (``"trace"``: a recorded ``BreathingTrace``).
+BREATHING_MODES: tuple[str, ...] = BREATHING_KINDS
+#: The puncture's synchronizers; the first is the default.
+SYNCHRONIZERS: tuple[str, ...] = _CORE_SYNCHRONIZERS
+SPEED_RANGE: tuple[float, float] = (0.1, 20.0)
+ITERATIONS_RANGE: tuple[int, int] = (1, 200)
+MAX_SEED = 2**31 - 1
+
+
+# --- immutable snapshot ---------------------------------------------------------------------
+
+
+def _freeze(obj: Any) -> Any:
+    """Deep read-only copy: dicts -> MappingProxyType, lists/arrays -> tuples, numpy -> Python."""
+    if isinstance(obj, Mapping):
+        return MappingProxyType({str(k): _freeze(v) for k, v in obj.items()})
+    if isinstance(obj, np.ndarray):
+        return tuple(_freeze(v) for v in obj.tolist())
+    if isinstance(obj, list | tuple):
+        return tuple(_freeze(v) for v in obj)
+    if isinstance(obj, np.floating):
+        return float(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
+
+
+def _thaw(obj: Any) -> Any:
+    """JSON-ready copy of a frozen value (non-finite floats become None)."""
+    if isinstance(obj, Mapping):
+        return {k: _thaw(v) for k, v in obj.items()}
+    if isinstance(obj, tuple | list):
+        return [_thaw(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def _vec(values: Any, n: int) -> tuple[float, ...]:
+    arr = np.asarray(values, dtype=float).reshape(-1)
+    if arr.shape != (n,):
+        raise InvalidInputError(f"expected {n} values, got shape {np.shape(values)}")
+    return tuple(float(x) for x in arr)
+
+
+def _finite_errors(errors: Mapping[str, Any]) -> MappingProxyType:
+    """Errors with every non-finite number dropped (they must never reach the wire)."""
+    out: dict[str, Any] = {}
+    for key, value in errors.items():
+        if isinstance(value, list | tuple | np.ndarray):
+            seq = [float(v) for v in np.asarray(value, dtype=float).reshape(-1)]
+            if all(math.isfinite(v) for v in seq):
+                out[key] = tuple(seq)
+        elif isinstance(value, int | float | np.floating | np.integer) and not isinstance(
+            value, bool
+        ):
+            if math.isfinite(float(value)):
+                out[key] = float(value)
+    return MappingProxyType(out)
+
+
+_ZERO3 = (0.0, 0.0, 0.0)
+#: Bound on the points of :attr:`LearnedPath.tip_path` (the last iteration, strided).
+LEARNED_PATH_MAX_POINTS = 1000
+
+
+@dataclass(frozen=True)
+class LearnedPath:
+    """The tip path the ILC learned in a run: FK of the last iteration's joints.
+
+    Published once per run, after learning, as :attr:`SupervisionSession.learned_path` (not
+    inside every :class:`SessionState`: it is large and never changes during the run).
+
+    Attributes:
+        run_id: The run that learned it.
+        plan_id: The plan it was learned over.
+        iterations: Learning iterations run.
+        t_s: Sample instants of the kept points, shape (M,) [s] (read-only).
+        tip_path: Needle tip of the last iteration at those instants, shape (M, 3) [m],
+            robot frame (read-only), M <= :data:`LEARNED_PATH_MAX_POINTS`; the first and
+            the last sample are always kept.
+    """
+
+    run_id: str
+    plan_id: str
+    iterations: int
+    t_s: np.ndarray
+    tip_path: np.ndarray
+
+    @classmethod
+    def from_learning(
+        cls,
+        run_id: str,
+        plan_id: str,
+        learned: Any,
+        model: Any,
+        *,
+        max_points: int = LEARNED_PATH_MAX_POINTS,
+    ) -> LearnedPath:
+        """Forward kinematics of ``learned.q`` (N, 7), strided to at most ``max_points``.
+
+        Args:
+            run_id: The run's id.
+            plan_id: The plan's id.
+            learned: A ``LearningResult`` (``t`` (N,), ``q`` (N, 7), ``iterations``).
+            model: The pinocchio model of the robot (``robot.model``).
+            max_points: Bound on the kept points, >= 2.
+
+        Raises:
+            InvalidInputError: ``learned.q`` is not (N, 7) with N >= 2, or not finite.
+        """
+        from ppsr_core.control.kinematics import BatchFrameFK
+
+        if isinstance(max_points, bool) or not isinstance(max_points, int) or max_points < 2:
+            raise InvalidInputError(f"max_points must be an int >= 2, got {max_points!r}")
+        q = np.asarray(learned.q, dtype=np.float64)
+        t = np.asarray(learned.t, dtype=np.float64).reshape(-1)
+        if q.ndim != 2 or q.shape[1] != 7 or q.shape[0] < 2 or t.shape != (q.shape[0],):
+            raise InvalidInputError(
+                f"learned q must be (N, 7) with N >= 2 matching t, got {q.shape} / {t.shape}"
+            )
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(t))):
+            raise InvalidInputError("learned q and t must be finite")
+        n = q.shape[0]
+        stride = max(1, math.ceil((n - 1) / (max_points - 1)))
+        idx = np.arange(0, n, stride)
+        if idx[-1] != n - 1:
+            idx = np.append(idx[: max_points - 1], n - 1)
+        tip = BatchFrameFK(model, "needle_tip").positions(q[idx])
+        t_kept = t[idx].copy()
+        tip = np.array(tip, dtype=np.float64)
+        t_kept.setflags(write=False)
+        tip.setflags(write=False)
+        return cls(str(run_id), str(plan_id), int(learned.iterations), t_kept, tip)
+
+
+@dataclass(frozen=True)
+class SessionState:
+    """An immutable snapshot of the supervision session, replaced atomically on every publish.
+
+    Attributes:
+        seq: Publish counter, strictly increasing.
+        t_s: Simulation time on the planning clock [s] (0 while learning).
+        wall_time_s: ``time.time()`` of the publish [s].
+        workphase: A :class:`Workphase` value.
+        plan_id: Plan of the current/last run, or None.
+        run_id: Id of the current/last run, or None.
+        iteration: Learning iterations finished so far.
+        iterations_total: Learning iterations asked for.
+        q: Joint positions, 7 values: 6 arm joints [rad] + carriage [m].
+        tip: Needle tip, robot frame, 3 values [m].
+        skin_marker: Skin marker M2, robot frame, 3 values [m].
+        focus: Focus (lesion), robot frame, 3 values [m].
+        depth_m: Carriage position (needle travel out of the guide) [m].
+        errors: What is meaningful in the workphase, all finite: ``tip_to_focus_mm``,
+            ``actuator_error_mm``, ``tip_error_mm``, ``joint_error_rad`` (6), ... (read-only).
+        gains: The current gains (``Gains.to_dict()``, read-only).
+        history: One read-only record per finished learning iteration (as the ``iterations``
+            items of ``ppsr simulate --json``).
+        reason: Why the run faulted or was aborted, else None.
+        message: The last human-readable event.
+        speed: Wall-clock speed factor of the puncture (asked for).
+        realtime_factor: Simulated seconds per wall second actually achieved over the last
+            half second of the puncture (below ``speed`` when the machine cannot keep up);
+            None before the puncture of the current run.
+        synchronizer: The synchronizer of the current/last run (``SYNCHRONIZERS``), or None.
+        sync_state: The synchronizer's state during the puncture (``PunctureRun.status()``),
+            else None.
+        breathing_fraction: The synchronizer's estimate of where the patient is in the
+            breathing cycle, else None (finite only).
+        period_estimate_s: The synchronizer's estimate of the breathing period [s], else None
+            (finite only).
+    """
+
+    seq: int
+    t_s: float
+    wall_time_s: float
+    workphase: str
+    plan_id: str | None
+    run_id: str | None
+    iteration: int
+    iterations_total: int
+    q: tuple[float, ...]
+    tip: tuple[float, ...]
+    skin_marker: tuple[float, ...]
+    focus: tuple[float, ...]
+    depth_m: float
+    errors: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+    gains: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+    history: tuple[Mapping[str, Any], ...] = ()
+    reason: str | None = None
+    message: str = ""
+    speed: float = 1.0
+    realtime_factor: float | None = None
+    synchronizer: str | None = None
+    sync_state: str | None = None
+    breathing_fraction: float | None = None
+    period_estimate_s: float | None = None
+
+    @classmethod
+    def initial(cls, q: Iterable[float], tip: Iterable[float], gains: Gains) -> SessionState:
+        """The idle snapshot before any run: the robot at ``q`` with its tip at ``tip``."""
+        return cls(
+            seq=0,
+            t_s=0.0,
+            wall_time_s=time.time(),
+            workphase=Workphase.IDLE.value,
+            plan_id=None,
+            run_id=None,
+            iteration=0,
+            iterations_total=0,
+            q=_vec(q, 7),
+            tip=_vec(tip, 3),
+            skin_marker=_ZERO3,
+            focus=_ZERO3,
+            depth_m=0.0,
+            gains=_freeze(gains.to_dict()),
+            message="idle: no run yet",
+        )
+
+    def to_dict(self, *, history: bool = True) -> dict[str, Any]:
+        """JSON-ready dict of every field (``history=False`` leaves the history out and gives
+        ``history_length`` and ``last_record`` instead)."""
+        out = {
+            "seq": self.seq,
+            "t_s": self.t_s,
+            "wall_time_s": self.wall_time_s,
+            "workphase": self.workphase,
+            "plan_id": self.plan_id,
+            "run_id": self.run_id,
+            "iteration": self.iteration,
+            "iterations_total": self.iterations_total,
+            "q": list(self.q),
+            "tip": list(self.tip),
+            "skin_marker": list(self.skin_marker),
+            "focus": list(self.focus),
+            "depth_m": self.depth_m,
+            "errors": _thaw(self.errors),
+            "gains": _thaw(self.gains),
+            "reason": self.reason,
+            "message": self.message,
+            "speed": self.speed,
+            "realtime_factor": self.realtime_factor,
+            "synchronizer": self.synchronizer,
+            "sync_state": self.sync_state,
+            "breathing_fraction": self.breathing_fraction,
+            "period_estimate_s": self.period_estimate_s,
+        }
+        if history:
+            out["history"] = _thaw(self.history)
+        else:
+            out["history_length"] = len(self.history)
+            out["last_record"] = _thaw(self.history[-1]) if self.history else None
+        return out
+
+    def stream_frame(self) -> dict[str, Any]:
+        """The websocket frame: what a headless client animates (no gains, no history)."""
+        return {
+            "type": "state",
+            "seq": self.seq,
+            "t_s": self.t_s,
+            "wall_time_s": self.wall_time_s,
+            "workphase": self.workphase,
+            "q": list(self.q),
+            "tip": list(self.tip),
+            "skin_marker": list(self.skin_marker),
+            "focus": list(self.focus),
+            "depth_m": self.depth_m,
+            "errors": _thaw(self.errors),
+            "iteration": self.iteration,
+            "iterations_total": self.iterations_total,
+            "plan_id": self.plan_id,
+            "run_id": self.run_id,
+            "reason": self.reason,
+            "realtime_factor": self.realtime_factor,
+            "sync_state": self.sync_state,
+            "breathing_fraction": self.breathing_fraction,
+            "period_estimate_s": self.period_estimate_s,
+        }
+
+    @cached_property
+    def frame_json(self) -> str:
+        """:meth:`stream_frame` as JSON, computed once per snapshot and shared by every client."""
+        return json.dumps(self.stream_frame(), allow_nan=False, separators=(",", ":"))
