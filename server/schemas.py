@@ -808,6 +808,37 @@ class GainsPublic(ResponseModel):
     limits: dict[str, dict[str, Any]]
 
 
+class ControllerPublic(ResponseModel):
+    """The controller process that runs learning and the paced puncture
+    (``server.supervision.controller``)."""
+
+    pid: int | None
+    alive: bool
+    ready: bool
+    start_latency_ms: float | None
+    """From the spawn to the controller's hello [ms]."""
+    restarts: int
+    priority: str | None
+    """What the OS granted, e.g. ``SCHED_FIFO 10 during the puncture, nice -10 otherwise``."""
+    realtime: bool
+    """True when the puncture runs under ``SCHED_FIFO``."""
+    rt_priority: int | None
+    nice: int | None
+    deadline_misses: int
+    """Ticks of the paced puncture that finished after their deadline (since it started)."""
+    ticks: int
+    steps: int
+    """1 kHz control steps of the paced puncture."""
+    late_steps: int
+    """Control steps done in late ticks."""
+    late_step_fraction: float
+    worst_late_ms: float
+    dropped_frames: int
+    """State frames the controller dropped because the server did not drain its pipe."""
+    last_fault: str | None
+    """Why the controller last ended a run in fault or was lost, else None."""
+
+
 class SupervisionStatePublic(ResponseModel):
     """The supervision session now (``SessionState.to_dict(history=False)``; with
     ``?history=true`` the per-iteration records too). Robot frame, SI units."""
@@ -848,3 +879,5 @@ class SupervisionStatePublic(ResponseModel):
     history_length: int | None = None
     last_record: dict[str, Any] | None = None
     history: list[dict[str, Any]] | None = None
+    controller: ControllerPublic | None = None
+    """The controller process (pid, priority, deadline misses)."""

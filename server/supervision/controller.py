@@ -858,6 +858,8 @@ class ControllerLink:
         self._send_lock = threading.Lock()
         self._halt = threading.Event()
         self._closing = False
+        #: Set it to stop the heartbeat (fault-injection tests: a server that stalls).
+        self.heartbeat_paused = threading.Event()
         self.lost: str | None = None
         self.ready = threading.Event()
         self.hello: dict[str, Any] = {}
@@ -900,7 +902,8 @@ class ControllerLink:
 
     def _heartbeat(self) -> None:
         while not self._halt.wait(HEARTBEAT_PERIOD_S):
-            self.flags.beat()
+            if not self.heartbeat_paused.is_set():
+                self.flags.beat()
 
     def _drain_loop(self) -> None:
         reader = self._reader

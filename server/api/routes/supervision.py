@@ -106,8 +106,9 @@ def get_supervision(
     session: SessionDep,
     history: Annotated[bool, Query(description="include the per-iteration records")] = False,
 ) -> dict[str, Any]:
-    """The session now: workphase, plan and run ids, learning iteration, live errors, gains."""
-    return session.state.to_dict(history=history)
+    """The session now: workphase, plan and run ids, learning iteration, live errors, gains,
+    and the controller process (pid, priority, deadline misses)."""
+    return {**session.state.to_dict(history=history), "controller": session.controller_info()}
 
 
 @router.post(

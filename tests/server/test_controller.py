@@ -1,0 +1,252 @@
+"""The controller process of the supervision session (``server.supervision.controller``):
+abort over the command channel, the pace while the server process is busy, the dead-man in
+both directions (server heartbeat lost; controller killed or stopped), deadline counting, and
+the dead-man record audited at the next start.
+
+Timed targets belong to ``bench/``; the bounds here are generous.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from ppsr_core.control.puncture import PunctureConfig
+from ppsr_core.control.synchronizer import SyncConfig
+from ppsr_core.planning import build_plan, scenarios
+from ppsr_core.robot import default_robot
+from server.store import Store
+from server.supervision import SupervisionSession, record_interrupted_run
+from server.supervision.audit import RECORD_PREFIX
+
+PLAN_ID = "short"
+FINAL = {"done", "deferred", "aborted", "fault"}
+ZERO_DEPTH_M = 5e-4
+
+
+class _Plans:
+    def __init__(self, plan, spec) -> None:
+        self._built = {PLAN_ID: (plan, spec)}
+
+    def get(self, plan_id: str):
+        return self._built[plan_id]
+
+
+@pytest.fixture(scope="module")
+def short_plan():
+    spec = scenarios.scenario("clinical", cycles=2, heartbeat=None)
+    return build_plan(spec), spec
+
+
+@pytest.fixture
+def store(tmp_path: Path):
+    with Store.open(tmp_path / "data") as s:
+        yield s
+
+
+def _session(store, short_plan, **kwargs) -> SupervisionSession:
+    options = {
+        "puncture_config": PunctureConfig(hold_s=1.0, retract_speed_m_s=0.05),
+        "sync_config": SyncConfig(lock_peaks=0),
+        **kwargs,
+    }
+    return SupervisionSession(
+        store=store, plans=_Plans(*short_plan), robot=default_robot(), **options
+    )
+
+
+def _start(session, speed: float = 20.0, **kwargs) -> str:
+    answer = session.start(
+        PLAN_ID, "operator", iterations=1, speed=speed, synchronizer="fixed", **kwargs
+    )
+    return answer["run_id"]
+
+
+def _wait(session, predicate, timeout: float = 60.0):
+    state = session.wait_for(predicate, timeout)
+    assert state is not None, f"never reached; now {session.state.workphase}"
+    return state
+
+
+def _inserting(run_id: str):
+    return lambda s: (
+        s.run_id == run_id
+        and (s.workphase in FINAL or (s.workphase == "inserting" and s.depth_m > 1e-3))
+    )
+
+
+def _final(run_id: str):
+    return lambda s: s.run_id == run_id and s.workphase in FINAL
+
+
+def _faults(store) -> list:
+    return [
+        e
+        for e in store.list_audit(action="supervision.workphase", limit=500).items
+        if e.after == "fault"
+    ]
+
+
+def test_abort_reaches_the_controller_and_the_first_retracting_frame_is_fast(
+    store, short_plan
+) -> None:
+    session = _session(store, short_plan)
+    try:
+        run_id = _start(session, speed=1.0)
+        assert _wait(session, _inserting(run_id)).workphase == "inserting"
+        with session.subscribe(maxsize=10_000) as sub:
+            t0 = time.perf_counter()
+            session.signal_abort("operator")
+            while True:
+                state = sub.get(5.0)
+                assert state is not None, "no retracting frame"
+                if state.workphase == "retracting":
+                    break
+            latency = time.perf_counter() - t0
+        assert latency < 0.2, latency
+        final = _wait(session, _final(run_id))
+        assert final.workphase == "aborted" and final.depth_m < ZERO_DEPTH_M
+        info = session.controller_info()
+        assert info["alive"] and info["pid"] != os.getpid()
+    finally:
+        session.close()
+
+
+def _progress(session, seconds: float) -> float:
+    """Simulated seconds per wall second over ``seconds`` of the puncture."""
+    s0, w0 = session.state.t_s, time.monotonic()
+    time.sleep(seconds)
+    return (session.state.t_s - s0) / (time.monotonic() - w0)
+
+
+def test_the_controller_keeps_its_pace_while_the_server_burns_the_gil(store, short_plan) -> None:
+    session = _session(store, short_plan, puncture_config=PunctureConfig(hold_s=6.0))
+    try:
+        run_id = _start(session, speed=1.0)
+        _wait(session, lambda s: s.run_id == run_id and s.workphase != "learning")
+        quiet = _progress(session, 1.0)
+        halt = threading.Event()
+
+        def burn() -> None:
+            while not halt.is_set():
+                sum(i * i for i in range(1000))
+
+        burners = [threading.Thread(target=burn, daemon=True) for _ in range(2)]
+        for t in burners:
+            t.start()
+        try:
+            busy = _progress(session, 2.0)
+        finally:
+            halt.set()
+            for t in burners:
+                t.join()
+        assert session.state.run_id == run_id and session.state.workphase not in FINAL
+        assert quiet > 0.95 and busy > 0.95 * quiet, (quiet, busy)
+    finally:
+        session.close()
+
+
+def test_heartbeat_loss_retracts_faults_and_is_audited(store, short_plan) -> None:
+    session = _session(store, short_plan)
+    try:
+        run_id = _start(session, speed=1.0)
+        _wait(session, _inserting(run_id))
+        session._link.heartbeat_paused.set()  # the server stops beating, the pipe stays open
+        final = _wait(session, _final(run_id), timeout=5.0)
+        assert final.workphase == "fault", final
+        assert "heartbeat" in final.reason and final.depth_m < ZERO_DEPTH_M
+        assert session.flush_audit()
+        assert any(e.details["run_id"] == run_id for e in _faults(store))
+        # the record the controller left was removed once its end reached the log
+        deadline = time.monotonic() + 5.0
+        while list(store.path.parent.glob("controller/*.json")) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not list(store.path.parent.glob("controller/*.json"))
+        session._link.heartbeat_paused.clear()
+        # the controller stays up: a new run works
+        run2 = _start(session)
+        assert _wait(session, _final(run2)).workphase in ("done", "deferred")
+    finally:
+        session.close()
+
+
+def test_a_record_the_controller_left_is_audited_at_the_next_start(tmp_path: Path) -> None:
+    record_dir = tmp_path / "data" / "controller"
+    record_dir.mkdir(parents=True)
+    record = {
+        "run_id": "r1",
+        "plan_id": "p1",
+        "last_workphase": "inserting",
+        "workphase": "fault",
+        "reason": "server process gone: needle retracted",
+        "t_s": 4.2,
+        "depth_m": 0.0,
+        "needle_retracted": True,
+        "controller_pid": 1,
+        "at": time.time(),
+    }
+    (record_dir / f"{RECORD_PREFIX}r1.json").write_text(json.dumps(record))
+    with Store.open(tmp_path / "data") as store:
+        entry = record_interrupted_run(store, record_dir=record_dir)
+        assert entry is not None and entry.action == "supervision.recovered"
+        assert (entry.before, entry.after) == ("inserting", "fault")
+        assert entry.details["needle_may_be_inserted"] is False
+        assert entry.details["controller_record"]["reason"] == record["reason"]
+        assert not list(record_dir.iterdir())
+        assert record_interrupted_run(store, record_dir=record_dir) is None  # once
+
+
+@pytest.mark.parametrize("how", ["kill", "stop"])
+def test_a_lost_controller_faults_the_run_and_a_new_run_works(store, short_plan, how) -> None:
+    session = _session(store, short_plan, controller_timeout_s=0.3)
+    try:
+        run_id = _start(session, speed=1.0)
+        _wait(session, _inserting(run_id))
+        pid = session.controller_info()["pid"]
+        os.kill(pid, signal.SIGKILL if how == "kill" else signal.SIGSTOP)
+        final = _wait(session, _final(run_id), timeout=5.0)
+        assert final.workphase == "fault"
+        assert ("died" if how == "kill" else "stopped responding") in final.reason, final.reason
+        assert "needle may still be inserted" in final.reason
+        assert session.flush_audit()
+        audited = [e for e in _faults(store) if e.details["run_id"] == run_id]
+        assert audited and audited[0].details["cause"] == "controller_lost"
+        run2 = _start(session)
+        assert _wait(session, _final(run2)).workphase in ("done", "deferred")
+        info = session.controller_info()
+        assert info["pid"] != pid and info["restarts"] == 1 and info["alive"]
+    finally:
+        session.close()
+
+
+def test_deadline_misses_are_counted_and_fault_a_real_time_run(store, short_plan) -> None:
+    session = _session(store, short_plan, deadline_fault_ticks=1)
+    try:
+        # speed 20 is beyond this machine: every tick runs up to its deadline and is late
+        run_id = _start(session, speed=20.0)
+        _wait(session, _final(run_id))
+        info = session.controller_info()
+        assert info["ticks"] > 0 and info["deadline_misses"] == info["ticks"]
+        assert info["late_steps"] == info["steps"] and info["late_step_fraction"] == 1.0
+        # at real time, a late tick (the controller stopped for 100 ms: less than the server's
+        # silence limit) faults the run when the limit is one tick
+        run2 = _start(session, speed=1.0)
+        _wait(session, _inserting(run2))
+        ticks0, misses0 = info["ticks"], info["deadline_misses"]
+        pid = info["pid"]
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(0.1)
+        os.kill(pid, signal.SIGCONT)
+        final = _wait(session, _final(run2), timeout=10.0)
+        info = session.controller_info()
+        assert info["ticks"] > ticks0 and info["deadline_misses"] > misses0
+        assert final.workphase == "fault" and "deadlines" in final.reason, final.reason
+        assert final.depth_m < ZERO_DEPTH_M
+    finally:
+        session.close()
