@@ -129,9 +129,21 @@ def alive(pid: int) -> bool:
     return stat[stat.rindex(")") + 2] != "Z"
 
 
+def descendants(pid: int) -> set[int]:
+    """Pids of the live processes below ``pid`` (children, grandchildren, ...)."""
+    out, todo = set(), [pid]
+    while todo:
+        for kid in children(todo.pop()):
+            if kid not in out:
+                out.add(kid)
+                todo.append(kid)
+    return out
+
+
 def kill(server: Any) -> None:
-    """SIGKILL the server; its worker processes must then exit on their own."""
-    kids = children(server.proc.pid)
+    """SIGKILL the server; its worker processes and its controller process (a grandchild, by
+    the fork server) must then exit on their own."""
+    kids = descendants(server.proc.pid)
     server.kill()
     assert server.proc.returncode == -signal.SIGKILL
     wait_until(
@@ -268,11 +280,15 @@ def test_sigkill_during_learning_and_insertion_then_restart(tmp_path: Path) -> N
         assert (restart["before"], restart["after"]) == ("running", "failed")
         assert restart["details"]["simulation_id"] == sim_long["id"]
         assert by_action["server.start"]["details"]["recovered_simulations"] == [sim_long["id"]]
+        # the controller lost the server, ended the run in fault and left a record; this start
+        # turned it into the audit entry
         (rec,) = recovered_entries(after_kill_1)
-        assert (rec["before"], rec["after"], rec["actor"]) == ("learning", "failed", "system")
+        assert (rec["before"], rec["after"], rec["actor"]) == ("learning", "fault", "system")
         assert rec["details"]["run_id"] == learning["run_id"]
         assert rec["details"]["plan_id"] == plan_b["id"]
         assert rec["details"]["needle_may_be_inserted"] is False
+        assert "server" in rec["details"]["controller_record"]["reason"]
+        assert not list((data_dir / "controller").glob("*.json"))
         state = supervision(second)
         assert state["workphase"] == "idle" and learning["run_id"] in state["message"]
         # the completed supervised run's trail is there, start to done
@@ -315,9 +331,12 @@ def test_sigkill_during_learning_and_insertion_then_restart(tmp_path: Path) -> N
         assert_intact(before_kill_1, after_kill_2, in_flight={sim_long["id"]})
         first_rec, rec = recovered_entries(after_kill_2)
         assert first_rec == recovered_entries(after_kill_1)[0]  # not written twice
-        assert (rec["before"], rec["after"]) == ("inserting", "failed")
+        # the controller retracted the needle on its own when the server died
+        assert (rec["before"], rec["after"]) == ("inserting", "fault")
         assert rec["details"]["run_id"] == inserting["run_id"]
-        assert rec["details"]["needle_may_be_inserted"] is True
+        assert rec["details"]["needle_may_be_inserted"] is False
+        assert rec["details"]["controller_record"]["depth_m"] < 5e-4
+        assert "needle retracted" in rec["details"]["controller_record"]["reason"]
         assert not any(
             e["action"] == "simulation.failed_on_restart"
             for i, e in after_kill_2["audit"].items()
@@ -342,3 +361,64 @@ def test_sigkill_during_learning_and_insertion_then_restart(tmp_path: Path) -> N
         kill(third)
     assert os.path.exists(data_dir / "ppsr.sqlite3")
     print(f"crash recovery total {time.monotonic() - t0:.1f} s")
+
+
+def test_sigkill_of_the_controller_alone_faults_the_run_and_a_new_run_works(
+    tmp_path: Path,
+) -> None:
+    data_dir = tmp_path / "data"
+    server = Served(data_dir, TOKEN)
+    try:
+        plan = ok(server, "POST", "/api/v1/plans", SHORT_PLAN, 201)
+        run = ok(
+            server,
+            "POST",
+            "/api/v1/supervision/start",
+            {"plan_id": plan["id"], "iterations": 1, "speed": 1},
+            202,
+        )
+        state = wait_until(
+            lambda: supervision(server),
+            lambda s: (
+                s["workphase"] in ("done", "aborted", "fault")
+                or (s["workphase"] == "inserting" and s["depth_m"] > 0.005)
+            ),
+            60.0,
+            "the needle to be out",
+        )
+        assert state["workphase"] == "inserting", state
+        pid = state["controller"]["pid"]
+        assert pid in descendants(server.proc.pid)
+        os.kill(pid, signal.SIGKILL)
+        state = wait_until(
+            lambda: supervision(server),
+            lambda s: s["workphase"] != "inserting",
+            10.0,
+            "the server to notice",
+        )
+        assert state["workphase"] == "fault" and "died" in state["reason"], state
+        assert state["controller"]["last_fault"] is not None
+        faults = [
+            e
+            for e in listing(server, "/api/v1/audit")
+            if e["action"] == "supervision.workphase" and e["after"] == "fault"
+        ]
+        assert [e["details"]["cause"] for e in faults] == ["controller_lost"]
+        assert faults[0]["details"]["run_id"] == run["run_id"]
+        again = ok(
+            server,
+            "POST",
+            "/api/v1/supervision/start",
+            {"plan_id": plan["id"], "iterations": 1, "speed": 20},
+            202,
+        )
+        done = wait_until(
+            lambda: supervision(server),
+            lambda s: s["run_id"] == again["run_id"] and s["workphase"] in ("done", "fault"),
+            60.0,
+            "a new run with a new controller",
+        )
+        assert done["workphase"] == "done", done
+        assert done["controller"]["pid"] != pid and done["controller"]["restarts"] == 1
+    finally:
+        kill(server)
