@@ -9,7 +9,8 @@ the puncture runs as fast as the machine allows, the worst case for the server's
 responsiveness), wait for a frame in
 ``inserting`` with the needle out (depth > 1 mm), then ``POST /supervision/abort``. Latency =
 from just before the abort request is sent to the arrival of the first frame of that run in
-``retracting``. Then wait for ``aborted`` and repeat. Target: p99 <= 20 ms over >= 50 aborts.
+``retracting``. Then wait for ``aborted`` and repeat. Target (issue 10): p99 <= 10 ms over
+>= 50 aborts.
 
 Run: ``python -m bench.abort_latency [--aborts N]`` (prints JSON) or
 ``bench.abort_latency.run(n=50)``.
@@ -29,7 +30,7 @@ from bench._serve import SHORT_PLAN, ServeProcess
 
 _TOKEN = "bench-abort-latency-token-0123"
 MIN_ABORTS = 50
-TARGET_P99_MS = 20.0
+TARGET_P99_MS = 10.0
 
 
 class _Stream(threading.Thread):

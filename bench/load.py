@@ -29,6 +29,8 @@ import argparse
 import asyncio
 import json
 import os
+import subprocess
+import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -51,6 +53,9 @@ MIX: tuple[tuple[str, float], ...] = (
     ("create_plan", 0.0),
 )
 _FINAL = ("done", "aborted", "fault")
+#: The saturated case (issue 10): both cores busy with CPU-bound processes, four clients
+#: building plans (``run(**SATURATED)``).
+SATURATED: dict[str, Any] = {"hogs": 2, "rest_clients": 4, "plan_fraction": 1.0}
 
 
 @dataclass
@@ -72,6 +77,8 @@ def _weights(plan_fraction: float) -> tuple[list[str], Any]:
     import numpy as np
 
     kinds = [k for k, _ in MIX]
+    if plan_fraction >= 1.0:  # plan builds only
+        return kinds, np.array([1.0 if k == "create_plan" else 0.0 for k in kinds])
     w = np.array([plan_fraction if k == "create_plan" else w for k, w in MIX])
     w[kinds.index("get_supervision")] = max(1.0 - w.sum(), 0.0)
     return kinds, w / w.sum()
@@ -225,7 +232,13 @@ async def _operator(
 
 
 async def _drive(
-    base: str, plan_id: str, duration_s: float, think_s: float, seed: int, plan_fraction: float
+    base: str,
+    plan_id: str,
+    duration_s: float,
+    think_s: float,
+    seed: int,
+    plan_fraction: float,
+    rest_clients: int = REST_CLIENTS,
 ) -> Any:
     tally = _Tally(plan_ids=[plan_id])
     ws_url = base.replace("http://", "ws://") + "/api/v1/supervision/stream"
@@ -240,7 +253,7 @@ async def _drive(
     others = [_operator(base, plan_id, deadline, tally, tally.streams[0])]
     others += [
         _rest_client(i, base, deadline, think_s, tally, seed, plan_fraction)
-        for i in range(REST_CLIENTS)
+        for i in range(rest_clients)
     ]
     await asyncio.gather(*others)
     stop.set()
@@ -298,6 +311,8 @@ def run(
     viewer: bool = True,
     seed: int = 0,
     plan_fraction: float = 0.025,
+    rest_clients: int = REST_CLIENTS,
+    hogs: int = 0,
 ) -> dict[str, Any]:
     """Load the real server for ``duration_s`` seconds and report what held.
 
@@ -306,7 +321,10 @@ def run(
         think_s: Pause of each REST client between two requests [s].
         viewer: Run the server with the viewer and its dashboard (as ``ppsr serve`` does).
         seed: Seed of the request mix.
-        plan_fraction: Share of the REST requests that create a plan.
+        plan_fraction: Share of the REST requests that create a plan (1: plan builds only).
+        rest_clients: REST clients.
+        hogs: CPU-bound processes (``while True: pass``) run for the duration, to saturate
+            the machine (the saturated case: 2 hogs, 4 clients building plans).
 
     Returns:
         ``{"name": "load", "duration_s", "rest_clients", "stream_clients", "think_s",
@@ -316,15 +334,19 @@ def run(
         seq_nondecreasing, delivery_delay_ms {p50, p99}, puncture_publish_hz,
         puncture_pace}], "stream_errors", "supervised_runs" {final workphase: count},
         "abort_to_retracting_ms" [...], "server_errors", "server_cpu_per_s",
-        "client_cpu_per_s", "machine_busy_cores", "machine_cores", "viewer", "wall_s"}``.
+        "client_cpu_per_s", "machine_busy_cores", "machine_cores", "viewer", "hogs",
+        "controller" {priority, realtime, ticks, steps, deadline_misses, late_steps,
+        late_step_fraction} (over the load phase), "wall_s"}``. A tick (``1 / publish_hz`` of
+        the paced puncture, N 1 kHz control steps) is late when it finishes after its
+        deadline; ``late_step_fraction`` is the share of control steps done in late ticks.
     """
     import httpx
     import numpy as np
 
     if not duration_s > 0:
         raise ValueError("duration_s must be > 0")
-    if not 0.0 <= plan_fraction <= 0.5:
-        raise ValueError("plan_fraction must lie in [0, 0.5]")
+    if not 0.0 <= plan_fraction <= 1.0:
+        raise ValueError("plan_fraction must lie in [0, 1]")
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="ppsr-bench-load-") as tmp:
         server = ServeProcess(Path(tmp) / "data", _TOKEN, viewer=viewer)
@@ -335,13 +357,26 @@ def run(
                 r = client.post("/api/v1/plans", json=SHORT_PLAN)
                 r.raise_for_status()
                 plan_id = r.json()["id"]
-            cpu0 = (_proc_cpu_s(server.proc.pid), time.process_time(), _machine_busy())
-            t_drive = time.perf_counter()
-            tally, start, end = asyncio.run(
-                _drive(server.url, plan_id, duration_s, think_s, seed, plan_fraction)
-            )
-            cpu1 = (_proc_cpu_s(server.proc.pid), time.process_time(), _machine_busy())
-            t_drive = time.perf_counter() - t_drive
+                ctl0 = client.get("/api/v1/supervision").json().get("controller") or {}
+            hog_procs = [
+                subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(hogs)
+            ]
+            try:
+                cpu0 = (_proc_cpu_s(server.proc.pid), time.process_time(), _machine_busy())
+                t_drive = time.perf_counter()
+                tally, start, end = asyncio.run(
+                    _drive(
+                        server.url, plan_id, duration_s, think_s, seed, plan_fraction, rest_clients
+                    )
+                )
+                cpu1 = (_proc_cpu_s(server.proc.pid), time.process_time(), _machine_busy())
+                t_drive = time.perf_counter() - t_drive
+            finally:
+                for hog in hog_procs:
+                    hog.kill()
+                    hog.wait()
+            with httpx.Client(base_url=server.url, headers=headers, timeout=60.0) as client:
+                ctl1 = client.get("/api/v1/supervision").json().get("controller") or {}
         finally:
             server.stop()
             stderr = server.stderr_text()
@@ -362,7 +397,7 @@ def run(
     return {
         "name": "load",
         "duration_s": float(end - start),
-        "rest_clients": REST_CLIENTS,
+        "rest_clients": rest_clients,
         "stream_clients": STREAM_CLIENTS,
         "think_s": think_s,
         "plan_fraction": plan_fraction,
@@ -391,7 +426,25 @@ def run(
         "machine_busy_cores": (cpu1[2] - cpu0[2]) / t_drive,
         "machine_cores": os.cpu_count(),
         "viewer": viewer,
+        "hogs": hogs,
+        "controller": _controller_figures(ctl0, ctl1),
         "wall_s": time.perf_counter() - t_start,
+    }
+
+
+def _controller_figures(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:
+    """The controller's priority and its deadline figures over the load phase."""
+    steps = after.get("steps", 0) - before.get("steps", 0)
+    late = after.get("late_steps", 0) - before.get("late_steps", 0)
+    return {
+        "priority": after.get("priority"),
+        "realtime": after.get("realtime"),
+        "ticks": after.get("ticks", 0) - before.get("ticks", 0),
+        "deadline_misses": after.get("deadline_misses", 0) - before.get("deadline_misses", 0),
+        "steps": steps,
+        "late_steps": late,
+        "late_step_fraction": (late / steps) if steps else None,
+        "worst_late_ms": after.get("worst_late_ms"),
     }
 
 
@@ -433,9 +486,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, default=30.0, help="load phase [s]")
     parser.add_argument("--think", type=float, default=0.05, help="client think time [s]")
     parser.add_argument("--plans", type=float, default=0.025, help="share creating plans")
+    parser.add_argument("--clients", type=int, default=REST_CLIENTS, help="REST clients")
+    parser.add_argument("--hogs", type=int, default=0, help="CPU-bound processes alongside")
+    parser.add_argument(
+        "--saturated", action="store_true", help="the saturated case: 2 hogs, 4 plan builders"
+    )
     parser.add_argument("--no-viewer", action="store_true")
     args = parser.parse_args(argv)
-    report = run(args.duration, args.think, not args.no_viewer, plan_fraction=args.plans)
+    if args.saturated:
+        args.hogs, args.clients, args.plans = SATURATED["hogs"], SATURATED["rest_clients"], 1.0
+    report = run(
+        args.duration,
+        args.think,
+        not args.no_viewer,
+        plan_fraction=args.plans,
+        rest_clients=args.clients,
+        hogs=args.hogs,
+    )
     print(json.dumps(report, indent=2))
     return 0
 

@@ -74,7 +74,7 @@ def rows(d: dict[str, Any]) -> list[tuple[str, str, str]]:
             (
                 f"abort -> first retracting frame, p50 / p99 over {ab.get('aborts', 'n/a')}",
                 f"{_f(ab.get('p50_ms'), '{:.1f}')} / {_f(ab.get('p99_ms'), '{:.1f}')} ms",
-                "p99 <= 20 ms",
+                "p99 <= 10 ms",
             ),
             (
                 "viewer CPU at 30 Hz, one browser",
@@ -99,6 +99,21 @@ def rows(d: dict[str, Any]) -> list[tuple[str, str, str]]:
                     "0 errors, streams >= 30 /s",
                 )
             )
+        from bench.run import _aborts, _late, _pace, _priority
+
+        sat = _part(srv, "saturated")
+        out += [
+            ("load: abort -> first retracting frame, p99", _aborts(ld, "p99"), "<= 20 ms"),
+            ("load: 1 kHz control steps in late ticks", _late(ld), "<= 0.1 %"),
+            (
+                "saturated (2 CPU hogs, 4 clients building plans): abort -> retracting p50 / max",
+                _aborts(sat, "p50", "max"),
+                "<= 20 ms",
+            ),
+            ("saturated: puncture pace (simulated s per wall s)", _pace(sat), ">= 0.98"),
+            ("saturated: 1 kHz control steps in late ticks", _late(sat), ""),
+            ("controller process priority", _priority(ld), ""),
+        ]
     return out
 
 

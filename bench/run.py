@@ -85,6 +85,16 @@ def _server(quick: bool) -> dict[str, Any]:
         ("abort_latency", "bench.abort_latency", {"n": 10 if quick else 60}),
         ("viewer_cpu", "bench.viewer_cpu", {"duration_s": 3.0 if quick else 8.0}),
         ("load", "bench.load", {"duration_s": 8.0 if quick else 30.0}),
+        (
+            "saturated",
+            "bench.load",
+            {
+                "duration_s": 8.0 if quick else 20.0,
+                "hogs": 2,
+                "rest_clients": 4,
+                "plan_fraction": 1.0,
+            },
+        ),
     ]
     out: dict[str, Any] = {}
     for key, module_name, kwargs in parts:
@@ -116,7 +126,7 @@ def _server_rows(srv: dict[str, Any]) -> list[tuple[str, str, str]]:
         (
             "abort -> first retracting frame p50 / p99",
             fig("abort_latency", "{:.1f} / {:.1f} ms", "p50_ms", "p99_ms"),
-            "p99 <= 20 ms",
+            "p99 <= 10 ms",
         ),
         ("aborts measured", fig("abort_latency", "{}", "aborts"), ">= 50"),
         (
@@ -132,7 +142,47 @@ def _server_rows(srv: dict[str, Any]) -> list[tuple[str, str, str]]:
         ),
         ("load: REST latency p50 / p99", _load_latency(srv.get("load", {})), ""),
         ("load: stream rate per client (min)", _load_stream(srv.get("load", {})), ">= 30 /s"),
+        ("load: abort -> retracting p99", _aborts(srv.get("load", {}), "p99"), "<= 20 ms"),
+        (
+            "load: 1 kHz steps in late ticks",
+            _late(srv.get("load", {})),
+            "<= 0.1 %",
+        ),
+        (
+            "saturated: abort -> retracting p50 / max",
+            _aborts(srv.get("saturated", {}), "p50", "max"),
+            "<= 20 ms",
+        ),
+        ("saturated: puncture pace", _pace(srv.get("saturated", {})), ">= 0.98"),
+        ("controller priority", _priority(srv.get("load", {})), ""),
     ]
+
+
+def _aborts(d: dict[str, Any], *stats: str) -> str:
+    import numpy as np
+
+    xs = d.get("abort_to_retracting_ms") or []
+    if not xs:
+        return "n/a"
+    f = {"p50": np.percentile(xs, 50), "p99": np.percentile(xs, 99), "max": max(xs)}
+    return " / ".join(f"{f[k]:.1f}" for k in stats) + f" ms ({len(xs)} aborts)"
+
+
+def _late(d: dict[str, Any]) -> str:
+    c = d.get("controller") or {}
+    if c.get("late_step_fraction") is None:
+        return "n/a"
+    return f"{100 * c['late_step_fraction']:.3f} % ({c['deadline_misses']} of {c['ticks']} ticks)"
+
+
+def _pace(d: dict[str, Any]) -> str:
+    paces = [st.get("puncture_pace") for st in d.get("streams") or []]
+    paces = [p for p in paces if p is not None]
+    return f"{min(paces):.3f}" if paces else "n/a"
+
+
+def _priority(d: dict[str, Any]) -> str:
+    return str((d.get("controller") or {}).get("priority") or "n/a")
 
 
 def _load_latency(d: dict[str, Any]) -> str:
