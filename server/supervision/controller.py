@@ -577,6 +577,8 @@ class _Controller:
                     break
             if puncture.done:
                 return
+            if (self.abort_actor is not None and not abort_sent) or self.closing:
+                continue  # act on the command now, not after this tick's sleep
             # Behind schedule: catch up by at most one tick's worth, else fall behind (a slow
             # machine slows the puncture down; it never bursts through it).
             sim_target = min(sim_target, puncture.t_s + period * speed)
