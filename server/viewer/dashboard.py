@@ -33,9 +33,11 @@ import threading
 import time
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 from ppsr_core.control.gains import Gains
+from ppsr_core.control.stability import check_stable
+from ppsr_core.control.workphase import Workphase
 from ppsr_core.errors import InvalidInputError, PPSRError
 from server.traces import load_trace_file, shipped_traces
 
@@ -52,16 +54,53 @@ from .widgets import (
 )
 
 if TYPE_CHECKING:
+    from ppsr_core.protocols import RobotLike
+    from server.plans import PlanProvider
+
     from .runtime import ViewerRuntime
 
-__all__ = ["SCENARIO_PREFIX", "Dashboard", "DashboardStats"]
+
+class SessionLike(Protocol):
+    """What the dashboard needs from the supervision session (``SupervisionSession``)."""
+
+    @property
+    def state(self) -> Any:
+        """The latest immutable snapshot (``seq``, ``workphase``, ``plan_id``, ``gains``, ...)."""
+
+    def start(
+        self,
+        plan_id: str,
+        actor: str,
+        *,
+        iterations: int = ...,
+        speed: float = ...,
+        breathing: str | None = ...,
+        seed: int = ...,
+        synchronizer: str = ...,
+        breathing_trace: Any = ...,
+    ) -> Mapping[str, Any]:
+        """Start a run (``POST /supervision/start``)."""
+        ...
+
+    def abort(self, actor: str) -> Mapping[str, Any]:
+        """Abort the run (``POST /supervision/abort``)."""
+        ...
+
+    def update_gains(self, patch: Mapping[str, Any], actor: str) -> Mapping[str, Any]:
+        """Change gains (``PATCH /supervision/gains``)."""
+        ...
+
+
+__all__ = ["SCENARIO_PREFIX", "Dashboard", "DashboardStats", "SessionLike"]
 
 _log = logging.getLogger(__name__)
 
 #: Selector values naming a built-in scenario start with this (``"scenario:paper"``).
 SCENARIO_PREFIX = "scenario:"
-_INSERTION = frozenset({"inserting", "holding"})
-_BEFORE_INSERTION = frozenset({"idle", "learning", "armed", "waiting_trigger"})
+_INSERTION = frozenset({Workphase.INSERTING, Workphase.HOLDING})
+_BEFORE_INSERTION = frozenset(
+    {Workphase.IDLE, Workphase.LEARNING, Workphase.ARMED, Workphase.WAITING_TRIGGER}
+)
 _PLAN_LIST_LIMIT = 30
 _MIN_RATE_HZ, _MAX_RATE_HZ = 1.0, 120.0
 
@@ -104,9 +143,9 @@ class Dashboard:
     def __init__(
         self,
         runtime: ViewerRuntime,
-        session: Any,
-        robot: Any,
-        plans: Any,
+        session: SessionLike,
+        robot: RobotLike,
+        plans: PlanProvider,
         *,
         scenarios: tuple[str, ...] = ("paper", "clinical"),
         rate_hz: float = 30.0,
@@ -342,22 +381,24 @@ class Dashboard:
                 "Insertion triggered",
                 f"breathing wave peak detected: inserting at t = {float(state.t_s):.2f} s",
             )
-        elif now == "done":
+        elif now == Workphase.DONE:
             distance = errors.get("tip_to_focus_final_mm", errors.get("tip_to_focus_mm"))
             tail = "" if distance is None else f": tip {float(distance):.2f} mm from the focus"
             self._once("done", "Puncture done", f"needle inserted and held{tail}")
-        elif now == "deferred":
+        elif now == Workphase.DEFERRED:
             self._once(
                 "deferred",
                 "Puncture deferred",
                 reason or "no safe moment to insert in the time allowed; the needle never moved",
             )
-        elif now == "retracting" and reason.startswith("aborted"):
+        elif now == Workphase.RETRACTING and reason.startswith("aborted"):
             self._once("abort", "Aborted", f"needle retracting to zero depth ({reason})")
-        elif now == "aborted":
+        elif now == Workphase.ABORTED:
             self._once("abort", "Aborted", reason or "the run was aborted")
-        elif now in ("retracting", "fault"):
-            what = "retracting before the fault stop" if now == "retracting" else "run stopped"
+        elif now in (Workphase.RETRACTING, Workphase.FAULT):
+            what = (
+                "retracting before the fault stop" if now == Workphase.RETRACTING else "run stopped"
+            )
             self._once("fault", "Fault", f"{what}: {reason or state.message or 'fault'}")
 
     def _once(self, kind: str, title: str, body: str) -> None:
@@ -447,4 +488,19 @@ class Dashboard:
         return "abort sent"
 
     def _update_gains(self, patch: dict[str, Any], event: Any) -> Mapping[str, Any]:
+        self._check_stable(patch)
         return self._session.update_gains(patch, self.actor(event))
+
+    def _check_stable(self, patch: Mapping[str, Any]) -> None:
+        """Refuse (``UnstableGainsError``, shown by the gains panel) a patch whose feedback
+        gains would be unstable at the control rate of the run's plan, or of the plan
+        selected for the next run. Without a stored plan there is no rate to check here."""
+        state = self._session.state
+        plan_id = state.plan_id or self.controls.selected
+        if not plan_id or str(plan_id).startswith(SCENARIO_PREFIX):
+            return
+        try:
+            _, spec = self._plans.get(str(plan_id))
+        except (KeyError, PPSRError):
+            return  # an unknown plan is the session's to refuse
+        check_stable(Gains.from_dict(state.gains or {}).replace(**patch), spec.control_rate_hz)

@@ -47,6 +47,7 @@ import numpy as np
 import pinocchio as pin
 import trimesh
 
+from ppsr_core.control.workphase import Workphase
 from ppsr_core.errors import InvalidInputError
 from ppsr_core.marker import BALL_FRAME_NAMES, BALL_RADIUS_M
 
@@ -93,12 +94,12 @@ _C_LEARNED = (40, 110, 230)
 _C_TRAIL = (250, 200, 0)
 _C_AIM = (200, 200, 200)
 _NEEDLE_COLOURS = {
-    "inserting": (230, 30, 30),
+    Workphase.INSERTING: (230, 30, 30),
     "insertion": (230, 30, 30),
     "puncture": (230, 30, 30),
-    "retracting": (240, 140, 20),
-    "aborted": (240, 140, 20),
-    "fault": (240, 140, 20),
+    Workphase.RETRACTING: (240, 140, 20),
+    Workphase.ABORTED: (240, 140, 20),
+    Workphase.FAULT: (240, 140, 20),
 }
 _C_NEEDLE = (90, 90, 100)
 
@@ -114,7 +115,8 @@ def ball_node_name(k: int) -> str:
 
 
 class _HasModel(Protocol):
-    model: pin.Model
+    @property
+    def model(self) -> pin.Model: ...
 
 
 def _vec(name: str, value: Any, n: int) -> np.ndarray:
@@ -171,7 +173,7 @@ class SceneFrame:
     tip: np.ndarray
     skin_marker: np.ndarray
     focus: np.ndarray
-    workphase: str = "idle"
+    workphase: str = Workphase.IDLE
     errors: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -237,7 +239,7 @@ def _read_visuals(urdf: Path) -> list[_Visual]:
                 path = (urdf.parent / filename).resolve()
                 scale = tuple(float(v) for v in geom.get("scale", "1 1 1").split())
                 kind = "glb" if path.suffix.lower() == ".glb" else "mesh"
-                visuals.append(_Visual(name, T, kind, path, scale, ()))  # type: ignore[arg-type]
+                visuals.append(_Visual(name, T, kind, path, scale, ()))
             elif geom.tag == "box":
                 size = tuple(float(v) for v in geom.get("size", "0 0 0").split())
                 visuals.append(_Visual(name, T, "box", None, (1.0, 1.0, 1.0), size))

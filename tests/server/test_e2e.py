@@ -26,6 +26,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 from websockets.sync.client import connect
 
+from ppsr_core.control.puncture import ZERO_DEPTH_M
 from ppsr_core.marker import MARKER_BALLS_M
 from ppsr_core.planning.scenarios import clinical_points
 
@@ -34,10 +35,9 @@ _SCRIPT = Path(sys.executable).parent / "ppsr"
 PPSR = (
     [str(_SCRIPT)]
     if _SCRIPT.is_file()
-    else [sys.executable, "-c", "import sys; from ppsr_core.cli import main; sys.exit(main())"]
+    else [sys.executable, "-c", "import sys; from ppsr_cli import main; sys.exit(main())"]
 )
 TOKEN = "e2e-supervision-token-0123456789"
-ZERO_DEPTH_M = 5e-4
 
 pytestmark = pytest.mark.timeout(120)
 

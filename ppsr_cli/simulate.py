@@ -31,7 +31,7 @@ import argparse
 import sys
 from typing import Any
 
-from ppsr_core.cli._io import print_json
+from ppsr_cli._io import print_json
 from ppsr_core.errors import InvalidInputError
 
 #: ``--synchronizer`` values (``ppsr_core.control.simulation.SYNCHRONIZERS``, checked by a
@@ -96,7 +96,7 @@ def load_trace(path: str) -> Any:
     Raises:
         CLIError: Unreadable file, or the core refuses the trace (``BreathingTraceError``).
     """
-    from ppsr_core.cli import CLIError
+    from ppsr_cli import CLIError
     from ppsr_core.physiology import BreathingTrace
 
     try:
@@ -115,7 +115,7 @@ def resolve_breathing(args: argparse.Namespace) -> tuple[str, Any]:
     Raises:
         CLIError: ``--breathing`` with ``--breathing-trace``, or a bad trace file.
     """
-    from ppsr_core.cli import CLIError
+    from ppsr_cli import CLIError
 
     if args.breathing_trace is None:
         return args.breathing or "regular", None
@@ -221,12 +221,16 @@ def _num(value: Any, digits: int) -> str:
 def run(args: argparse.Namespace) -> int:
     """Run ``ppsr simulate``."""
     from ppsr_core.control import Gains, simulate
+    from ppsr_core.control.stability import check_stable
+    from ppsr_core.planning import PlanSpec
 
     if not 1 <= args.iterations <= 1000:
         raise InvalidInputError(f"--iterations must lie in [1, 1000], got {args.iterations}")
     if args.seed < 0:
         raise InvalidInputError("--seed must be >= 0")
     gains = Gains().replace(**parse_gain_overrides(args.gain))
+    # before the plan is built: feedback gains unstable at the scenario's rate are one line
+    check_stable(gains, PlanSpec.scenario(args.scenario).control_rate_hz)
     breathing, trace = resolve_breathing(args)
     options: dict[str, Any] = {"breathing_trace": trace, "synchronizer": args.synchronizer}
     progress = _progress(args)
