@@ -231,6 +231,7 @@ class _Controller:
         self.order: RunOrder | None = None
         self.pending: RunOrder | None = None
         self.abort_actor: str | None = None
+        self.early_abort: str | None = None
         self.closing = False
         self.server_gone = False
         self.workphase = Workphase.IDLE.value
@@ -261,6 +262,8 @@ class _Controller:
             order = self.order
             if order is not None and message[1] == order.run_id and self.abort_actor is None:
                 self.abort_actor = str(message[2])
+            elif self.pending is not None and message[1] == self.pending.run_id:
+                self.early_abort = str(message[2])  # before the run began: applied at its start
         elif kind == "gains":
             self.gains = message[1]
         elif kind == "close":
@@ -310,7 +313,7 @@ class _Controller:
             self.out.flush()
 
     def run(self, order: RunOrder) -> None:
-        self.order, self.abort_actor = order, None
+        self.order, self.abort_actor, self.early_abort = order, self.early_abort, None
         self.gains = order.gains
         self.workphase = Workphase.LEARNING.value
         self.depth_m, self.t_s = 0.0, 0.0
