@@ -34,7 +34,8 @@ TARGET_P99_MS = 10.0
 
 
 class _Stream(threading.Thread):
-    """Stream frames stamped with ``time.perf_counter()`` on arrival."""
+    """Stream frames stamped with ``time.monotonic()`` on arrival (the server's timeline uses
+    the same system-wide clock)."""
 
     def __init__(self, url: str) -> None:
         from websockets.sync.client import connect
@@ -42,6 +43,7 @@ class _Stream(threading.Thread):
         super().__init__(daemon=True, name="bench-stream")
         self.ws = connect(url, additional_headers={"Authorization": f"Bearer {_TOKEN}"})
         self.frames: list[tuple[float, dict[str, Any]]] = []
+        self._arrived = threading.Condition()
         self._halt = threading.Event()
         self.start()
 
@@ -53,10 +55,12 @@ class _Stream(threading.Thread):
                 continue
             except Exception:
                 return
-            stamp = time.perf_counter()
+            stamp = time.monotonic()
             frame = json.loads(message)
             if frame.get("type") == "state":
-                self.frames.append((stamp, frame))
+                with self._arrived:
+                    self.frames.append((stamp, frame))
+                    self._arrived.notify_all()
 
     def first(self, predicate: Any, since: int, timeout: float) -> tuple[int, float, dict]:
         """Index, arrival time and frame of the first frame at or after ``since`` matching."""
@@ -69,7 +73,9 @@ class _Stream(threading.Thread):
                 if predicate(frame):
                     return i, stamp, frame
                 i += 1
-            time.sleep(0.0005)
+            with self._arrived:  # woken by the next frame (no polling: it would steal the GIL)
+                if i >= len(self.frames):
+                    self._arrived.wait(max(0.0, deadline - time.monotonic()))
         raise RuntimeError(f"no matching frame within {timeout} s; last {self.frames[-1:]}")
 
     def close(self) -> None:
@@ -113,6 +119,7 @@ def run(n: int = MIN_ABORTS, speed: float = 20.0, viewer: bool = True) -> dict[s
                     server.url.replace("http://", "ws://") + "/api/v1/supervision/stream"
                 )
                 latencies, acks, https = [], [], []
+                stages: list[dict[str, float]] = []
                 for _ in range(n):
                     r = client.post(
                         "/api/v1/supervision/start",
@@ -129,9 +136,9 @@ def run(n: int = MIN_ABORTS, speed: float = 20.0, viewer: bool = True) -> dict[s
                         since=len(stream.frames) - 1 if stream.frames else 0,
                         timeout=120,
                     )
-                    t0 = time.perf_counter()
+                    t0 = time.monotonic()
                     r = client.post("/api/v1/supervision/abort")
-                    http_s = time.perf_counter() - t0
+                    http_s = time.monotonic() - t0
                     r.raise_for_status()
                     body = r.json()
                     if body["action"] != "retract":
@@ -151,6 +158,7 @@ def run(n: int = MIN_ABORTS, speed: float = 20.0, viewer: bool = True) -> dict[s
                         since=i,
                         timeout=60,
                     )
+                    stages.append(_stages(client, t0, t_frame))
         finally:
             if stream is not None:
                 stream.close()
@@ -171,8 +179,63 @@ def run(n: int = MIN_ABORTS, speed: float = 20.0, viewer: bool = True) -> dict[s
         "meets_target": p99 <= TARGET_P99_MS,
         "speed": speed,
         "viewer": viewer,
+        "stages_ms": stage_summary(stages),
         "wall_s": time.perf_counter() - t_start,
     }
+
+
+#: The abort's way, stage by stage (``GET /supervision``'s ``controller.last_abort``).
+STAGES = (
+    "client_sent",
+    "handler",
+    "command_written",
+    "controller_seen",
+    "acted",
+    "produced",
+    "written",
+    "server_read",
+    "published",
+    "stream_woken",
+    "ws_sent",
+    "client_received",
+)
+
+
+def _stages(client: Any, t0: float, t_frame: float) -> dict[str, float]:
+    """One abort's timeline in ms since the client sent the request (one clock on both sides:
+    ``time.monotonic`` is system-wide on Linux)."""
+    last = client.get("/api/v1/supervision").json()["controller"].get("last_abort") or {}
+    if "handler_at" not in last or "ws_sent" not in last:
+        return {}
+    offset_ms = 1e3 * (float(last["handler_at"]) - t0)
+    out = {"client_sent": 0.0}
+    for key in STAGES[1:-1]:
+        if key in last:
+            out[key] = offset_ms + float(last[key])
+    out["handler"] = offset_ms
+    out["client_received"] = 1e3 * (t_frame - t0)
+    out["seen_asleep"] = float(last.get("seen_asleep", float("nan")))
+    return out
+
+
+def stage_summary(stages: list[dict[str, float]]) -> dict[str, dict[str, float]]:
+    """Per stage: p50 / p99 / max of the time spent since the previous stage [ms]."""
+    import numpy as np
+
+    out: dict[str, dict[str, float]] = {}
+    for prev, key in zip(STAGES[:-1], STAGES[1:], strict=True):
+        gaps = [s[key] - s[prev] for s in stages if key in s and prev in s]
+        if gaps:
+            a = np.asarray(gaps)
+            out[f"{prev}->{key}"] = {
+                "p50": float(np.percentile(a, 50)),
+                "p99": float(np.percentile(a, 99)),
+                "max": float(a.max()),
+            }
+    asleep = [s["seen_asleep"] for s in stages if "seen_asleep" in s]
+    if asleep:
+        out["seen_asleep_fraction"] = {"p50": float(np.mean(asleep))}
+    return out
 
 
 def _wait_healthy(client: Any) -> None:

@@ -837,6 +837,12 @@ class ControllerPublic(ResponseModel):
     """State frames the controller dropped because the server did not drain its pipe."""
     last_fault: str | None
     """Why the controller last ended a run in fault or was lost, else None."""
+    last_abort: dict[str, float] | None = None
+    """The last abort's way from the REST handler to the first ``retracting`` stream frame:
+    each stage in ms since the handler got the request (``command_written``,
+    ``controller_seen``, ``acted``, ``produced``, ``written``, ``server_read``, ``published``,
+    ``stream_woken``, ``ws_sent``), plus ``seen_asleep`` (1: the controller was waiting on the
+    command pipe) and ``acted_t_s`` (the run's simulated time when it acted) [ms]."""
 
 
 class SupervisionStatePublic(ResponseModel):

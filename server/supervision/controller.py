@@ -232,6 +232,9 @@ class _Controller:
         self.pending: RunOrder | None = None
         self.abort_actor: str | None = None
         self.early_abort: str | None = None
+        #: Monotonic stamps of the abort in flight (``abort_timeline`` of the retracting event).
+        self.abort_timeline: dict[str, float] = {}
+        self.draining_asleep = False
         self.closing = False
         self.server_gone = False
         self.workphase = Workphase.IDLE.value
@@ -242,6 +245,7 @@ class _Controller:
     def drain(self, timeout: float = 0.0) -> None:
         """Read every pending command (waiting up to ``timeout`` for the first)."""
         self.seen = self.flags.commands()
+        self.draining_asleep = timeout > 0.0
         try:
             while self.cmd.poll(timeout):
                 timeout = 0.0
@@ -262,6 +266,10 @@ class _Controller:
             order = self.order
             if order is not None and message[1] == order.run_id and self.abort_actor is None:
                 self.abort_actor = str(message[2])
+                self.abort_timeline = {
+                    "controller_seen": time.monotonic(),
+                    "seen_asleep": float(self.draining_asleep),
+                }
             elif self.pending is not None and message[1] == self.pending.run_id:
                 self.early_abort = str(message[2])  # before the run began: applied at its start
         elif kind == "gains":
@@ -314,6 +322,7 @@ class _Controller:
 
     def run(self, order: RunOrder) -> None:
         self.order, self.abort_actor, self.early_abort = order, self.early_abort, None
+        self.abort_timeline = {"controller_seen": time.monotonic()} if self.abort_actor else {}
         self.gains = order.gains
         self.workphase = Workphase.LEARNING.value
         self.depth_m, self.t_s = 0.0, 0.0
@@ -349,18 +358,22 @@ class _Controller:
         """A workphase change: sent at once, never dropped."""
         run_id = self.order.run_id if self.order is not None else None
         self.workphase = workphase.value
-        self.send(
-            "change",
-            run_id,
-            {
-                "workphase": workphase.value,
-                "cause": cause,
-                "actor": actor,
-                "reason": reason,
-                "message": message,
-                "changes": changes,
-            },
-        )
+        event = {
+            "workphase": workphase.value,
+            "cause": cause,
+            "actor": actor,
+            "reason": reason,
+            "message": message,
+            "changes": changes,
+        }
+        timeline = self.abort_timeline
+        if cause == "abort" and timeline and "produced" not in timeline:
+            timeline["produced"] = time.monotonic()
+            event["abort_timeline"] = dict(timeline)
+        self.send("change", run_id, event)
+        if "produced" in timeline and "written" not in timeline:
+            timeline["written"] = time.monotonic()
+            self.send("abort_timeline", run_id, {"written": timeline["written"]}, droppable=True)
 
     def publish(self, **changes: Any) -> None:
         """A state frame (dropped when the server does not drain)."""
@@ -563,6 +576,8 @@ class _Controller:
                 return
             if self.abort_actor is not None and not abort_sent:
                 abort_sent = True
+                self.abort_timeline["acted"] = clock()
+                self.abort_timeline["acted_t_s"] = float(puncture.t_s)
                 puncture.abort(f"by {self.abort_actor}")
                 phase = self.step_and_report(puncture, tracker, phase, abort_sent)
                 if puncture.done:
@@ -800,6 +815,7 @@ class ControllerInfo:
     priority: dict[str, Any] = field(default_factory=dict)
     stats: dict[str, Any] = field(default_factory=dict)
     last_fault: str | None = None
+    last_abort: dict[str, float] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         p = self.priority
@@ -821,6 +837,7 @@ class ControllerInfo:
             "worst_late_ms": float(self.stats.get("worst_late_ms", 0.0)),
             "dropped_frames": int(self.stats.get("dropped_frames", 0)),
             "last_fault": self.last_fault,
+            "last_abort": None if self.last_abort is None else dict(self.last_abort),
         }
 
 

@@ -93,6 +93,8 @@ class _Run:
     """Set when the controller reported the run's end (or the controller was lost)."""
     abort_actor: str | None = None
     abort_requested_at: float | None = None
+    abort_timeline: dict[str, float] = field(default_factory=dict)
+    """Monotonic stamps of the abort's way to the stream (:meth:`SupervisionSession.note_sent`)."""
     history: list[Mapping[str, Any]] = field(default_factory=list)
     workphase: str = Workphase.IDLE.value
     """The run's own last published workphase (the session's may belong to a newer run)."""
@@ -595,9 +597,11 @@ class SupervisionSession:
             if first:
                 run.abort_actor = actor
                 run.abort_requested_at = t0
+                run.abort_timeline = {"handler": time.monotonic()}
         link = self._link
         if first and link is not None:
             link.send("abort", run.run_id, run.abort_actor)
+            run.abort_timeline["command_written"] = time.monotonic()
         return AbortSignal(current, t0, run)
 
     def abort(self, actor: str, *, signal: AbortSignal | None = None) -> dict[str, Any]:
@@ -815,8 +819,22 @@ class SupervisionSession:
             return None
         return run
 
+    def note_sent(self, state: SessionState, woken: float) -> None:
+        """The stream sent ``state`` (woken at monotonic ``woken``): the first ``retracting``
+        frame of an abort completes the abort's timeline (``controller_info()["last_abort"]``)."""
+        run = self._run
+        if state.workphase != Workphase.RETRACTING.value or run is None:
+            return
+        timeline = run.abort_timeline
+        if run.run_id != state.run_id or "published" not in timeline or "ws_sent" in timeline:
+            return
+        timeline["stream_woken"] = woken
+        timeline["ws_sent"] = time.monotonic()
+        self._info.last_abort = _relative_ms(timeline)
+
     def _on_event(self, message: tuple[Any, ...]) -> None:
         """A controller event (on the link's drain thread)."""
+        t_read = time.monotonic()
         kind = message[0]
         if kind == "hello":
             info = self._info
@@ -843,6 +861,9 @@ class SupervisionSession:
             run = self._current(run_id)
             if run is None:
                 return
+            timeline = ev.get("abort_timeline")
+            if timeline is not None:
+                run.abort_timeline.update(timeline, server_read=t_read)
             self._change(
                 run,
                 Workphase(ev["workphase"]),
@@ -852,6 +873,9 @@ class SupervisionSession:
                 message=ev["message"],
                 **_frozen(ev["changes"]),
             )
+            if timeline is not None:
+                run.abort_timeline["published"] = time.monotonic()
+                self._info.last_abort = _relative_ms(run.abort_timeline)
             if ev["workphase"] == Workphase.FAULT.value:
                 self._info.last_fault = ev["reason"]
         elif kind == "iteration":
@@ -861,6 +885,10 @@ class SupervisionSession:
                 return
             run.history.append(_freeze(record))
             self._publish(history=tuple(run.history), **_frozen(changes))
+        elif kind == "abort_timeline":
+            run = self._current(message[1])
+            if run is not None:
+                run.abort_timeline.update(message[2])
         elif kind == "learned_path":
             _, run_id, iterations, t_s, tip = message
             run = self._current(run_id)
@@ -912,6 +940,21 @@ class SupervisionSession:
                 reason=f"{why} while {workphase}{needle}",
             )
         self._end(run)
+
+
+def _relative_ms(timeline: Mapping[str, float]) -> dict[str, float]:
+    """An abort's timeline as milliseconds since the handler got it, in time order (the
+    ``seen_asleep`` and ``acted_t_s`` entries as they are; ``handler_at``: the handler's
+    ``time.monotonic()`` [s])."""
+    t0 = timeline.get("handler")
+    if t0 is None:
+        return {}
+    plain = {k: float(v) for k, v in timeline.items() if k in ("seen_asleep", "acted_t_s")}
+    plain["handler_at"] = float(t0)
+    stamps = sorted(
+        ((k, 1e3 * (v - t0)) for k, v in timeline.items() if k not in plain), key=lambda kv: kv[1]
+    )
+    return {**dict(stamps), **plain}
 
 
 def _frozen(changes: Mapping[str, Any]) -> dict[str, Any]:

@@ -32,6 +32,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import time
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Query, Request, WebSocket, status
@@ -55,7 +56,7 @@ from server.schemas import (
     SupervisionStartPublic,
     SupervisionStatePublic,
 )
-from server.supervision import SessionState, SupervisionSession
+from server.supervision import SessionState, SupervisionSession, Workphase
 
 logger = logging.getLogger("ppsr.server")
 
@@ -71,6 +72,8 @@ MAX_CLIENT_MESSAGE = 4096
 STREAM_BACKLOG = 64
 #: A backlog longer than this is coalesced (the client is slow), a shorter one sent whole.
 COALESCE_ABOVE = 8
+#: The workphase whose first frame closes an abort's timeline (``SupervisionSession.note_sent``).
+RETRACTING = Workphase.RETRACTING.value
 
 
 async def get_session(request: Request) -> SupervisionSession:
@@ -233,8 +236,11 @@ async def supervision_stream(websocket: WebSocket) -> None:
                     return
                 await send(session.state.frame_json)  # keep the frame rate while idle
                 continue
+            woken = time.monotonic()
             for s in _frames_to_send(state, sub.drain()):
                 await send(s.frame_json)
+                if s.workphase == RETRACTING:
+                    session.note_sent(s, woken)
 
     async def consumer() -> None:
         while True:
