@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import errno
+import os
 import socket
 import sys
 from typing import Any
@@ -77,6 +78,25 @@ def _url_host(host: str) -> str:
     return f"[{host}]" if ":" in host else host
 
 
+#: The server's GIL switch interval [s] (CPython's default is 5 ms). The event loop (the abort
+#: handler, the stream), the controller link's drain thread and the dashboard share one GIL; at
+#: 5 ms a thread woken by an abort can wait that long, several times over, for a busy one to let
+#: go. At 0.5 ms the abort reaches the stream within a few hand-overs.
+SWITCH_INTERVAL_S = 0.0005
+#: The server process's niceness where the OS allows it: above ordinary work (an abort crosses
+#: the server on its way to the stream), below the controller process (``NICE`` -10 there).
+SERVER_NICE = -5
+
+
+def _raise_priority() -> None:
+    """Nice :data:`SERVER_NICE` for this process and every thread it starts from now on (the
+    event loop, the controller link's drain thread, the dashboard); where refused, it says so."""
+    try:
+        os.nice(SERVER_NICE - os.nice(0))
+    except OSError as exc:
+        print(f"ppsr serve: ordinary priority (nice {SERVER_NICE} refused: {exc})", file=sys.stderr)
+
+
 def run(args: argparse.Namespace) -> int:
     import uvicorn
     from pydantic import ValidationError
@@ -140,6 +160,8 @@ def run(args: argparse.Namespace) -> int:
         server_header=False,
     )
     server = uvicorn.Server(config)
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    _raise_priority()
     try:
         server.run(sockets=[sock])
     finally:
