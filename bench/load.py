@@ -59,6 +59,16 @@ SATURATED: dict[str, Any] = {"hogs": 2, "rest_clients": 4, "plan_fraction": 1.0}
 
 
 @dataclass
+class _Window:
+    """The load phase's end (``perf_counter``), moved on by the operator while it has fewer
+    than ``min_aborts`` abort timings (up to ``latest``)."""
+
+    end: float
+    latest: float
+    min_aborts: int = 0
+
+
+@dataclass
 class _Tally:
     """What the clients saw."""
 
@@ -87,7 +97,7 @@ def _weights(plan_fraction: float) -> tuple[list[str], Any]:
 async def _rest_client(
     index: int,
     base: str,
-    deadline: float,
+    window: _Window,
     think_s: float,
     tally: _Tally,
     seed: int,
@@ -100,7 +110,7 @@ async def _rest_client(
     kinds, weights = _weights(plan_fraction)
     headers = {"Authorization": f"Bearer {_TOKEN}"}
     async with httpx.AsyncClient(base_url=base, headers=headers, timeout=30.0) as client:
-        while time.perf_counter() < deadline:
+        while time.perf_counter() < window.end:
             kind = kinds[int(rng.choice(len(kinds), p=weights))]
             if kind == "get_plan" and not tally.plan_ids:
                 kind = "list_plans"
@@ -134,7 +144,7 @@ async def _rest_client(
 
 
 async def _stream_client(
-    url: str, deadline: float, stop: asyncio.Event, frames: list, tally: _Tally
+    url: str, window: _Window, stop: asyncio.Event, frames: list, tally: _Tally
 ) -> None:
     """Reads frames until ``stop`` (set once every other client is done)."""
     from websockets.asyncio.client import connect
@@ -146,7 +156,7 @@ async def _stream_client(
                 try:
                     message = await asyncio.wait_for(ws.recv(), timeout=1.0)
                 except TimeoutError:
-                    if time.perf_counter() < deadline:
+                    if time.perf_counter() < window.end:
                         tally.stream_errors.append("no frame for 1 s")
                     continue
                 stamp, wall = time.perf_counter(), time.time()
@@ -169,7 +179,7 @@ async def _stream_client(
 
 
 async def _operator(
-    base: str, plan_id: str, deadline: float, tally: _Tally, frames: list[tuple]
+    base: str, plan_id: str, window: _Window, tally: _Tally, frames: list[tuple]
 ) -> None:
     """Keeps a supervised run going at speed 1 until the deadline: start, wait (on the first
     stream client's frames) until the needle is out, abort, time the abort to the first
@@ -200,7 +210,7 @@ async def _operator(
         i = await first(
             lambda f: f[4] == rid and (f[3] in _FINAL or (f[3] == "inserting" and f[5] > 1e-3)),
             since,
-            deadline,
+            window.end,
         )
         if i is None:  # the window closed first
             await client.post("/api/v1/supervision/abort")
@@ -212,7 +222,7 @@ async def _operator(
         r = await client.post("/api/v1/supervision/abort")
         if r.status_code != 200 or r.json()["action"] != "retract":
             tally.errors.append(f"supervision abort: HTTP {r.status_code}: {r.text[:200]}")
-        until = min(t0 + 30.0, deadline + 15.0)
+        until = min(t0 + 30.0, window.end + 15.0)
         j = await first(lambda f: f[4] == rid and f[3] != "inserting", i, until)
         if j is None or frames[j][3] != "retracting":
             tally.errors.append(f"no retracting frame after the abort of run {rid}")
@@ -223,9 +233,11 @@ async def _operator(
 
     headers = {"Authorization": f"Bearer {_TOKEN}"}
     async with httpx.AsyncClient(base_url=base, headers=headers, timeout=30.0) as client:
-        while time.perf_counter() < deadline:
+        while time.perf_counter() < window.end:
             try:
                 await cycle(client)
+                if len(tally.abort_ms) < window.min_aborts:  # a longer phase for a real p99
+                    window.end = max(window.end, min(window.latest, time.perf_counter() + 5.0))
             except (httpx.HTTPError, ValueError, KeyError) as exc:
                 tally.errors.append(f"operator: {type(exc).__name__}: {exc}")
                 await asyncio.sleep(0.5)
@@ -239,26 +251,27 @@ async def _drive(
     seed: int,
     plan_fraction: float,
     rest_clients: int = REST_CLIENTS,
+    min_aborts: int = 0,
 ) -> Any:
     tally = _Tally(plan_ids=[plan_id])
     ws_url = base.replace("http://", "ws://") + "/api/v1/supervision/stream"
     start = time.perf_counter()
-    deadline = start + duration_s
+    window = _Window(start + duration_s, start + 4.0 * duration_s, min_aborts)
     tally.streams = [[] for _ in range(STREAM_CLIENTS)]
     stop = asyncio.Event()
     streams = [
-        asyncio.create_task(_stream_client(ws_url, deadline, stop, frames, tally))
+        asyncio.create_task(_stream_client(ws_url, window, stop, frames, tally))
         for frames in tally.streams
     ]
-    others = [_operator(base, plan_id, deadline, tally, tally.streams[0])]
+    others = [_operator(base, plan_id, window, tally, tally.streams[0])]
     others += [
-        _rest_client(i, base, deadline, think_s, tally, seed, plan_fraction)
+        _rest_client(i, base, window, think_s, tally, seed, plan_fraction)
         for i in range(rest_clients)
     ]
     await asyncio.gather(*others)
     stop.set()
     await asyncio.gather(*streams)
-    return tally, start, deadline
+    return tally, start, window.end
 
 
 def _stream_figures(frames: list[tuple], start: float, end: float) -> dict:
@@ -313,6 +326,7 @@ def run(
     plan_fraction: float = 0.025,
     rest_clients: int = REST_CLIENTS,
     hogs: int = 0,
+    min_aborts: int = 0,
 ) -> dict[str, Any]:
     """Load the real server for ``duration_s`` seconds and report what held.
 
@@ -325,6 +339,8 @@ def run(
         rest_clients: REST clients.
         hogs: CPU-bound processes (``while True: pass``) run for the duration, to saturate
             the machine (the saturated case: 2 hogs, 4 clients building plans).
+        min_aborts: The load phase goes on (up to 4x ``duration_s``) until the operator timed
+            this many aborts (>= 20 for a meaningful p99).
 
     Returns:
         ``{"name": "load", "duration_s", "rest_clients", "stream_clients", "think_s",
@@ -366,7 +382,14 @@ def run(
                 t_drive = time.perf_counter()
                 tally, start, end = asyncio.run(
                     _drive(
-                        server.url, plan_id, duration_s, think_s, seed, plan_fraction, rest_clients
+                        server.url,
+                        plan_id,
+                        duration_s,
+                        think_s,
+                        seed,
+                        plan_fraction,
+                        rest_clients,
+                        min_aborts,
                     )
                 )
                 cpu1 = (_proc_cpu_s(server.proc.pid), time.process_time(), _machine_busy())
@@ -491,6 +514,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--saturated", action="store_true", help="the saturated case: 2 hogs, 4 plan builders"
     )
+    parser.add_argument("--aborts", type=int, default=0, help="abort timings to wait for")
     parser.add_argument("--no-viewer", action="store_true")
     args = parser.parse_args(argv)
     if args.saturated:
@@ -502,6 +526,7 @@ def main(argv: list[str] | None = None) -> int:
         plan_fraction=args.plans,
         rest_clients=args.clients,
         hogs=args.hogs,
+        min_aborts=args.aborts,
     )
     print(json.dumps(report, indent=2))
     return 0

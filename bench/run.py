@@ -84,7 +84,11 @@ def _server(quick: bool) -> dict[str, Any]:
         ("api_latency", "bench.api_latency", {"requests": 10 if quick else 40}),
         ("abort_latency", "bench.abort_latency", {"n": 10 if quick else 60}),
         ("viewer_cpu", "bench.viewer_cpu", {"duration_s": 3.0 if quick else 8.0}),
-        ("load", "bench.load", {"duration_s": 8.0 if quick else 30.0}),
+        (
+            "load",
+            "bench.load",
+            {"duration_s": 8.0 if quick else 30.0, "min_aborts": 0 if quick else 20},
+        ),
         (
             "saturated",
             "bench.load",
@@ -93,6 +97,7 @@ def _server(quick: bool) -> dict[str, Any]:
                 "hogs": 2,
                 "rest_clients": 4,
                 "plan_fraction": 1.0,
+                "min_aborts": 0 if quick else 20,
             },
         ),
     ]
