@@ -25,6 +25,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from ppsr_core.control.gains import Gains
+from ppsr_core.control.stability import check_stable
 from ppsr_core.errors import InvalidInputError, PPSRError, WorkphaseConflictError
 from server.store import NotFoundError
 from server.supervision.audit import AuditWriter, record_interrupted_run, remove_record
@@ -456,6 +457,9 @@ class SupervisionSession:
             raise
         except LookupError:
             raise NotFoundError("plan", plan_id) from None
+        # the gains this run would start with, against the rate its loops run at (422 naming
+        # the gain, the rate and the limit, before the controller is asked for anything)
+        check_stable(_apply_gains(self._gains, gains or {}), spec.control_rate_hz)
         link = self._ready_link()
         with self._cmd_lock:
             before = self._check_startable()
@@ -469,7 +473,11 @@ class SupervisionSession:
                         allowed=sorted(w.value for w in STARTABLE),
                     )
             if gains is not None:
-                self._gains = _apply_gains(self._gains, gains)
+                self._gains = check_stable(
+                    _apply_gains(self._gains, gains), spec.control_rate_hz
+                )  # again under the lock: a gains PATCH may have come in between
+            else:
+                check_stable(self._gains, spec.control_rate_hz)
             run = _Run(
                 run_id=uuid.uuid4().hex,
                 plan_id=plan_id,
@@ -689,19 +697,25 @@ class SupervisionSession:
             "workphase", "message"}``.
 
         Raises:
-            InvalidInputError: Not a mapping, empty, unknown names or out of range (422).
+            InvalidInputError: Not a mapping, empty, unknown names or out of range (422);
+                ``UnstableGainsError`` when a run is in flight and the new set is unstable at
+                its plan's control rate (422, naming the gain, the rate and the limit).
         """
         try:
             if not isinstance(patch, Mapping) or not patch:
                 raise InvalidInputError("give at least one gain to change, as name -> value")
-            after = _apply_gains(self._gains, patch)
+            after = self._check_run_rate(_apply_gains(self._gains, patch))
         except InvalidInputError as exc:
             names = sorted(str(k) for k in patch)[:32] if isinstance(patch, Mapping) else []
             self._audit_refusal("supervision.gains", actor, exc, names=names)
             raise
         with self._cmd_lock:
             before = self._gains
-            after = _apply_gains(before, patch)
+            try:  # again under the lock: the run (and its rate) may have changed meanwhile
+                after = self._check_run_rate(_apply_gains(before, patch))
+            except InvalidInputError as exc:
+                self._audit_refusal("supervision.gains", actor, exc, names=sorted(patch)[:32])
+                raise
             self._gains = after
             if self._link is not None:
                 self._link.send("gains", after)
@@ -745,6 +759,14 @@ class SupervisionSession:
             "workphase": workphase,
             "message": note,
         }
+
+    def _check_run_rate(self, gains: Gains) -> Gains:
+        """``gains``, refused (``UnstableGainsError``, 422) when a run is in flight and they
+        are unstable at its plan's control rate. Without a run the next start checks them."""
+        run = self._run
+        if run is not None and not run.finished.is_set() and run.spec is not None:
+            check_stable(gains, run.spec.control_rate_hz)
+        return gains
 
     def close(self) -> None:
         """Stop the controller (a run in flight retracts and ends; bounded by

@@ -325,3 +325,59 @@ def test_run_abort_mid_insertion_over_rest_and_stream(client: TestClient, auth, 
     assert state["workphase"] == "aborted" and state["depth_m"] < 5e-4
     changes = [(e["before"], e["after"]) for e in _audit(client, auth, "supervision.workphase")]
     assert ("inserting", "retracting") in changes and ("retracting", "aborted") in changes
+
+
+# --- gains against the plan's control rate --------------------------------------------------
+
+#: The largest feedback gains ``Gains`` accepts: unstable at every rate below 1 kHz.
+TOP_FEEDBACK = {"arm_kp": 1e4, "arm_kd": Gains.limits()["arm_kd"]["max"]}
+
+
+@pytest.fixture
+def plan_250_hz(client: TestClient, auth) -> str:
+    response = client.post(
+        f"{API}/plans", json={**SHORT_PLAN, "control_rate_hz": 250.0}, headers=auth
+    )
+    assert response.status_code == 201, response.text
+    return response.json()["id"]
+
+
+def _assert_unstable(response, field: str) -> None:
+    assert response.status_code == 422, response.text
+    detail = response.json()["detail"]
+    assert detail["code"] == "unstable_gains"
+    d = detail["details"]
+    assert d["field"] == field and d["control_rate_hz"] == 250.0
+    assert d["limit"] > 0 and f"{d['limit']:.4g}" in detail["message"]
+    assert "250 Hz" in detail["message"]
+
+
+def test_start_refuses_gains_unstable_at_the_plans_rate(client, auth, plan_250_hz) -> None:
+    response = client.post(
+        f"{SUP}/start", json={"plan_id": plan_250_hz, "gains": TOP_FEEDBACK}, headers=auth
+    )
+    _assert_unstable(response, "arm_kd")
+    state = client.get(SUP, headers=auth).json()
+    assert state["workphase"] == "idle" and state["gains"] == Gains().to_dict()
+    refusal = _audit(client, auth, "supervision.start")[0]
+    assert refusal["details"]["refused"] == "unstable_gains"
+
+
+def test_gain_patch_refused_at_the_running_plans_rate(client, auth, plan_250_hz) -> None:
+    assert client.patch(f"{SUP}/gains", json=TOP_FEEDBACK, headers=auth).status_code == 200
+    # idle, the top gains are stored; the start checks them against the plan's rate
+    _assert_unstable(
+        client.post(f"{SUP}/start", json={"plan_id": plan_250_hz}, headers=auth), "arm_kd"
+    )
+    assert client.patch(f"{SUP}/gains", json=Gains().to_dict(), headers=auth).status_code == 200
+    body = {"plan_id": plan_250_hz, "iterations": 200, "speed": 20}
+    assert client.post(f"{SUP}/start", json=body, headers=auth).status_code == 202
+    try:
+        _assert_unstable(client.patch(f"{SUP}/gains", json=TOP_FEEDBACK, headers=auth), "arm_kd")
+        assert client.get(f"{SUP}/gains", headers=auth).json()["gains"] == Gains().to_dict()
+        refusal = _audit(client, auth, "supervision.gains")[0]
+        assert refusal["after"] is None and refusal["details"]["refused"] == "unstable_gains"
+        ok = client.patch(f"{SUP}/gains", json={"arm_kp": 200.0}, headers=auth)
+        assert ok.status_code == 200, ok.text
+    finally:
+        client.post(f"{SUP}/abort", headers=auth)
