@@ -329,8 +329,11 @@ def test_run_abort_mid_insertion_over_rest_and_stream(client: TestClient, auth, 
 
 # --- gains against the plan's control rate --------------------------------------------------
 
-#: The largest feedback gains ``Gains`` accepts: unstable at every rate below 1 kHz.
-TOP_FEEDBACK = {"arm_kp": 1e4, "arm_kd": Gains.limits()["arm_kd"]["max"]}
+#: The largest feedback gains ``Gains`` accepts: unstable at every rate below 1 kHz (at 250 Hz
+#: the carriage loop first: ``actuator_kd``).
+TOP_FEEDBACK = {
+    name: Gains.limits()[name]["max"] for name in ("arm_kp", "arm_kd", "actuator_kp", "actuator_kd")
+}
 
 
 @pytest.fixture
@@ -348,7 +351,7 @@ def _assert_unstable(response, field: str) -> None:
     assert detail["code"] == "unstable_gains"
     d = detail["details"]
     assert d["field"] == field and d["control_rate_hz"] == 250.0
-    assert d["limit"] > 0 and f"{d['limit']:.4g}" in detail["message"]
+    assert d["limit"] < d["value"] and f"{d['limit']:.4g}" in detail["message"]
     assert "250 Hz" in detail["message"]
 
 
@@ -356,7 +359,7 @@ def test_start_refuses_gains_unstable_at_the_plans_rate(client, auth, plan_250_h
     response = client.post(
         f"{SUP}/start", json={"plan_id": plan_250_hz, "gains": TOP_FEEDBACK}, headers=auth
     )
-    _assert_unstable(response, "arm_kd")
+    _assert_unstable(response, "actuator_kd")
     state = client.get(SUP, headers=auth).json()
     assert state["workphase"] == "idle" and state["gains"] == Gains().to_dict()
     refusal = _audit(client, auth, "supervision.start")[0]
@@ -367,13 +370,15 @@ def test_gain_patch_refused_at_the_running_plans_rate(client, auth, plan_250_hz)
     assert client.patch(f"{SUP}/gains", json=TOP_FEEDBACK, headers=auth).status_code == 200
     # idle, the top gains are stored; the start checks them against the plan's rate
     _assert_unstable(
-        client.post(f"{SUP}/start", json={"plan_id": plan_250_hz}, headers=auth), "arm_kd"
+        client.post(f"{SUP}/start", json={"plan_id": plan_250_hz}, headers=auth), "actuator_kd"
     )
     assert client.patch(f"{SUP}/gains", json=Gains().to_dict(), headers=auth).status_code == 200
     body = {"plan_id": plan_250_hz, "iterations": 200, "speed": 20}
     assert client.post(f"{SUP}/start", json=body, headers=auth).status_code == 202
     try:
-        _assert_unstable(client.patch(f"{SUP}/gains", json=TOP_FEEDBACK, headers=auth), "arm_kd")
+        _assert_unstable(
+            client.patch(f"{SUP}/gains", json=TOP_FEEDBACK, headers=auth), "actuator_kd"
+        )
         assert client.get(f"{SUP}/gains", headers=auth).json()["gains"] == Gains().to_dict()
         refusal = _audit(client, auth, "supervision.gains")[0]
         assert refusal["after"] is None and refusal["details"]["refused"] == "unstable_gains"
