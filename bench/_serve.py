@@ -1,19 +1,33 @@
-"""The real ``ppsr serve`` in a subprocess, shared by the server benchmarks.
+"""The real ``ppsr serve`` in a subprocess: the one launcher of the server benchmarks and of
+every test that needs a real server (``tests/server/test_e2e.py``, ``test_serve_cli.py``,
+``tests/reliability/``), so all of them start, configure, wait for and stop it the same way.
 
-``bench.abort_latency`` and ``bench.load`` both measure a real server on loopback; this is the
-one launcher they use, so both start, configure and stop it the same way.
+Tests import it as ``bench._serve`` (the repository root is on pytest's ``pythonpath``).
 """
 
 from __future__ import annotations
 
+import json
 import os
 import re
+import signal
 import subprocess
 import sys
 import time
+import urllib.error
+import urllib.request
 from pathlib import Path
+from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
+
+_SCRIPT = Path(sys.executable).parent / "ppsr"
+#: The installed console script (what users run), else the same entry point through ``-c``.
+PPSR = (
+    [str(_SCRIPT)]
+    if _SCRIPT.is_file()
+    else [sys.executable, "-c", "import sys; from ppsr_cli import main; sys.exit(main())"]
+)
 
 #: A short supervised plan (clinical geometry, 2 cycles of 2 s breathing, no heartbeat): the
 #: benchmarks start and abort many runs of it.
@@ -25,46 +39,111 @@ SHORT_PLAN = {
 
 
 class ServeProcess:
-    """``ppsr serve --port 0`` in a subprocess (stderr kept in a file); stopped with SIGTERM.
+    """``ppsr serve --port 0`` in a subprocess, healthy when the constructor returns.
+
+    ``url`` comes from its stdout, and ``token`` too when none is given (the generated one it
+    prints); ``viewer_line`` is the line that says where the viewer is (or that it is off).
+    stderr goes to a file (:meth:`stderr_text`; :attr:`stderr` once stopped).
 
     Args:
         data_dir: The server's data dir; its parent receives ``server.stderr``.
-        token: The access token (``PPSR_TOKEN``); other ``PPSR_*`` variables are dropped,
-            except ``PPSR_ASSETS_DIR``.
-        viewer: Start the Viser dashboard too, as ``ppsr serve`` does by default.
-        start_timeout_s: How long to wait for the server to print its URL.
+        token: The access token (``PPSR_TOKEN``); None: the server generates one. Other
+            ``PPSR_*`` variables are dropped, except ``PPSR_ASSETS_DIR``.
+        *extra: More ``ppsr serve`` arguments (``--demo``).
+        viewer: Start the Viser dashboard (``PPSR_VIEWER``); None: the default (on).
+        start_timeout_s: How long to wait for the server to print its URL and answer healthy.
     """
 
     def __init__(
-        self, data_dir: Path, token: str, *, viewer: bool, start_timeout_s: float = 90.0
+        self,
+        data_dir: Path,
+        token: str | None = None,
+        *extra: str,
+        viewer: bool | None = None,
+        start_timeout_s: float = 90.0,
     ) -> None:
         env = {k: v for k, v in os.environ.items() if not k.startswith("PPSR_")}
         if "PPSR_ASSETS_DIR" in os.environ:
             env["PPSR_ASSETS_DIR"] = os.environ["PPSR_ASSETS_DIR"]
-        env.update(PPSR_TOKEN=token, PPSR_VIEWER="1" if viewer else "0", PYTHONUNBUFFERED="1")
-        self.stderr_path = data_dir.parent / "server.stderr"
-        self._stderr = open(self.stderr_path, "w")  # noqa: SIM115 (closed in stop)
-        code = "import sys; from ppsr_cli import main; sys.exit(main())"
+        if token is not None:
+            env["PPSR_TOKEN"] = token
+        if viewer is not None:
+            env["PPSR_VIEWER"] = "1" if viewer else "0"
+        env["PYTHONUNBUFFERED"] = "1"
+        self.token = token
+        self.stderr = ""
+        self.stderr_path = Path(data_dir).parent / "server.stderr"
+        self._stderr = open(self.stderr_path, "w")  # noqa: SIM115 (closed in stop/kill)
         self.proc = subprocess.Popen(
-            [sys.executable, "-c", code, "serve", "--port", "0", "--data-dir", str(data_dir)]
-            + ["--log-level", "warning"],
+            [*PPSR, "serve", "--port", "0", "--data-dir", str(data_dir)]
+            + ["--log-level", "warning", *extra],
             stdout=subprocess.PIPE,
             stderr=self._stderr,
             text=True,
             env=env,
             cwd=REPO,
         )
-        self.url = ""
+        self.url = self.viewer_line = ""
         deadline = time.monotonic() + start_timeout_s
+        try:
+            self._read_banner(deadline)
+            self._wait_healthy(deadline)
+        except BaseException:
+            self.kill()
+            raise
+
+    def _read_banner(self, deadline: float) -> None:
+        """The start lines, up to the viewer's (printed last of the always-printed ones)."""
         if self.proc.stdout is None:  # pragma: no cover (stdout=PIPE above)
             raise RuntimeError("ppsr serve has no stdout pipe")
-        while not self.url:
+        while not self.viewer_line:
             line = self.proc.stdout.readline()
             if not line or time.monotonic() > deadline:
-                self.stop()
                 raise RuntimeError(f"ppsr serve did not start: {self.stderr_text()[-2000:]}")
             if m := re.search(r"API docs at (http://127\.0\.0\.1:\d+)/docs", line):
                 self.url = m.group(1)
+            if m := re.search(r"access token \(operator\): (\S+)", line):
+                self.token = m.group(1)
+            if "viewer" in line:
+                self.viewer_line = line.strip()
+
+    def _wait_healthy(self, deadline: float) -> None:
+        while time.monotonic() < deadline:
+            try:
+                status, body = self.request("GET", "/api/v1/health", auth=False)
+                if status == 200 and body.get("store_ok", True):
+                    return
+            except (urllib.error.URLError, ConnectionError):
+                pass
+            time.sleep(0.05)
+        raise RuntimeError(f"ppsr serve never became healthy: {self.stderr_text()[-2000:]}")
+
+    @property
+    def ws_url(self) -> str:
+        """The supervision stream's URL."""
+        return self.url.replace("http://", "ws://") + "/api/v1/supervision/stream"
+
+    def request(
+        self, method: str, path: str, doc: Any = None, auth: bool = True
+    ) -> tuple[int, Any]:
+        """``(status, JSON body)`` of one request (with the token unless ``auth`` is False)."""
+        data = None if doc is None else json.dumps(doc).encode()
+        req = urllib.request.Request(self.url + path, data=data, method=method)
+        req.add_header("Content-Type", "application/json")
+        if auth:
+            req.add_header("Authorization", f"Bearer {self.token}")
+        try:
+            with urllib.request.urlopen(req, timeout=30) as resp:
+                return resp.status, json.loads(resp.read())
+        except urllib.error.HTTPError as exc:
+            return exc.code, json.loads(exc.read())
+
+    def get(self, path: str) -> Any:
+        """The body of a GET that must answer 200."""
+        status, body = self.request("GET", path)
+        if status != 200:
+            raise AssertionError(f"GET {path}: HTTP {status}: {body}")
+        return body
 
     def stderr_text(self) -> str:
         """What the server wrote on stderr so far."""
@@ -72,15 +151,31 @@ class ServeProcess:
             self._stderr.flush()
         return self.stderr_path.read_text(errors="replace")
 
-    def stop(self) -> None:
-        """SIGTERM, then SIGKILL after 20 s; closes the pipes."""
+    def stop(self, timeout_s: float = 20.0) -> bool:
+        """SIGTERM (uvicorn runs the lifespan shutdown), then SIGKILL after ``timeout_s``;
+        closes the pipes. True when it stopped on SIGTERM."""
+        graceful = True
         if self.proc.poll() is None:
             self.proc.terminate()
             try:
-                self.proc.wait(timeout=20)
+                self.proc.wait(timeout=timeout_s)
             except subprocess.TimeoutExpired:
+                graceful = False
                 self.proc.kill()
                 self.proc.wait(timeout=10)
+        self._close()
+        return graceful
+
+    def kill(self) -> None:
+        """SIGKILL (no shutdown at all); closes the pipes."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(timeout=10)
+        self._close()
+
+    def _close(self) -> None:
         if self.proc.stdout is not None:
             self.proc.stdout.close()
-        self._stderr.close()
+        if not self._stderr.closed:
+            self._stderr.close()
+        self.stderr = self.stderr_path.read_text(errors="replace")

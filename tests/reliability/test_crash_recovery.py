@@ -17,7 +17,7 @@ the process dies; the next start finds its last ``supervision.workphase`` entry 
 appends one ``supervision.recovered`` entry (run and plan ids, last audited workphase, time
 and depth). The server restarts idle: nothing moves until an operator starts a new run.
 
-Uses the ``Served`` launcher of ``tests/server/test_serve_cli.py`` (the real console script,
+Uses the one ``ppsr serve`` launcher, ``bench._serve.ServeProcess`` (the real console script,
 viewer on, as users run it). Bounded by the timeout mark; ~40-60 s, most of it three processes
 importing pinocchio, scipy and viser.
 """
@@ -35,6 +35,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from bench._serve import ServeProcess
 from ppsr_core.marker import MARKER_BALLS_M
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
@@ -57,9 +58,7 @@ def _load(relative: str, name: str) -> Any:
     return module
 
 
-_serve_cli = _load("tests/server/test_serve_cli.py", "_ppsr_reused_serve_cli")
 _e2e = _load("tests/server/test_e2e.py", "_ppsr_reused_e2e")
-Served = _serve_cli.Served
 scans_ct = _e2e._scans_ct
 
 
@@ -184,7 +183,7 @@ def test_sigkill_during_learning_and_insertion_then_restart(tmp_path: Path) -> N
 
     # 1. First process: completed records, then learning in flight in both the simulation
     # worker and the supervision session; SIGKILL.
-    first = Served(data_dir, TOKEN)
+    first = ServeProcess(data_dir, TOKEN)
     try:
         balls_ct = MARKER_BALLS_M @ Rotation.from_rotvec([0.2, -0.3, 0.5]).as_matrix().T
         reg = ok(
@@ -263,7 +262,7 @@ def test_sigkill_during_learning_and_insertion_then_restart(tmp_path: Path) -> N
 
     # 2. Second process: intact; the runs in flight are failed / recovered. Then SIGKILL
     # mid-insertion.
-    second = Served(data_dir, TOKEN)
+    second = ServeProcess(data_dir, TOKEN)
     try:
         after_kill_1 = snapshot(second)
         assert_intact(before_kill_1, after_kill_1, in_flight={sim_long["id"]})
@@ -324,7 +323,7 @@ def test_sigkill_during_learning_and_insertion_then_restart(tmp_path: Path) -> N
 
     # 3. Third process: everything intact again, the insertion recorded as interrupted, and a
     # new run works.
-    third = Served(data_dir, TOKEN)
+    third = ServeProcess(data_dir, TOKEN)
     try:
         after_kill_2 = snapshot(third)
         assert_intact(before_kill_2, after_kill_2, in_flight=set())
@@ -367,7 +366,7 @@ def test_sigkill_of_the_controller_alone_faults_the_run_and_a_new_run_works(
     tmp_path: Path,
 ) -> None:
     data_dir = tmp_path / "data"
-    server = Served(data_dir, TOKEN)
+    server = ServeProcess(data_dir, TOKEN)
     try:
         plan = ok(server, "POST", "/api/v1/plans", SHORT_PLAN, 201)
         run = ok(

@@ -10,32 +10,19 @@ frames/s at each client. The figures are printed (``-s``) for the report.
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
+from bench import load
+
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(180)]
 
-REPO = Path(__file__).resolve().parents[2]
 DURATION_S = 8.0
 MIN_STREAM_HZ = 30.0
 
 
-def _bench_load():
-    """``bench/load.py`` by path (``bench`` is not an installed package)."""
-    spec = importlib.util.spec_from_file_location("_ppsr_bench_load", REPO / "bench" / "load.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_20_rest_clients_and_2_streams_without_errors() -> None:
-    load = _bench_load()
     report = load.run(duration_s=DURATION_S)
     print("\nload figures: " + json.dumps(report, sort_keys=True))
     assert report["duration_s"] >= DURATION_S

@@ -10,11 +10,7 @@ whole test takes ~30 s (the timeout mark bounds it).
 from __future__ import annotations
 
 import json
-import os
-import re
 import signal
-import subprocess
-import sys
 import threading
 import time
 import urllib.error
@@ -26,93 +22,19 @@ import pytest
 from scipy.spatial.transform import Rotation
 from websockets.sync.client import connect
 
+from bench._serve import ServeProcess
 from ppsr_core.control.puncture import ZERO_DEPTH_M
 from ppsr_core.marker import MARKER_BALLS_M
 from ppsr_core.planning.scenarios import clinical_points
 
-REPO = Path(__file__).resolve().parents[2]
-_SCRIPT = Path(sys.executable).parent / "ppsr"
-PPSR = (
-    [str(_SCRIPT)]
-    if _SCRIPT.is_file()
-    else [sys.executable, "-c", "import sys; from ppsr_cli import main; sys.exit(main())"]
-)
 TOKEN = "e2e-supervision-token-0123456789"
 
 pytestmark = pytest.mark.timeout(120)
 
 
-class Server:
-    """``ppsr serve --port 0`` as a subprocess; the URLs are read from its stdout."""
-
-    def __init__(self, data_dir: Path) -> None:
-        env = {k: v for k, v in os.environ.items() if not k.startswith("PPSR_")}
-        if "PPSR_ASSETS_DIR" in os.environ:
-            env["PPSR_ASSETS_DIR"] = os.environ["PPSR_ASSETS_DIR"]
-        env.update(PPSR_TOKEN=TOKEN, PYTHONUNBUFFERED="1")
-        self.proc = subprocess.Popen(
-            [*PPSR, "serve", "--port", "0", "--data-dir", str(data_dir), "--log-level", "warning"],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env=env,
-            cwd=REPO,
-        )
-        self.url = self.viewer_line = ""
-        assert self.proc.stdout is not None
-        deadline = time.monotonic() + 45
-        while time.monotonic() < deadline and not (self.url and self.viewer_line):
-            line = self.proc.stdout.readline()
-            if not line:
-                raise AssertionError(f"ppsr serve exited: {self.proc.stderr.read()}")
-            if m := re.search(r"API docs at (http://127\.0\.0\.1:\d+)/docs", line):
-                self.url = m.group(1)
-            if "viewer" in line:
-                self.viewer_line = line.strip()
-        while time.monotonic() < deadline:
-            try:
-                if self.request("GET", "/api/v1/health", auth=False)[0] == 200:
-                    return
-            except (urllib.error.URLError, ConnectionError):
-                pass
-            time.sleep(0.05)
-        raise AssertionError("the server never became healthy")
-
-    @property
-    def ws_url(self) -> str:
-        return self.url.replace("http://", "ws://") + "/api/v1/supervision/stream"
-
-    def request(self, method: str, path: str, doc=None, auth: bool = True):
-        data = None if doc is None else json.dumps(doc).encode()
-        req = urllib.request.Request(self.url + path, data=data, method=method)
-        req.add_header("Content-Type", "application/json")
-        if auth:
-            req.add_header("Authorization", f"Bearer {TOKEN}")
-        try:
-            with urllib.request.urlopen(req, timeout=30) as resp:
-                return resp.status, json.loads(resp.read())
-        except urllib.error.HTTPError as exc:
-            return exc.code, json.loads(exc.read())
-
-    def get(self, path: str) -> dict:
-        status, body = self.request("GET", path)
-        assert status == 200, (path, body)
-        return body
-
-    def stop(self) -> None:
-        """Graceful stop (SIGTERM: uvicorn runs the lifespan shutdown), bounded."""
-        self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(timeout=10)
-            raise AssertionError("ppsr serve did not stop within 20 s of SIGTERM") from None
-        finally:
-            self.stderr = self.proc.stderr.read() if self.proc.stderr is not None else ""
-            for stream in (self.proc.stdout, self.proc.stderr):
-                if stream is not None:
-                    stream.close()
+def serve(data_dir: Path) -> ServeProcess:
+    """``ppsr serve --port 0`` (viewer on, the token :data:`TOKEN`), healthy."""
+    return ServeProcess(data_dir, TOKEN, start_timeout_s=45)
 
 
 class StreamReader(threading.Thread):
@@ -176,7 +98,7 @@ def _scans_ct(T_robot_ct: np.ndarray) -> dict:
 def test_register_plan_simulate_supervise_abort_restart(tmp_path: Path) -> None:
     t_test = time.monotonic()
     data_dir = tmp_path / "data"
-    server = Server(data_dir)
+    server = serve(data_dir)
     print(f"\nserver up after {time.monotonic() - t_test:.1f} s")
     try:
         assert f"{server.url}/viewer/?token=<token>" in server.viewer_line
@@ -282,13 +204,13 @@ def test_register_plan_simulate_supervise_abort_restart(tmp_path: Path) -> None:
         assert ("supervision.workphase", "retracting", "aborted") in seen
         assert all(e["actor"] in ("operator", "system") for e in audit)
     finally:
-        server.stop()
+        assert server.stop(), "ppsr serve did not stop within 20 s of SIGTERM"
     # uvicorn shuts down gracefully, then re-raises the SIGTERM it caught (exit code -15).
     assert server.proc.returncode in (0, -signal.SIGTERM), server.proc.returncode
     assert "Traceback" not in server.stderr and "ERROR" not in server.stderr, server.stderr
 
     print(f"stopped after {time.monotonic() - t_test:.1f} s")
-    again = Server(data_dir)
+    again = serve(data_dir)
     try:
         assert again.get(f"/api/v1/registrations/{reg['id']}")["fre_mm"] == reg["fre_mm"]
         assert again.get(f"/api/v1/plans/{plan['id']}")["id"] == plan["id"]

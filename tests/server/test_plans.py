@@ -436,14 +436,9 @@ def test_demo_creates_the_paper_plan_once(tmp_path: Path) -> None:
 
 
 def test_bench_hook_measures_post_plans_latency() -> None:
-    import importlib.util
+    from bench import api_latency
 
-    path = Path(__file__).resolve().parents[2] / "bench" / "api_latency.py"
-    spec = importlib.util.spec_from_file_location("bench_api_latency", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)  # `bench` is not a package on pytest's path
-
-    out = module.run(requests=3, warmup=1)
+    out = api_latency.run(requests=3, warmup=1)
     assert out["name"] == "api_post_plans_latency" and out["requests"] == 3
     assert 0.0 < out["min_ms"] <= out["p50_ms"] <= out["p99_ms"] <= out["max_ms"]
     # every request built a plan: the latency is at least the planner's own time

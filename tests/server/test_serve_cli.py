@@ -3,34 +3,19 @@ start, register, SIGKILL, restart on the same data dir, find the registration ag
 
 from __future__ import annotations
 
-import json
-import os
 import re
 import signal
 import socket
-import subprocess
-import sys
-import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from bench._serve import REPO, ServeProcess
 from ppsr_cli import main
 from ppsr_core.marker import MARKER_BALLS_M
 from server.config import Settings
-
-REPO = Path(__file__).resolve().parents[2]
-_SCRIPT = Path(sys.executable).parent / "ppsr"
-#: The installed console script (what users run), else the same entry point through -c.
-PPSR = (
-    [str(_SCRIPT)]
-    if _SCRIPT.is_file()
-    else [sys.executable, "-c", "import sys; from ppsr_cli import main; sys.exit(main())"]
-)
 
 
 def _one_line_error(capsys, argv: list[str]) -> str:
@@ -80,73 +65,10 @@ def test_unusable_data_dir_is_a_one_line_error(capsys, tmp_path: Path) -> None:
 # --- the real process -----------------------------------------------------------------------
 
 
-class Served:
-    """A ``ppsr serve --port 0`` subprocess; ``url`` and ``token`` parsed from its stdout."""
-
-    def __init__(self, data_dir: Path, token: str | None, *extra: str) -> None:
-        env = {k: v for k, v in os.environ.items() if not k.startswith("PPSR_")}
-        if "PPSR_ASSETS_DIR" in os.environ:
-            env["PPSR_ASSETS_DIR"] = os.environ["PPSR_ASSETS_DIR"]
-        if token is not None:
-            env["PPSR_TOKEN"] = token
-        env["PYTHONUNBUFFERED"] = "1"
-        self.proc = subprocess.Popen(
-            [*PPSR, "serve", "--port", "0", "--data-dir", str(data_dir), "--log-level", "warning"]
-            + list(extra),
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env=env,
-            cwd=REPO,
-        )
-        self.token = token
-        self.url = ""
-        assert self.proc.stdout is not None
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and not (self.url and self.token):
-            line = self.proc.stdout.readline()
-            if not line:
-                raise AssertionError(f"ppsr serve exited: {self.proc.stderr.read()}")
-            if m := re.search(r"API docs at (http://127\.0\.0\.1:\d+)/docs", line):
-                self.url = m.group(1)
-            if m := re.search(r"access token \(operator\): (\S+)", line):
-                self.token = m.group(1)
-        self._wait_healthy(deadline)
-
-    def _wait_healthy(self, deadline: float) -> None:
-        while time.monotonic() < deadline:
-            try:
-                status, body = self.request("GET", "/api/v1/health", auth=False)
-                if status == 200 and body["store_ok"]:
-                    return
-            except (urllib.error.URLError, ConnectionError):
-                time.sleep(0.05)
-        raise AssertionError("the server never became healthy")
-
-    def request(self, method: str, path: str, doc=None, auth: bool = True):
-        data = None if doc is None else json.dumps(doc).encode()
-        req = urllib.request.Request(self.url + path, data=data, method=method)
-        req.add_header("Content-Type", "application/json")
-        if auth:
-            req.add_header("Authorization", f"Bearer {self.token}")
-        try:
-            with urllib.request.urlopen(req, timeout=30) as resp:
-                return resp.status, json.loads(resp.read())
-        except urllib.error.HTTPError as exc:
-            return exc.code, json.loads(exc.read())
-
-    def kill(self) -> None:
-        self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait(timeout=10)
-        for stream in (self.proc.stdout, self.proc.stderr):
-            if stream is not None:
-                stream.close()
-
-
 def test_serve_register_kill_restart_keeps_the_registration(tmp_path: Path) -> None:
     data_dir = tmp_path / "data"
     balls_ct = MARKER_BALLS_M @ Rotation.from_rotvec([0.3, -0.2, 0.9]).as_matrix().T + [0.1, 0, 0.2]
-    first = Served(data_dir, token="e2e-operator-token-123456")
+    first = ServeProcess(data_dir, token="e2e-operator-token-123456")
     try:
         status, _ = first.request("GET", "/api/v1/audit", auth=False)
         assert status == 401
@@ -159,7 +81,7 @@ def test_serve_register_kill_restart_keeps_the_registration(tmp_path: Path) -> N
         first.kill()  # no graceful shutdown: SIGKILL
     assert first.proc.returncode == -signal.SIGKILL
 
-    second = Served(data_dir, None, "--demo")  # this time the token is generated and printed
+    second = ServeProcess(data_dir, None, "--demo")  # this time the token is generated and printed
     try:
         assert second.token and second.token != "e2e-operator-token-123456"
         status, again = second.request("GET", f"/api/v1/registrations/{reg['id']}")

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from test_serve_cli import Served  # the real `ppsr serve` process helper
 
+from bench._serve import ServeProcess  # the one real `ppsr serve` launcher
 from ppsr_core.control.gains import Gains
 from ppsr_core.control.ilc import learn
 from server.config import Settings
@@ -376,7 +376,7 @@ def test_serve_killed_mid_run_marks_it_failed_at_restart_and_the_worker_exits(
     tmp_path: Path,
 ) -> None:
     data_dir = tmp_path / "data"
-    first = Served(data_dir, token="sims-e2e-token-0123456789")
+    first = ServeProcess(data_dir, token="sims-e2e-token-0123456789")
     try:
         status, plan = first.request("POST", f"{API}/plans", {"scenario": "paper"})
         assert status == 201, plan
@@ -400,7 +400,7 @@ def test_serve_killed_mid_run_marks_it_failed_at_restart_and_the_worker_exits(
         time.sleep(0.05)
     assert not any(_alive(w) for w in workers), "the worker outlived its server"
 
-    second = Served(data_dir, first.token)
+    second = ServeProcess(data_dir, first.token)
     try:
         status, after = second.request("GET", f"{API}/simulations/{sim['id']}")
         assert status == 200

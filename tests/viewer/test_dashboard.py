@@ -12,13 +12,11 @@ or dispatched to the handle's callbacks exactly as Viser's ``_handle_gui_updates
 from __future__ import annotations
 
 import base64
-import importlib.util
 import math
 import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
-from pathlib import Path
 from typing import Any
 
 import httpx
@@ -771,12 +769,9 @@ def test_dashboard_rejects_bad_rate(stack):
 
 def test_viewer_cpu_benchmark_measures_a_connected_browser():
     """``bench/viewer_cpu.py`` (``make bench``) runs end to end; short, so only sanity bounds."""
-    path = Path(__file__).resolve().parents[2] / "bench" / "viewer_cpu.py"
-    spec = importlib.util.spec_from_file_location("bench_viewer_cpu", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)  # bench/ is not an installed package
+    from bench import viewer_cpu
 
-    result = bench.run(duration_s=1.0, warmup_s=0.5)
+    result = viewer_cpu.run(duration_s=1.0, warmup_s=0.5)
     assert set(result) >= {"cpu_percent_one_core", "frames_per_s", "client_frames_per_s"}
     assert 0.0 < result["cpu_percent_one_core"] < 100.0
     assert result["frames_per_s"] > 10.0  # the playback changes every tick: ~30 pushes/s
