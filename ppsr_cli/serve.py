@@ -121,7 +121,12 @@ def run(args: argparse.Namespace) -> int:
         sock.close()
         raise CLIError(str(exc)) from None
     port = sock.getsockname()[1]
-    app = create_app(settings, store=store, demo_scenario=DEMO_SCENARIO if args.demo else None)
+    app = create_app(
+        settings,
+        store=store,
+        demo_scenario=DEMO_SCENARIO if args.demo else None,
+        freeze_heap=True,
+    )
 
     url = f"http://{_url_host(settings.host)}:{port}"
     out = sys.stdout

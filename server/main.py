@@ -19,6 +19,7 @@ bounded in time) before the store.
 
 from __future__ import annotations
 
+import gc
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -65,6 +66,7 @@ def create_app(
     *,
     store: Store | None = None,
     demo_scenario: str | None = None,
+    freeze_heap: bool = False,
 ) -> FastAPI:
     """Build the application.
 
@@ -74,6 +76,11 @@ def create_app(
             then left open at shutdown. None: the lifespan opens ``settings.data_dir``'s store
             and closes it at shutdown.
         demo_scenario: Built-in scenario to preload (``"paper"`` for ``ppsr serve --demo``).
+        freeze_heap: Once started, move every object into the collector's permanent
+            generation (``gc.freeze``), as ``ppsr serve`` does: a full collection of the
+            started server's heap (numpy, scipy, pinocchio, viser, FastAPI: ~150k objects)
+            stops every thread for ~100 ms, an abort on its way to the stream included;
+            frozen, a full collection only walks what was allocated since.
 
     Returns:
         The app. Run it with its lifespan (uvicorn does; ``with TestClient(app)`` in tests).
@@ -103,6 +110,9 @@ def create_app(
             },
         )
         _open_supervision(app, opened)
+        if freeze_heap:
+            gc.collect()
+            gc.freeze()
         try:
             yield
         finally:
