@@ -70,6 +70,9 @@ RT_PRIORITY = 10
 NICE = -10
 #: Least sleep of a tick that runs behind, as a fraction of the tick period.
 MIN_IDLE_FRACTION = 0.2
+#: After an abort's first retracting frame is sent: how long the controller waits on the command
+#: pipe before stepping the retraction on, so the server can deliver the frame [s].
+ABORT_HANDOFF_S = 0.002
 #: Late ticks in a row that fault a run paced at speed <= 1.
 DEADLINE_FAULT_TICKS = 50
 #: Window over which ``realtime_factor`` is measured [s of wall time].
@@ -582,6 +585,10 @@ class _Controller:
                 phase = self.step_and_report(puncture, tracker, phase, abort_sent)
                 if puncture.done:
                     return
+                # The retracting frame is in the pipe; leave this CPU to the server for a
+                # moment so that it reaches the stream now (flat out under SCHED_FIFO, this
+                # process would otherwise hold a core the server's threads need to deliver it).
+                self.drain(ABORT_HANDOFF_S)
             sim_target += period * speed
             steps = 0
             while puncture.t_s + 0.5 * dt < sim_target and not puncture.done:
@@ -942,6 +949,8 @@ class ControllerLink:
                     self._on_event(message)
                 except Exception:
                     logger.exception("controller event %r could not be handled", message[0])
+            if got:  # the time spent handling them here is not the controller's silence
+                self.last_event = time.monotonic()
             if reader.eof:
                 self.process.join(1.0)
                 code = self.process.exitcode
