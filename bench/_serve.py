@@ -38,6 +38,20 @@ SHORT_PLAN = {
 }
 
 
+#: The measuring client's niceness (that of ``ppsr serve``, ``ppsr_cli.serve.SERVER_NICE``): on
+#: a shared 2-core machine a client at the ordinary priority times its own wait for a CPU too.
+CLIENT_NICE = -5
+
+
+def raise_client_priority() -> int:
+    """This process at :data:`CLIENT_NICE` where allowed; the niceness it has now."""
+    try:
+        os.nice(CLIENT_NICE - os.nice(0))
+    except OSError:
+        pass
+    return os.nice(0)
+
+
 class ServeProcess:
     """``ppsr serve --port 0`` in a subprocess, healthy when the constructor returns.
 

@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bench._serve import SHORT_PLAN, ServeProcess
+from bench._serve import SHORT_PLAN, ServeProcess, raise_client_priority
 
 _TOKEN = "bench-abort-latency-token-0123"
 MIN_ABORTS = 50
@@ -104,6 +104,7 @@ def run(n: int = MIN_ABORTS, speed: float = 20.0, viewer: bool = True) -> dict[s
 
     if n < 1:
         raise ValueError("n must be >= 1")
+    client_nice = raise_client_priority()
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="ppsr-bench-abort-") as tmp:
         server = ServeProcess(Path(tmp) / "data", _TOKEN, viewer=viewer)
@@ -180,6 +181,7 @@ def run(n: int = MIN_ABORTS, speed: float = 20.0, viewer: bool = True) -> dict[s
         "speed": speed,
         "viewer": viewer,
         "stages_ms": stage_summary(stages),
+        "client_nice": client_nice,
         "wall_s": time.perf_counter() - t_start,
     }
 

@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bench._serve import SHORT_PLAN, ServeProcess
+from bench._serve import SHORT_PLAN, ServeProcess, raise_client_priority
 
 _TOKEN = "bench-load-operator-token-0123456"
 REST_CLIENTS = 20
@@ -181,9 +181,9 @@ async def _stream_client(
 async def _operator(
     base: str, plan_id: str, window: _Window, tally: _Tally, frames: list[tuple]
 ) -> None:
-    """Keeps a supervised run going at speed 1 until the deadline: start, wait (on the first
-    stream client's frames) until the needle is out, abort, time the abort to the first
-    ``retracting`` frame, wait for ``aborted``, start again."""
+    """Keeps a supervised run going at speed 1 (fixed synchronizer) until the window ends:
+    start, wait (on the first stream client's frames) until the needle is out, abort, time the
+    abort to the first ``retracting`` frame, wait for ``aborted``, start again."""
     import httpx
 
     async def first(pred, since: int, until: float) -> int | None:
@@ -200,7 +200,10 @@ async def _operator(
         since = len(frames)
         r = await client.post(
             "/api/v1/supervision/start",
-            json={"plan_id": plan_id, "iterations": 2, "speed": 1.0},
+            # the fixed synchronizer triggers on the first wave peak (within one 2 s period):
+            # an abort every few seconds; the adaptive one may wait several breaths for a
+            # stable one (37 s a run under load), too few aborts for a p99
+            json={"plan_id": plan_id, "iterations": 2, "speed": 1.0, "synchronizer": "fixed"},
         )
         if r.status_code != 202:
             tally.errors.append(f"supervision start: HTTP {r.status_code}: {r.text[:200]}")
@@ -363,6 +366,7 @@ def run(
         raise ValueError("duration_s must be > 0")
     if not 0.0 <= plan_fraction <= 1.0:
         raise ValueError("plan_fraction must lie in [0, 1]")
+    client_nice = raise_client_priority()
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="ppsr-bench-load-") as tmp:
         server = ServeProcess(Path(tmp) / "data", _TOKEN, viewer=viewer)
@@ -374,8 +378,11 @@ def run(
                 r.raise_for_status()
                 plan_id = r.json()["id"]
                 ctl0 = client.get("/api/v1/supervision").json().get("controller") or {}
-            hog_procs = [
-                subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(hogs)
+            hog_procs = [  # at the ordinary priority, not this client's
+                subprocess.Popen(
+                    [sys.executable, "-c", "import os; os.nice(-os.nice(0))\nwhile True: pass"]
+                )
+                for _ in range(hogs)
             ]
             try:
                 cpu0 = (_proc_cpu_s(server.proc.pid), time.process_time(), _machine_busy())
@@ -440,6 +447,7 @@ def run(
         "stream_errors": tally.stream_errors[:5],
         "supervised_runs": runs,
         "abort_to_retracting_ms": [round(x, 1) for x in tally.abort_ms],
+        "client_nice": client_nice,
         "server_errors": server_errors[:5],
         # CPU seconds per second of load: the server process, this (client) process, and the
         # whole machine (all cores; 2.0 = both of 2 cores busy), to tell a saturated server
