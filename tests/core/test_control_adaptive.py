@@ -14,6 +14,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from ppsr_core.assets import assets_dir
 from ppsr_core.control.adaptive import (
@@ -175,6 +177,39 @@ def test_breath_depth_and_config_validation() -> None:
         AdaptiveConfig(insertion_speed_m_s=math.nan)
 
 
+@settings(max_examples=6, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 10_000), period_s=st.floats(3.0, 7.0))
+def test_breaths_and_period_follow_the_patient_over_seeds(clinical, robot, seed, period_s) -> None:
+    """Any seeded patient, any mean period: the laser-driven breath record finds its breaths,
+    the period estimate is the patient's (not the plan's 4 s), and every figure is finite."""
+    from ppsr_core.physiology import PeakDetector
+
+    breathing = IrregularBreathing(seed=seed, period_s=period_s, duration_s=120.0)
+    physiology = dataclasses.replace(clinical.spec.physiology(), breathing=breathing)
+    sensor = LaserSensor(seed=seed)
+    trace = sensor.sample(physiology.skin_height, 0.0, 90.0)
+    sync = AdaptiveSynchronizer(clinical, robot, None, sensor_latency_s=sensor.latency_s)
+    detector = PeakDetector(
+        prominence_m=1.5e-3,
+        min_period_s=1.2,
+        fit_half_window_s=0.5,
+        smooth_s=0.2,
+        sensor_latency_s=sensor.latency_s,
+    )
+    for t, v, ok in zip(trace.t_s, trace.value_m, trace.valid, strict=True):
+        sync.on_sample(float(t), float(v), bool(ok))
+        peak = detector.update(float(t), float(v), bool(ok))
+        if peak is not None:
+            sync.on_peak(peak, float(t))
+    true_periods = np.diff(breathing.inhalation_peaks(0.0, 90.0))
+    assert len(sync.breaths) >= 0.7 * true_periods.size
+    assert sync.period_estimate_s() == pytest.approx(float(np.median(true_periods)), rel=0.2)
+    exhale = sync.exhale_estimate_s()
+    assert exhale is not None and 0.2 * period_s < exhale < 0.9 * period_s
+    status = sync.status()
+    assert all(math.isfinite(v) for v in status.values() if isinstance(v, float))
+
+
 # --- end to end -------------------------------------------------------------------------------
 
 
@@ -183,18 +218,31 @@ def learned(robot, clinical):
     return learn(clinical, Gains(), iterations=4, robot=robot)
 
 
-def run_patient(plan, learned, robot, physiology, seed: int, **kwargs) -> PunctureRun:
-    run = PunctureRun(
+def run_patient(plan, learned, robot, physiology, seed: int, dropouts=(), **kwargs) -> PunctureRun:
+    """An adaptive run on ``physiology``, its laser seeded and dark over ``dropouts``."""
+    return PunctureRun(
         plan,
         learned,
         robot=robot,
         physiology=physiology,
-        sensor=LaserSensor(seed=seed),
+        sensor=LaserSensor(seed=seed, dropouts=list(dropouts)),
         gains=learned.gains,
         synchronizer="adaptive",
         **kwargs,
     )
-    return run
+
+
+def instant(plan, learned, robot, physiology, seed: int, until) -> float:
+    """When an undisturbed run on the same patient first satisfies ``until(run)`` [s]."""
+    probe = run_patient(plan, learned, robot, physiology, seed)
+    while not until(probe):
+        probe.step()
+        assert not probe.done, probe.phase
+    return probe.t_s
+
+
+def deep_in_tissue(run: PunctureRun) -> bool:
+    return run.phase == "inserting" and run.q[6] > 0.06
 
 
 def drive(run: PunctureRun) -> np.ndarray:
@@ -262,19 +310,14 @@ def test_no_normal_breath_in_time_defers_without_moving_the_needle(
 
 def test_losing_the_laser_while_holding_retracts_and_faults(clinical, learned, robot) -> None:
     physiology = patient_physiology(clinical, "irregular", 0)
-    probe = run_patient(clinical, learned, robot, physiology, 0)
-    while probe.phase != "holding":
-        probe.step()
-    t_hold = probe.t_s
-    sensor = LaserSensor(seed=0, dropouts=[(t_hold + 0.1, t_hold + 5.0)])
-    run = PunctureRun(
+    t_hold = instant(clinical, learned, robot, physiology, 0, lambda r: r.phase == "holding")
+    run = run_patient(
         clinical,
         learned,
-        robot=robot,
-        physiology=physiology,
-        sensor=sensor,
-        gains=learned.gains,
-        synchronizer="adaptive",
+        robot,
+        physiology,
+        0,
+        dropouts=[(t_hold + 0.1, t_hold + 5.0)],
         config=PunctureConfig(hold_s=3.0, retract_speed_m_s=0.12),
     )
     phases = []
@@ -299,4 +342,93 @@ def test_abort_while_inserting_retracts(clinical, learned, robot) -> None:
         run.step()
         phases.append(run.phase)
     assert "retracting" in phases and run.phase == "aborted"
+    assert abs(run.q[6]) < 5e-4
+
+
+# --- the interlocks with the adaptive synchronizer ----------------------------------------------
+
+
+def record(run: PunctureRun) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """Step to the end: per step the workphase, the reference let through (7) and q (7)."""
+    phases, refs, qs = [], [], []
+    while not run.done:
+        run.step()
+        phases.append(run.phase)
+        refs.append(np.array(run._q_ref_prev))
+        qs.append(np.array(run.q))
+    return phases, np.array(refs), np.array(qs)
+
+
+def test_reference_speeds_and_depth_stay_within_the_limits(clinical, learned, robot) -> None:
+    breathing = IrregularBreathing(seed=8, sigh_rate_per_min=6.0)  # sighs while in tissue too
+    physiology = dataclasses.replace(clinical.spec.physiology(), breathing=breathing)
+    run = run_patient(clinical, learned, robot, physiology, 8, config=PunctureConfig(hold_s=3.0))
+    phases, refs, _ = record(run)
+    assert run.phase in ("done", "deferred"), run.fault_reason
+    speed = np.abs(np.diff(refs, axis=0)) / run.dt_s
+    assert np.all(speed <= np.asarray(robot.velocity_limit) + 1e-9)
+    assert refs[:, 6].max() <= run._depth_cap + 1e-12
+    assert refs[:, 6].min() >= 0.0
+    waiting = np.array([p == "waiting_trigger" for p in phases])
+    assert np.all(refs[waiting, 6] == 0.0)
+
+
+@pytest.mark.parametrize(
+    "sub_state", ["calibrating", "waiting_normal_breath", "inserting", "holding"]
+)
+def test_abort_in_every_sub_state_retracts(clinical, learned, robot, sub_state) -> None:
+    physiology = patient_physiology(clinical, "irregular", 6)
+    run = run_patient(
+        clinical, learned, robot, physiology, 6, config=PunctureConfig(retract_speed_m_s=0.12)
+    )
+    while run.sync.state != sub_state or (sub_state == "inserting" and run.q[6] < 0.01):
+        run.step()
+        assert not run.done, run.phase
+    run.abort("operator")
+    phases, refs, _ = record(run)
+    assert run.phase == "aborted" and abs(run.q[6]) < 5e-4
+    assert np.all(np.diff(refs[:, 6]) <= 1e-12)  # the carriage reference never rises again
+    assert (sub_state in ("inserting", "holding")) == ("retracting" in phases)
+
+
+def test_a_short_dropout_mid_insertion_pauses_the_advance(clinical, learned, robot) -> None:
+    """Shorter than the tolerance: no fault, and the needle does not advance while the state
+    estimate is unreliable (it holds its place in the tissue)."""
+    physiology = patient_physiology(clinical, "irregular", 0)
+    t0 = instant(clinical, learned, robot, physiology, 0, deep_in_tissue)
+    window = (t0, t0 + 0.4)
+    run = run_patient(
+        clinical,
+        learned,
+        robot,
+        physiology,
+        0,
+        dropouts=[window],
+        config=PunctureConfig(max_dropout_s=0.5),
+    )
+    taus = []
+    while not run.done:
+        run.step()
+        if window[0] + 0.1 <= run.t_s <= window[1]:  # the estimate's gap tolerance passed
+            taus.append(run.sync._tau)
+    assert run.phase == "done", run.fault_reason
+    assert run.sync.pauses >= 1
+    assert taus and max(taus) - min(taus) <= run.dt_s + 1e-12
+
+
+def test_a_long_dropout_mid_insertion_retracts_and_faults(clinical, learned, robot) -> None:
+    physiology = patient_physiology(clinical, "irregular", 0)
+    t0 = instant(clinical, learned, robot, physiology, 0, deep_in_tissue)
+    run = run_patient(
+        clinical,
+        learned,
+        robot,
+        physiology,
+        0,
+        dropouts=[(t0, t0 + 10.0)],
+        config=PunctureConfig(max_dropout_s=0.5, retract_speed_m_s=0.12),
+    )
+    phases, _, _ = record(run)
+    assert "retracting" in phases
+    assert run.phase == "fault" and run.fault_reason == "sensor_dropout"
     assert abs(run.q[6]) < 5e-4
