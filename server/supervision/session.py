@@ -641,7 +641,7 @@ class SupervisionSession:
                     Workphase.DEFERRED: "the run was deferred; the needle never moved",
                     Workphase.FAULT: "the run ended in fault; nothing moves",
                 }.get(current, "nothing to abort")
-                result = {
+                result: dict[str, Any] = {
                     "action": "none",
                     "from": current.value,
                     "to": current.value,
