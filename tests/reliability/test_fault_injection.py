@@ -54,7 +54,7 @@ from test_interlocks import (
 from ppsr_core.control.gains import Gains
 from ppsr_core.control.ilc import learn
 from ppsr_core.control.puncture import PunctureConfig, PunctureRun
-from ppsr_core.errors import InvalidInputError
+from ppsr_core.errors import InvalidInputError, UnstableGainsError
 from ppsr_core.physiology.sensor import LaserSensor
 from ppsr_core.robot import default_robot
 from server.store import Store
@@ -435,9 +435,9 @@ def test_unstable_live_gains_at_random_instants_fault_with_bounded_values(
 
 def test_gain_changes_mid_supervised_run(tmp_path: Path, plan500) -> None:
     """Learning gains that diverge, patched mid-learning: fault (audited, finite). Out-of-range
-    gains mid-insertion: refused, the run goes on to done. The largest accepted carriage gains
-    mid-insertion at 500 Hz: fault, and no published frame ever carries NaN or an absurd
-    value."""
+    gains mid-insertion: refused, the run goes on to done. The largest carriage gains in range,
+    mid-insertion at 500 Hz: refused as unstable at that rate (``UnstableGainsError``), the run
+    goes on to done; no published frame ever carries NaN or an absurd value."""
     with Store.open(tmp_path / "data") as store:
         session = _session(store, plan500)
         sub = session.subscribe(maxsize=1_000_000)
@@ -461,22 +461,26 @@ def test_gain_changes_mid_supervised_run(tmp_path: Path, plan500) -> None:
             assert session.gains == before
             final = _final(session, started["run_id"])
             assert final.workphase == "done", final.reason
-            # 3. accepted but unstable at this rate, mid-insertion
+            # 3. in range but unstable at this plan's rate, mid-insertion: refused up front,
+            # naming the limit (it used to be accepted and end in a runaway fault)
             started = session.start("p", "operator", iterations=2, speed=20.0)
             inserting = session.wait_for(
                 lambda s: s.workphase == "inserting" and s.depth_m > 0.02, 30.0
             )
             assert inserting is not None
-            session.update_gains({"actuator_kp": 1e5, "actuator_kd": 200.0}, "operator")
+            with pytest.raises(UnstableGainsError) as refused:
+                session.update_gains({"actuator_kp": 1e5, "actuator_kd": 200.0}, "operator")
+            assert refused.value.details["control_rate_hz"] == 500.0
+            assert session.gains == before
             final = _final(session, started["run_id"])
-            assert final.workphase == "fault" and final.reason == "runaway", final.reason
+            assert final.workphase == "done", final.reason
             assert final.depth_m <= default_robot().stroke_m + 0.05
             states = sub.drain()
             assert states and all(_finite(s) for s in states)
             assert max(abs(s.depth_m) for s in states) <= default_robot().stroke_m + 0.05
             assert session.flush_audit()
             actions = [e.action for e in store.list_audit(limit=200).items]
-            assert actions.count("supervision.gains") >= 5  # 2 applied + 3 refused, audited
+            assert actions.count("supervision.gains") >= 5  # 1 applied + 4 refused, audited
         finally:
             sub.close()
             session.close()
