@@ -926,6 +926,8 @@ class ControllerLink:
                 self._cmd.send(message)
             except (OSError, ValueError):
                 return False
+            if not self.heartbeat_paused.is_set():
+                self.flags.beat()  # a command is a sign of life: a start never meets a stale beat
             self.flags.bump()
             return True
 
