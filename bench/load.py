@@ -29,13 +29,15 @@ import argparse
 import asyncio
 import json
 import os
+import subprocess
+import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bench._serve import SHORT_PLAN, ServeProcess
+from bench._serve import SHORT_PLAN, ServeProcess, raise_client_priority
 
 _TOKEN = "bench-load-operator-token-0123456"
 REST_CLIENTS = 20
@@ -51,6 +53,19 @@ MIX: tuple[tuple[str, float], ...] = (
     ("create_plan", 0.0),
 )
 _FINAL = ("done", "aborted", "fault")
+#: The saturated case (issue 10): both cores busy with CPU-bound processes, four clients
+#: building plans (``run(**SATURATED)``).
+SATURATED: dict[str, Any] = {"hogs": 2, "rest_clients": 4, "plan_fraction": 1.0}
+
+
+@dataclass
+class _Window:
+    """The load phase's end (``perf_counter``), moved on by the operator while it has fewer
+    than ``min_aborts`` abort timings (up to ``latest``)."""
+
+    end: float
+    latest: float
+    min_aborts: int = 0
 
 
 @dataclass
@@ -72,6 +87,8 @@ def _weights(plan_fraction: float) -> tuple[list[str], Any]:
     import numpy as np
 
     kinds = [k for k, _ in MIX]
+    if plan_fraction >= 1.0:  # plan builds only
+        return kinds, np.array([1.0 if k == "create_plan" else 0.0 for k in kinds])
     w = np.array([plan_fraction if k == "create_plan" else w for k, w in MIX])
     w[kinds.index("get_supervision")] = max(1.0 - w.sum(), 0.0)
     return kinds, w / w.sum()
@@ -80,7 +97,7 @@ def _weights(plan_fraction: float) -> tuple[list[str], Any]:
 async def _rest_client(
     index: int,
     base: str,
-    deadline: float,
+    window: _Window,
     think_s: float,
     tally: _Tally,
     seed: int,
@@ -93,7 +110,7 @@ async def _rest_client(
     kinds, weights = _weights(plan_fraction)
     headers = {"Authorization": f"Bearer {_TOKEN}"}
     async with httpx.AsyncClient(base_url=base, headers=headers, timeout=30.0) as client:
-        while time.perf_counter() < deadline:
+        while time.perf_counter() < window.end:
             kind = kinds[int(rng.choice(len(kinds), p=weights))]
             if kind == "get_plan" and not tally.plan_ids:
                 kind = "list_plans"
@@ -127,7 +144,7 @@ async def _rest_client(
 
 
 async def _stream_client(
-    url: str, deadline: float, stop: asyncio.Event, frames: list, tally: _Tally
+    url: str, window: _Window, stop: asyncio.Event, frames: list, tally: _Tally
 ) -> None:
     """Reads frames until ``stop`` (set once every other client is done)."""
     from websockets.asyncio.client import connect
@@ -139,7 +156,7 @@ async def _stream_client(
                 try:
                     message = await asyncio.wait_for(ws.recv(), timeout=1.0)
                 except TimeoutError:
-                    if time.perf_counter() < deadline:
+                    if time.perf_counter() < window.end:
                         tally.stream_errors.append("no frame for 1 s")
                     continue
                 stamp, wall = time.perf_counter(), time.time()
@@ -162,11 +179,11 @@ async def _stream_client(
 
 
 async def _operator(
-    base: str, plan_id: str, deadline: float, tally: _Tally, frames: list[tuple]
+    base: str, plan_id: str, window: _Window, tally: _Tally, frames: list[tuple]
 ) -> None:
-    """Keeps a supervised run going at speed 1 until the deadline: start, wait (on the first
-    stream client's frames) until the needle is out, abort, time the abort to the first
-    ``retracting`` frame, wait for ``aborted``, start again."""
+    """Keeps a supervised run going at speed 1 (fixed synchronizer) until the window ends:
+    start, wait (on the first stream client's frames) until the needle is out, abort, time the
+    abort to the first ``retracting`` frame, wait for ``aborted``, start again."""
     import httpx
 
     async def first(pred, since: int, until: float) -> int | None:
@@ -183,7 +200,10 @@ async def _operator(
         since = len(frames)
         r = await client.post(
             "/api/v1/supervision/start",
-            json={"plan_id": plan_id, "iterations": 2, "speed": 1.0},
+            # the fixed synchronizer triggers on the first wave peak (within one 2 s period):
+            # an abort every few seconds; the adaptive one may wait several breaths for a
+            # stable one (37 s a run under load), too few aborts for a p99
+            json={"plan_id": plan_id, "iterations": 2, "speed": 1.0, "synchronizer": "fixed"},
         )
         if r.status_code != 202:
             tally.errors.append(f"supervision start: HTTP {r.status_code}: {r.text[:200]}")
@@ -193,7 +213,7 @@ async def _operator(
         i = await first(
             lambda f: f[4] == rid and (f[3] in _FINAL or (f[3] == "inserting" and f[5] > 1e-3)),
             since,
-            deadline,
+            window.end,
         )
         if i is None:  # the window closed first
             await client.post("/api/v1/supervision/abort")
@@ -205,7 +225,7 @@ async def _operator(
         r = await client.post("/api/v1/supervision/abort")
         if r.status_code != 200 or r.json()["action"] != "retract":
             tally.errors.append(f"supervision abort: HTTP {r.status_code}: {r.text[:200]}")
-        until = min(t0 + 30.0, deadline + 15.0)
+        until = min(t0 + 30.0, window.end + 15.0)
         j = await first(lambda f: f[4] == rid and f[3] != "inserting", i, until)
         if j is None or frames[j][3] != "retracting":
             tally.errors.append(f"no retracting frame after the abort of run {rid}")
@@ -216,36 +236,45 @@ async def _operator(
 
     headers = {"Authorization": f"Bearer {_TOKEN}"}
     async with httpx.AsyncClient(base_url=base, headers=headers, timeout=30.0) as client:
-        while time.perf_counter() < deadline:
+        while time.perf_counter() < window.end:
             try:
                 await cycle(client)
+                if len(tally.abort_ms) < window.min_aborts:  # a longer phase for a real p99
+                    window.end = max(window.end, min(window.latest, time.perf_counter() + 5.0))
             except (httpx.HTTPError, ValueError, KeyError) as exc:
                 tally.errors.append(f"operator: {type(exc).__name__}: {exc}")
                 await asyncio.sleep(0.5)
 
 
 async def _drive(
-    base: str, plan_id: str, duration_s: float, think_s: float, seed: int, plan_fraction: float
+    base: str,
+    plan_id: str,
+    duration_s: float,
+    think_s: float,
+    seed: int,
+    plan_fraction: float,
+    rest_clients: int = REST_CLIENTS,
+    min_aborts: int = 0,
 ) -> Any:
     tally = _Tally(plan_ids=[plan_id])
     ws_url = base.replace("http://", "ws://") + "/api/v1/supervision/stream"
     start = time.perf_counter()
-    deadline = start + duration_s
+    window = _Window(start + duration_s, start + 4.0 * duration_s, min_aborts)
     tally.streams = [[] for _ in range(STREAM_CLIENTS)]
     stop = asyncio.Event()
     streams = [
-        asyncio.create_task(_stream_client(ws_url, deadline, stop, frames, tally))
+        asyncio.create_task(_stream_client(ws_url, window, stop, frames, tally))
         for frames in tally.streams
     ]
-    others = [_operator(base, plan_id, deadline, tally, tally.streams[0])]
+    others = [_operator(base, plan_id, window, tally, tally.streams[0])]
     others += [
-        _rest_client(i, base, deadline, think_s, tally, seed, plan_fraction)
-        for i in range(REST_CLIENTS)
+        _rest_client(i, base, window, think_s, tally, seed, plan_fraction)
+        for i in range(rest_clients)
     ]
     await asyncio.gather(*others)
     stop.set()
     await asyncio.gather(*streams)
-    return tally, start, deadline
+    return tally, start, window.end
 
 
 def _stream_figures(frames: list[tuple], start: float, end: float) -> dict:
@@ -298,6 +327,9 @@ def run(
     viewer: bool = True,
     seed: int = 0,
     plan_fraction: float = 0.025,
+    rest_clients: int = REST_CLIENTS,
+    hogs: int = 0,
+    min_aborts: int = 0,
 ) -> dict[str, Any]:
     """Load the real server for ``duration_s`` seconds and report what held.
 
@@ -306,7 +338,12 @@ def run(
         think_s: Pause of each REST client between two requests [s].
         viewer: Run the server with the viewer and its dashboard (as ``ppsr serve`` does).
         seed: Seed of the request mix.
-        plan_fraction: Share of the REST requests that create a plan.
+        plan_fraction: Share of the REST requests that create a plan (1: plan builds only).
+        rest_clients: REST clients.
+        hogs: CPU-bound processes (``while True: pass``) run for the duration, to saturate
+            the machine (the saturated case: 2 hogs, 4 clients building plans).
+        min_aborts: The load phase goes on (up to 4x ``duration_s``) until the operator timed
+            this many aborts (>= 20 for a meaningful p99).
 
     Returns:
         ``{"name": "load", "duration_s", "rest_clients", "stream_clients", "think_s",
@@ -316,15 +353,20 @@ def run(
         seq_nondecreasing, delivery_delay_ms {p50, p99}, puncture_publish_hz,
         puncture_pace}], "stream_errors", "supervised_runs" {final workphase: count},
         "abort_to_retracting_ms" [...], "server_errors", "server_cpu_per_s",
-        "client_cpu_per_s", "machine_busy_cores", "machine_cores", "viewer", "wall_s"}``.
+        "client_cpu_per_s", "machine_busy_cores", "machine_cores", "viewer", "hogs",
+        "controller" {priority, realtime, ticks, steps, deadline_misses, late_steps,
+        late_step_fraction} (over the load phase), "wall_s"}``. A tick (``1 / publish_hz`` of
+        the paced puncture, N 1 kHz control steps) is late when it finishes after its
+        deadline; ``late_step_fraction`` is the share of control steps done in late ticks.
     """
     import httpx
     import numpy as np
 
     if not duration_s > 0:
         raise ValueError("duration_s must be > 0")
-    if not 0.0 <= plan_fraction <= 0.5:
-        raise ValueError("plan_fraction must lie in [0, 0.5]")
+    if not 0.0 <= plan_fraction <= 1.0:
+        raise ValueError("plan_fraction must lie in [0, 1]")
+    client_nice = raise_client_priority()
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="ppsr-bench-load-") as tmp:
         server = ServeProcess(Path(tmp) / "data", _TOKEN, viewer=viewer)
@@ -335,13 +377,36 @@ def run(
                 r = client.post("/api/v1/plans", json=SHORT_PLAN)
                 r.raise_for_status()
                 plan_id = r.json()["id"]
-            cpu0 = (_proc_cpu_s(server.proc.pid), time.process_time(), _machine_busy())
-            t_drive = time.perf_counter()
-            tally, start, end = asyncio.run(
-                _drive(server.url, plan_id, duration_s, think_s, seed, plan_fraction)
-            )
-            cpu1 = (_proc_cpu_s(server.proc.pid), time.process_time(), _machine_busy())
-            t_drive = time.perf_counter() - t_drive
+                ctl0 = client.get("/api/v1/supervision").json().get("controller") or {}
+            hog_procs = [  # at the ordinary priority, not this client's
+                subprocess.Popen(
+                    [sys.executable, "-c", "import os; os.nice(-os.nice(0))\nwhile True: pass"]
+                )
+                for _ in range(hogs)
+            ]
+            try:
+                cpu0 = (_proc_cpu_s(server.proc.pid), time.process_time(), _machine_busy())
+                t_drive = time.perf_counter()
+                tally, start, end = asyncio.run(
+                    _drive(
+                        server.url,
+                        plan_id,
+                        duration_s,
+                        think_s,
+                        seed,
+                        plan_fraction,
+                        rest_clients,
+                        min_aborts,
+                    )
+                )
+                cpu1 = (_proc_cpu_s(server.proc.pid), time.process_time(), _machine_busy())
+                t_drive = time.perf_counter() - t_drive
+            finally:
+                for hog in hog_procs:
+                    hog.kill()
+                    hog.wait()
+            with httpx.Client(base_url=server.url, headers=headers, timeout=60.0) as client:
+                ctl1 = client.get("/api/v1/supervision").json().get("controller") or {}
         finally:
             server.stop()
             stderr = server.stderr_text()
@@ -362,7 +427,7 @@ def run(
     return {
         "name": "load",
         "duration_s": float(end - start),
-        "rest_clients": REST_CLIENTS,
+        "rest_clients": rest_clients,
         "stream_clients": STREAM_CLIENTS,
         "think_s": think_s,
         "plan_fraction": plan_fraction,
@@ -382,6 +447,7 @@ def run(
         "stream_errors": tally.stream_errors[:5],
         "supervised_runs": runs,
         "abort_to_retracting_ms": [round(x, 1) for x in tally.abort_ms],
+        "client_nice": client_nice,
         "server_errors": server_errors[:5],
         # CPU seconds per second of load: the server process, this (client) process, and the
         # whole machine (all cores; 2.0 = both of 2 cores busy), to tell a saturated server
@@ -391,7 +457,25 @@ def run(
         "machine_busy_cores": (cpu1[2] - cpu0[2]) / t_drive,
         "machine_cores": os.cpu_count(),
         "viewer": viewer,
+        "hogs": hogs,
+        "controller": _controller_figures(ctl0, ctl1),
         "wall_s": time.perf_counter() - t_start,
+    }
+
+
+def _controller_figures(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:
+    """The controller's priority and its deadline figures over the load phase."""
+    steps = after.get("steps", 0) - before.get("steps", 0)
+    late = after.get("late_steps", 0) - before.get("late_steps", 0)
+    return {
+        "priority": after.get("priority"),
+        "realtime": after.get("realtime"),
+        "ticks": after.get("ticks", 0) - before.get("ticks", 0),
+        "deadline_misses": after.get("deadline_misses", 0) - before.get("deadline_misses", 0),
+        "steps": steps,
+        "late_steps": late,
+        "late_step_fraction": (late / steps) if steps else None,
+        "worst_late_ms": after.get("worst_late_ms"),
     }
 
 
@@ -433,9 +517,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, default=30.0, help="load phase [s]")
     parser.add_argument("--think", type=float, default=0.05, help="client think time [s]")
     parser.add_argument("--plans", type=float, default=0.025, help="share creating plans")
+    parser.add_argument("--clients", type=int, default=REST_CLIENTS, help="REST clients")
+    parser.add_argument("--hogs", type=int, default=0, help="CPU-bound processes alongside")
+    parser.add_argument(
+        "--saturated", action="store_true", help="the saturated case: 2 hogs, 4 plan builders"
+    )
+    parser.add_argument("--aborts", type=int, default=0, help="abort timings to wait for")
     parser.add_argument("--no-viewer", action="store_true")
     args = parser.parse_args(argv)
-    report = run(args.duration, args.think, not args.no_viewer, plan_fraction=args.plans)
+    if args.saturated:
+        args.hogs, args.clients, args.plans = SATURATED["hogs"], SATURATED["rest_clients"], 1.0
+    report = run(
+        args.duration,
+        args.think,
+        not args.no_viewer,
+        plan_fraction=args.plans,
+        rest_clients=args.clients,
+        hogs=args.hogs,
+        min_aborts=args.aborts,
+    )
     print(json.dumps(report, indent=2))
     return 0
 

@@ -31,7 +31,7 @@ import numpy as np
 
 from ppsr_core.control.workphase import MOVING, STARTABLE, Workphase
 from ppsr_core.errors import InvalidInputError, PPSRError
-from server.session import (
+from server.supervision import (
     BREATHING_MODES,
     ITERATIONS_RANGE,
     MAX_SEED,
@@ -138,7 +138,7 @@ class StartRequest:
         speed: Playback speed factor of the simulation (1 = real time).
         breathing: ``"regular"``, ``"irregular"`` or ``"trace"``.
         seed: Seed of the irregular breathing.
-        synchronizer: One of ``server.session.SYNCHRONIZERS``.
+        synchronizer: One of ``server.supervision.SYNCHRONIZERS``.
         trace_path: The recorded trace (CSV) of ``breathing == "trace"``, else None.
     """
 
