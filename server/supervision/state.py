@@ -6,7 +6,6 @@ Part of :mod:`server.supervision` (its package docstring has the state machine).
 
 from __future__ import annotations
 
-import enum
 import json
 import math
 import time
@@ -18,51 +17,24 @@ from typing import Any
 
 import numpy as np
 
+from ppsr_core.control import workphase as _workphase
 from ppsr_core.control.gains import Gains
 from ppsr_core.control.simulation import BREATHING_KINDS
 from ppsr_core.control.simulation import SYNCHRONIZERS as _CORE_SYNCHRONIZERS
+from ppsr_core.control.workphase import Workphase
 from ppsr_core.errors import InvalidInputError
 
+# One workphase machine: the core's enum and groups (ppsr_core/control/workphase.py), named
+# here for the supervision package.
+FINAL = _workphase.FINAL
+STARTABLE = _workphase.STARTABLE
+MOVING = _workphase.MOVING
+ABORTABLE = _workphase.ABORTABLE
 
-class Workphase(enum.StrEnum):
-    """Workphases of the supervision session (the core run's, plus idle and learning)."""
-
-    IDLE = "idle"
-    LEARNING = "learning"
-    ARMED = "armed"
-    WAITING_TRIGGER = "waiting_trigger"
-    INSERTING = "inserting"
-    HOLDING = "holding"
-    RETRACTING = "retracting"
-    ABORTED = "aborted"
-    DONE = "done"
-    DEFERRED = "deferred"
-    FAULT = "fault"
-
-
-#: Workphases in which ``start`` is accepted.
-STARTABLE: frozenset[Workphase] = frozenset(
-    {Workphase.IDLE, Workphase.ABORTED, Workphase.DONE, Workphase.DEFERRED, Workphase.FAULT}
-)
-#: Workphases in which something moves (the dashboard enables Abort in these).
-MOVING: frozenset[Workphase] = frozenset(
-    {
-        Workphase.LEARNING,
-        Workphase.ARMED,
-        Workphase.WAITING_TRIGGER,
-        Workphase.INSERTING,
-        Workphase.HOLDING,
-        Workphase.RETRACTING,
-    }
-)
-#: Workphases in which ``abort`` acts (elsewhere it is a no-op that says so).
-ABORTABLE: frozenset[Workphase] = MOVING - {Workphase.RETRACTING}
 #: Puncture workphases that ``abort`` turns into a retraction.
 PUNCTURE_ABORTABLE = frozenset(
     {Workphase.ARMED, Workphase.WAITING_TRIGGER, Workphase.INSERTING, Workphase.HOLDING}
 )
-#: Workphases a run ends in (its worker thread then exits).
-FINAL = frozenset({Workphase.ABORTED, Workphase.DONE, Workphase.DEFERRED, Workphase.FAULT})
 
 #: Breathing of the patient during the puncture (``"trace"``: a recorded ``BreathingTrace``).
 BREATHING_MODES: tuple[str, ...] = BREATHING_KINDS

@@ -29,10 +29,17 @@ from ppsr_core.robot import default_robot
 W = Workphase
 
 
-def test_the_session_enum_is_a_drop_in() -> None:
-    from server.session import Workphase as SessionWorkphase
+def test_the_session_uses_the_core_machine() -> None:
+    from server import supervision
+    from server.supervision import state
 
-    assert [(w.name, w.value) for w in SessionWorkphase] == [(w.name, w.value) for w in W]
+    assert supervision.Workphase is state.Workphase is W
+    assert (state.FINAL, state.STARTABLE, state.MOVING, state.ABORTABLE) == (
+        FINAL,
+        STARTABLE,
+        MOVING,
+        ABORTABLE,
+    )
 
 
 def test_every_workphase_has_a_row_and_is_reachable_from_idle() -> None:
