@@ -45,7 +45,8 @@ def rows(d: dict[str, Any]) -> list[tuple[str, str, str]]:
         ),
         ("paper: tip error fall, iteration 1 -> 20", _f(p["tip_fall"], "{:.0f}x"), ">= 10x"),
         (
-            "paper: tip to focus at the end of insertion (regular)",
+            "paper: tip to focus at the end of insertion (regular; default = adaptive synchronizer,"
+            " fixed below)",
             _f(p["tip_to_focus_mm_regular"], "{:.2e} mm"),
             "",
         ),

@@ -234,7 +234,7 @@ def _table(out: dict[str, Any]) -> None:
             "<= 0.05",
         ),
         ("paper tip error fall 1 -> last", f"{p['tip_fall']:.0f}x", ">= 10x"),
-        ("paper tip-to-focus, regular", f"{p['tip_to_focus_mm_regular']:.2e} mm", ""),
+        ("paper tip-to-focus, regular (adaptive)", f"{p['tip_to_focus_mm_regular']:.2e} mm", ""),
         ("ilc_wall_s / bare_wall_s", f"{s['ilc_wall_s']:.2f} / {s['bare_wall_s']:.2f} s", ""),
         ("ratio (wall)", f"{s['ratio']:.3f}", "<= 1.5"),
         ("ratio (cpu)", f"{s['ratio_cpu']:.3f}", ""),
