@@ -232,18 +232,18 @@ def run(args: argparse.Namespace) -> int:
     # before the plan is built: feedback gains unstable at the scenario's rate are one line
     check_stable(gains, PlanSpec.scenario(args.scenario).control_rate_hz)
     breathing, trace = resolve_breathing(args)
-    options: dict[str, Any] = {"breathing_trace": trace, "synchronizer": args.synchronizer}
+    options: dict[str, Any] = {
+        "iterations": args.iterations,
+        "gains": gains,
+        "breathing": breathing,
+        "seed": args.seed,
+        "tolerance_mm": args.tolerance_mm,
+        "breathing_trace": trace,
+        "synchronizer": args.synchronizer,
+    }
     progress = _progress(args)
     if progress is None:
-        result = simulate(
-            args.scenario,
-            iterations=args.iterations,
-            gains=gains,
-            breathing=breathing,
-            seed=args.seed,
-            tolerance_mm=args.tolerance_mm,
-            **options,
-        )
+        result = simulate(args.scenario, **options)
     else:
         with progress:
             task = progress.add_task("learn", total=args.iterations, tip="-")
@@ -253,11 +253,6 @@ def run(args: argparse.Namespace) -> int:
 
             result = simulate(
                 args.scenario,
-                iterations=args.iterations,
-                gains=gains,
-                breathing=breathing,
-                seed=args.seed,
-                tolerance_mm=args.tolerance_mm,
                 on_iteration=tick,
                 **options,
             )

@@ -61,6 +61,7 @@ from server.supervision.channel import (
     enlarge_pipe,
 )
 from server.supervision.state import LEARNED_PATH_MAX_POINTS, Workphase, _vec
+from server.supervision.state import finite_errors as _finite_errors
 
 logger = logging.getLogger("ppsr.controller")
 
@@ -733,22 +734,6 @@ def _cause(
         None,
         None,
     )
-
-
-def _finite_errors(errors: dict[str, Any]) -> dict[str, Any]:
-    """Errors with every non-finite number dropped (they must never reach the wire)."""
-    out: dict[str, Any] = {}
-    for key, value in errors.items():
-        if isinstance(value, list | tuple | np.ndarray):
-            seq = [float(v) for v in np.asarray(value, dtype=float).reshape(-1)]
-            if all(math.isfinite(v) for v in seq):
-                out[key] = tuple(seq)
-        elif isinstance(value, int | float | np.floating | np.integer) and not isinstance(
-            value, bool
-        ):
-            if math.isfinite(float(value)):
-                out[key] = float(value)
-    return out
 
 
 class _PunctureView:

@@ -83,8 +83,9 @@ def _vec(values: Any, n: int) -> tuple[float, ...]:
     return tuple(float(x) for x in arr)
 
 
-def _finite_errors(errors: Mapping[str, Any]) -> MappingProxyType:
-    """Errors with every non-finite number dropped (they must never reach the wire)."""
+def finite_errors(errors: Mapping[str, Any]) -> dict[str, Any]:
+    """Errors with every non-finite number dropped (they must never reach the wire); a plain
+    dict, so it crosses the controller's pipe."""
     out: dict[str, Any] = {}
     for key, value in errors.items():
         if isinstance(value, list | tuple | np.ndarray):
@@ -96,7 +97,12 @@ def _finite_errors(errors: Mapping[str, Any]) -> MappingProxyType:
         ):
             if math.isfinite(float(value)):
                 out[key] = float(value)
-    return MappingProxyType(out)
+    return out
+
+
+def _finite_errors(errors: Mapping[str, Any]) -> MappingProxyType:
+    """:func:`finite_errors`, read-only (for the frozen snapshots)."""
+    return MappingProxyType(finite_errors(errors))
 
 
 _ZERO3 = (0.0, 0.0, 0.0)
