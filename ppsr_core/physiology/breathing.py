@@ -174,8 +174,25 @@ class BreathingWaveforms:
         return self._events(0.5, t_start, t_end)
 
 
+class NoBaseline:
+    """The :class:`Breathing` baseline of a model without a separate drift: zeros."""
+
+    def baseline(self, t: ArrayOrFloat) -> ArrayOrFloat:
+        """No drift: zeros [m], shape of ``t``."""
+        arr, scalar = validation.times(t)
+        return validation.out(np.zeros_like(arr), scalar)
+
+    def baseline_dot(self, t: ArrayOrFloat) -> ArrayOrFloat:
+        """Zeros [m/s]."""
+        return self.baseline(t)
+
+    def baseline_ddot(self, t: ArrayOrFloat) -> ArrayOrFloat:
+        """Zeros [m/s^2]."""
+        return self.baseline(t)
+
+
 @dataclass(frozen=True)
-class BreathingModel(BreathingWaveforms):
+class BreathingModel(NoBaseline, BreathingWaveforms):
     """Regular (periodic) breathing, Lujan model, as the fraction of inhalation s(t).
 
     s(t) = sin^{2n}(pi t/T - phi) in [0, 1]; the hysteresis waveform is sin^3(2u) in [-1, 1]
@@ -223,21 +240,6 @@ class BreathingModel(BreathingWaveforms):
         u = self.omega_rad_s * arr - self.phase_rad
         parts = lujan(u, self.exponent_n) if waveform == "fraction" else loop(u)
         return validation.out(parts[order] * self.omega_rad_s**order, scalar)
-
-    # -- baseline (none for regular breathing) ----------------------------------------------
-
-    def baseline(self, t: ArrayOrFloat) -> ArrayOrFloat:
-        """No drift: zeros [m], shape of ``t``."""
-        arr, scalar = validation.times(t)
-        return validation.out(np.zeros_like(arr), scalar)
-
-    def baseline_dot(self, t: ArrayOrFloat) -> ArrayOrFloat:
-        """Zeros [m/s]."""
-        return self.baseline(t)
-
-    def baseline_ddot(self, t: ArrayOrFloat) -> ArrayOrFloat:
-        """Zeros [m/s^2]."""
-        return self.baseline(t)
 
     # -- ground-truth event times ---------------------------------------------------------------
 

@@ -44,7 +44,7 @@ from scipy.signal import butter, sosfiltfilt
 
 from ppsr_core import validation
 from ppsr_core.errors import BreathingTraceError
-from ppsr_core.physiology.breathing import ArrayOrFloat, BreathingWaveforms
+from ppsr_core.physiology.breathing import ArrayOrFloat, BreathingWaveforms, NoBaseline
 from ppsr_core.physiology.irregular import IrregularBreathing
 from ppsr_core.physiology.peaks import detect_peaks
 
@@ -389,8 +389,10 @@ def _ramp(x: np.ndarray) -> tuple[np.ndarray, ...]:
 
 
 @dataclass(frozen=True, eq=False)
-class RecordedBreathing(BreathingWaveforms):
+class RecordedBreathing(NoBaseline, BreathingWaveforms):
     """A recorded trace as a :class:`~ppsr_core.physiology.breathing.Breathing` model.
+
+    Its baseline is zero (``NoBaseline``): the drift is in the recording itself.
 
     Args:
         trace: The recording.
@@ -491,19 +493,6 @@ class RecordedBreathing(BreathingWaveforms):
         c2 = -3.0 * v * r**5  # d2c/dv2
         w2 = 3.0 * (2.0 * c * c1 * c1 + c * c * c2)  # d2w/dv2
         return validation.out(w2 * dv * dv + 3.0 * c * c * c1 * d2v, scalar)
-
-    def baseline(self, t: ArrayOrFloat) -> ArrayOrFloat:
-        """Zeros [m]: the drift is in the recording itself."""
-        arr, scalar = validation.times(t)
-        return validation.out(np.zeros_like(arr), scalar)
-
-    def baseline_dot(self, t: ArrayOrFloat) -> ArrayOrFloat:
-        """Zeros [m/s]."""
-        return self.baseline(t)
-
-    def baseline_ddot(self, t: ArrayOrFloat) -> ArrayOrFloat:
-        """Zeros [m/s^2]."""
-        return self.baseline(t)
 
     def _events(self, offset: float, t_start: float, t_end: float) -> np.ndarray:
         """Offset 0: ends of expiration (troughs); 0.5: peaks; in between, interpolated
