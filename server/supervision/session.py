@@ -550,19 +550,13 @@ class SupervisionSession:
             if not link.send("start", order):
                 self._lost_run(run, f"the controller could not take the run: {link.lost}")
         self._audit.flush(self._ack_timeout_s)
+        # the answer says what the audit entry says (the gain overrides stay in the audit)
+        answer = {k: v for k, v in details.items() if k != "gains_overrides"}
         return {
             "action": "start",
-            "run_id": run.run_id,
-            "plan_id": plan_id,
             "from": before.value,
             "to": Workphase.LEARNING.value,
-            "iterations": iterations,
-            "speed": speed,
-            "breathing": breathing,
-            "seed": seed,
-            "synchronizer": synchronizer,
-            "breathing_trace": trace_info,
-            "plan_feasible": feasible,
+            **answer,
             "message": f"learning started: {iterations} iteration(s), then the puncture at "
             f"speed x{speed:g}",
         }
