@@ -330,6 +330,7 @@ def run(
     rest_clients: int = REST_CLIENTS,
     hogs: int = 0,
     min_aborts: int = 0,
+    plan_workers: int | None = None,
 ) -> dict[str, Any]:
     """Load the real server for ``duration_s`` seconds and report what held.
 
@@ -344,6 +345,8 @@ def run(
             the machine (the saturated case: 2 hogs, 4 clients building plans).
         min_aborts: The load phase goes on (up to 4x ``duration_s``) until the operator timed
             this many aborts (>= 20 for a meaningful p99).
+        plan_workers: ``ppsr serve --plan-workers`` (None: its default, builds off the API
+            process; 0: builds in the API process, as before issue 10).
 
     Returns:
         ``{"name": "load", "duration_s", "rest_clients", "stream_clients", "think_s",
@@ -369,7 +372,8 @@ def run(
     client_nice = raise_client_priority()
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="ppsr-bench-load-") as tmp:
-        server = ServeProcess(Path(tmp) / "data", _TOKEN, viewer=viewer)
+        extra = () if plan_workers is None else ("--plan-workers", str(plan_workers))
+        server = ServeProcess(Path(tmp) / "data", _TOKEN, *extra, viewer=viewer)
         try:
             headers = {"Authorization": f"Bearer {_TOKEN}"}
             with httpx.Client(base_url=server.url, headers=headers, timeout=60.0) as client:
@@ -431,6 +435,7 @@ def run(
         "stream_clients": STREAM_CLIENTS,
         "think_s": think_s,
         "plan_fraction": plan_fraction,
+        "plan_workers": plan_workers,
         "requests": len(tally.requests),
         "requests_per_s": len(tally.requests) / (end - start),
         "errors": len(tally.errors),
@@ -524,6 +529,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--aborts", type=int, default=0, help="abort timings to wait for")
     parser.add_argument("--no-viewer", action="store_true")
+    parser.add_argument("--plan-workers", type=int, default=None, help="ppsr serve's")
     args = parser.parse_args(argv)
     if args.saturated:
         args.hogs, args.clients, args.plans = SATURATED["hogs"], SATURATED["rest_clients"], 1.0
@@ -535,6 +541,7 @@ def main(argv: list[str] | None = None) -> int:
         rest_clients=args.clients,
         hogs=args.hogs,
         min_aborts=args.aborts,
+        plan_workers=args.plan_workers,
     )
     print(json.dumps(report, indent=2))
     return 0

@@ -18,6 +18,8 @@ from typing import Any
 from ppsr_cli import CLIError
 
 DEMO_SCENARIO = "paper"
+#: Plan-building processes of ``ppsr serve`` (``server.plans.PlanBuildPool``).
+PLAN_WORKERS = 2
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,6 +30,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--demo",
         action="store_true",
         help=f"preload the built-in demo scenario ({DEMO_SCENARIO!r})",
+    )
+    parser.add_argument(
+        "--plan-workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help=f"background processes that build plans, off the API process (default "
+        f"{PLAN_WORKERS}, or PPSR_PLAN_WORKERS; 0: in the API process)",
     )
     parser.add_argument(
         "--log-level",
@@ -107,9 +117,16 @@ def run(args: argparse.Namespace) -> int:
 
     overrides = {
         key: value
-        for key, value in (("host", args.host), ("port", args.port), ("data_dir", args.data_dir))
+        for key, value in (
+            ("host", args.host),
+            ("port", args.port),
+            ("data_dir", args.data_dir),
+            ("plan_workers", args.plan_workers),
+        )
         if value is not None
     }
+    if "plan_workers" not in overrides and "PPSR_PLAN_WORKERS" not in os.environ:
+        overrides["plan_workers"] = PLAN_WORKERS
     try:
         settings = Settings(**overrides)
     except ValidationError as exc:

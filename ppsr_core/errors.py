@@ -30,6 +30,17 @@ class PPSRError(Exception):
         """The error as a JSON-ready dict: ``{"code", "message", "details"}``."""
         return {"code": self.code, "message": self.message, "details": self.details}
 
+    def __reduce__(self) -> tuple[Any, ...]:
+        # Pickled as class + message + attributes, whatever a subclass's __init__ takes: an
+        # error raised in a worker process (the server's plan builds) crosses back as itself.
+        return (_restore_error, (type(self), self.message), self.__dict__)
+
+
+def _restore_error(cls: type[PPSRError], message: str) -> PPSRError:
+    exc = cls.__new__(cls)
+    Exception.__init__(exc, message)
+    return exc
+
 
 class InvalidInputError(PPSRError, ValueError):
     """Input of the wrong shape, a non-finite number, an unknown unit or an out-of-range value."""

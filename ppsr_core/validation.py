@@ -107,6 +107,24 @@ def integer(
     return int(number)
 
 
+def choice(
+    name: str,
+    value: Any,
+    allowed: tuple[str, ...],
+    *,
+    error: type[InvalidInputError] = InvalidInputError,
+    key: str = "field",
+) -> str:
+    """``value`` when it is one of the names in ``allowed`` (``details["allowed"]`` lists them)."""
+    if not isinstance(value, str) or value not in allowed:
+        raise error(
+            f"{name} must be one of {', '.join(allowed)}, got {value!r}",
+            **{key: name},
+            allowed=list(allowed),
+        )
+    return value
+
+
 def times(t: Any, name: str = "t") -> tuple[np.ndarray, bool]:
     """Time samples as a float64 array (any shape) and whether the input was a scalar.
 
@@ -175,3 +193,15 @@ def readonly(arr: np.ndarray) -> np.ndarray:
     """``arr`` flagged read-only (callers pass their own fresh arrays)."""
     arr.setflags(write=False)
     return arr
+
+
+class ReadOnlyArrays:
+    """Mixin of the frozen dataclasses whose arrays are read-only: they stay read-only when
+    unpickled (a plan built in one of the server's building processes crosses back pickled,
+    and ``pickle`` hands arrays back writeable)."""
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        for value in state.values():
+            if isinstance(value, np.ndarray):
+                value.setflags(write=False)
+        self.__dict__.update(state)

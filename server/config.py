@@ -114,6 +114,9 @@ class Settings(BaseSettings):
     """Frame rate of the supervision stream [Hz]."""
     viewer: bool = True
     """Serve the Viser dashboard at ``/viewer/`` (``PPSR_VIEWER=0`` turns it off)."""
+    plan_workers: int = Field(default=0, ge=0, le=16)
+    """Background processes that build plans (:class:`~server.plans.PlanBuildPool`); 0: in the
+    API process's request threads. ``ppsr serve`` uses 2 (``--plan-workers``)."""
 
     _token_generated: bool = PrivateAttr(default=False)
 

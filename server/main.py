@@ -32,7 +32,7 @@ from server.api.routes import audit, health, plans, registrations, simulations, 
 from server.auth import BearerAuthMiddleware, TokenRegistry
 from server.config import Settings
 from server.errors import BodySizeLimitMiddleware, install_exception_handlers
-from server.plans import PlanProvider, ensure_demo_plan
+from server.plans import PlanBuildPool, PlanProvider, ensure_demo_plan
 from server.store import SYSTEM_ACTOR, Store, utc_now
 from server.worker import SimulationRunner
 
@@ -95,7 +95,11 @@ def create_app(
             app.state.store = Store.open(settings.data_dir)
         opened: Store = app.state.store
         app.state.started_at = utc_now()
-        app.state.plans = PlanProvider(opened)
+        pool = PlanBuildPool(settings.plan_workers) if settings.plan_workers else None
+        app.state.plan_pool = pool
+        if pool is not None:
+            pool.warm()
+        app.state.plans = PlanProvider(opened, build=None if pool is None else pool.build)
         app.state.simulations = SimulationRunner(opened)
         demo_plan_id = _demo_plan(app.state.plans, demo_scenario) if demo_scenario else None
         opened.append_audit(
@@ -118,6 +122,8 @@ def create_app(
         finally:
             _close_supervision(app)
             app.state.simulations.close()
+            if pool is not None:
+                pool.close()
             if owned:
                 opened.close()
                 app.state.store = None
@@ -137,6 +143,7 @@ def create_app(
     app.state.demo_scenario = demo_scenario
     app.state.started_at = None
     app.state.plans = None
+    app.state.plan_pool = None
     app.state.simulations = None
     install_exception_handlers(app)
 

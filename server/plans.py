@@ -23,9 +23,14 @@ parent use: ``get(plan_id) -> (Plan, PlanSpec)``. Thread-safe: one build at a ti
 from __future__ import annotations
 
 import logging
+import multiprocessing
+import os
+import signal
 import threading
 from collections import OrderedDict
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from typing import TYPE_CHECKING, Any
 
 from ppsr_core.errors import InvalidInputError
@@ -213,6 +218,115 @@ def build_from_source(source: Mapping[str, Any]) -> tuple[Plan, PlanSpec]:
     return build_plan(spec), spec
 
 
+# --- building off the API process --------------------------------------------------------------
+
+#: Niceness of the plan-building processes: ordinary work (a user waits for the plan), below
+#: the API process (``ppsr serve`` runs it at nice -5) and the controller process.
+BUILD_NICE = 0
+
+
+def _build_worker_init(parent_pid: int) -> None:
+    """Initializer of a plan-building process: its priority, Ctrl-C left to the parent, and an
+    exit as soon as the parent is gone (a killed server leaves no builder behind)."""
+    from server.worker import watch_parent
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        os.nice(BUILD_NICE - os.nice(0))
+    except OSError:  # pragma: no cover - a raised priority could not be lowered
+        pass
+    threading.Thread(target=watch_parent, args=(parent_pid,), daemon=True).start()
+
+
+def _ready() -> int:
+    """What a warm-up task runs: the import of the planner, once per process."""
+    import ppsr_core.planning  # noqa: F401
+
+    return os.getpid()
+
+
+class PlanBuildPool:
+    """Plan builds in ``workers`` background processes instead of the API process.
+
+    A build is ~0.1-0.3 s of CPU, much of it inside pinocchio calls that hold the GIL; in the
+    API process it would hold up the event loop, the abort route and the stream behind it
+    (README.md, "The controller process": the abort's way through the server). Here the API
+    thread that serves ``POST /plans`` only waits (GIL released) for the pickled
+    ``(Plan, PlanSpec)`` of a process at nice :data:`BUILD_NICE`. Deliberate errors
+    (:class:`~ppsr_core.errors.PPSRError`) cross back as themselves. A worker that dies breaks
+    the pool: it is replaced and the build tried once more on the new one; a second death is
+    an error.
+
+    Args:
+        workers: Number of processes (>= 1), started with ``spawn`` on the first build (or
+            :meth:`warm`).
+    """
+
+    def __init__(self, workers: int = 2) -> None:
+        if int(workers) < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        self.workers = int(workers)
+        self._lock = threading.Lock()
+        self._pool: ProcessPoolExecutor | None = None
+        self._closed = False
+        self.restarts = 0
+        """Number of times a broken pool was replaced (a worker died)."""
+
+    def _executor(self) -> ProcessPoolExecutor:
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("the plan-building pool is closed")
+            if self._pool is None:
+                self._pool = ProcessPoolExecutor(
+                    max_workers=self.workers,
+                    mp_context=multiprocessing.get_context("spawn"),
+                    initializer=_build_worker_init,
+                    initargs=(os.getpid(),),
+                )
+            return self._pool
+
+    def warm(self) -> None:
+        """Start the processes now (in the background) so the first build does not wait."""
+        pool = self._executor()
+        for _ in range(self.workers):
+            pool.submit(_ready)
+
+    def pids(self) -> list[int]:
+        """Pids of the live building processes (for tests and the fault-injection suite)."""
+        with self._lock:
+            pool = self._pool
+        procs = getattr(pool, "_processes", None) or {}
+        return sorted(int(pid) for pid, proc in dict(procs).items() if proc.is_alive())
+
+    def build(self, source: Mapping[str, Any]) -> tuple[Plan, PlanSpec]:
+        """:func:`build_from_source` in a building process.
+
+        Raises:
+            PPSRError: The planner refused the inputs (as :func:`build_from_source`).
+            RuntimeError: The pool is closed, or the build killed its worker twice.
+        """
+        doc = dict(source)
+        for attempt in (1, 2):
+            pool = self._executor()
+            try:
+                return pool.submit(build_from_source, doc).result()
+            except BrokenProcessPool:
+                with self._lock:
+                    if self._pool is pool:
+                        self._pool = None
+                        self.restarts += 1
+                pool.shutdown(wait=False, cancel_futures=True)
+                logger.error("a plan-building process died (attempt %d of 2)", attempt)
+        raise RuntimeError("the plan build killed its worker process twice")
+
+    def close(self) -> None:
+        """Stop the processes (a build in flight is abandoned); later builds raise."""
+        with self._lock:
+            pool, self._pool, self._closed = self._pool, None, True
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
+
+
 # --- the provider ---------------------------------------------------------------------------
 
 
@@ -222,11 +336,21 @@ class PlanProvider:
     Args:
         store: The open store the plans live in.
         maxsize: Number of built plans kept in memory (a 1 kHz, 8 s plan is ~2 MB).
+        build: What turns a source document into ``(Plan, PlanSpec)``: by default
+            :func:`build_from_source` in the calling thread; ``ppsr serve`` passes
+            :meth:`PlanBuildPool.build` so builds run off the API process.
     """
 
-    def __init__(self, store: Store, *, maxsize: int = 8) -> None:
+    def __init__(
+        self,
+        store: Store,
+        *,
+        maxsize: int = 8,
+        build: Callable[[Mapping[str, Any]], tuple[Plan, PlanSpec]] | None = None,
+    ) -> None:
         if maxsize < 1:
             raise ValueError(f"maxsize must be >= 1, got {maxsize}")
+        self._build = build if build is not None else build_from_source
         self._store = store
         self._maxsize = int(maxsize)
         self._lock = threading.Lock()
@@ -268,7 +392,7 @@ class PlanProvider:
                     return hit
             try:
                 record = self.record(plan_id)
-                built = build_from_source(record.spec)
+                built = self._build(record.spec)
                 with self._lock:
                     self.builds += 1
                 self._put(plan_id, built)
@@ -297,7 +421,7 @@ class PlanProvider:
             PPSRError: The planner refused the inputs (nothing is stored then).
             NotFoundError: ``registration_id`` names no stored registration.
         """
-        plan, spec = build_from_source(source)
+        plan, spec = self._build(source)
         record = self._store.create_plan(
             name=name or spec.name,
             spec=source,

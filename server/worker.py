@@ -58,7 +58,7 @@ CHILD_PLAN_CACHE = 2
 # --- child ------------------------------------------------------------------------------------
 
 
-def _watch_parent(parent_pid: int) -> None:
+def watch_parent(parent_pid: int) -> None:
     """Exit the child as soon as its parent process is gone."""
     while True:
         time.sleep(PARENT_POLL_S)
@@ -175,7 +175,7 @@ def child_main(conn: Connection, cancel: Any, parent_pid: int) -> None:
         os.nice(10)  # background work: the API process keeps the CPU when both want it
     except OSError:  # pragma: no cover - nice is always allowed to lower the priority
         pass
-    threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True).start()
+    threading.Thread(target=watch_parent, args=(parent_pid,), daemon=True).start()
     from ppsr_core.errors import CancelledError, PPSRError
 
     cache: collections.OrderedDict[str, tuple[Any, Any]] = collections.OrderedDict()

@@ -49,7 +49,7 @@ _NAMES = (
 
 
 @dataclass(frozen=True, eq=False)
-class MotionPoints:
+class MotionPoints(validation.ReadOnlyArrays):
     """The two CT positions of the skin marker M2 and of the focus, all in one frame.
 
     Args:

@@ -36,6 +36,7 @@ from ppsr_core.errors import (
 )
 from ppsr_core.planning.profile import InsertionRamp, carriage_profile, distance_derivatives
 from ppsr_core.planning.spec import POINT_FIELDS, PlanSpec
+from ppsr_core.validation import ReadOnlyArrays
 
 #: Largest accepted difference between the interpolated arm path and the IK [rad].
 MAX_INTERPOLATION_ERROR_RAD: float = 1e-5
@@ -61,7 +62,7 @@ def _ro(a: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class Plan:
+class Plan(ReadOnlyArrays):
     """Desired trajectories of both channels over t_plan in [0, n T], at the control rate.
 
     All arrays are read-only. N = ``spec.n_samples`` (both ends included), robot frame, SI.

@@ -757,15 +757,12 @@ class _PunctureView:
             errors["tip_to_focus_final_mm"] = status["tip_to_focus_mm"]
         if status.get("m2_axis_error_mm") is not None:
             errors["m2_axis_error_mm"] = status["m2_axis_error_mm"]
-        if status.get("depth_ref_m") is not None:
-            errors["actuator_error_mm"] = 1e3 * abs(float(status["depth_ref_m"]) - float(q[6]))
         t_robot = status.get("t_robot_s")
         if t_robot is not None and 0.0 <= t_robot <= self._plan.duration_s:
             i = min(int(round(t_robot / self._dt)), self._n - 1)
             errors["tip_error_mm"] = 1e3 * float(np.linalg.norm(tip - self._plan.tip_d[i]))
             errors["joint_error_rad"] = np.abs(self._plan.q_d[i, :6] - q[:6])
-            if "actuator_error_mm" not in errors:
-                errors["actuator_error_mm"] = 1e3 * abs(float(self._plan.q_d[i, 6] - q[6]))
+            errors["actuator_error_mm"] = 1e3 * abs(float(self._plan.q_d[i, 6] - q[6]))
         out: dict[str, Any] = {
             "t_s": t,
             "q": _vec(q, 7),

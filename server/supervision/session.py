@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import math
 import pickle
 import threading
 import time
@@ -24,6 +23,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from ppsr_core import validation
 from ppsr_core.control.gains import Gains
 from ppsr_core.control.stability import check_stable
 from ppsr_core.errors import InvalidInputError, PPSRError, WorkphaseConflictError
@@ -411,7 +411,7 @@ class SupervisionSession:
         """
         try:
             breathing, trace = _check_breathing(breathing, breathing_trace)
-            synchronizer = _check_synchronizer(synchronizer)
+            synchronizer = validation.choice("synchronizer", synchronizer, SYNCHRONIZERS)
             return self._start(
                 plan_id, actor, iterations, speed, breathing, seed, gains, synchronizer, trace
             )
@@ -443,9 +443,12 @@ class SupervisionSession:
         synchronizer: str,
         trace: Any,
     ) -> dict[str, Any]:
-        iterations = _check_int("iterations", iterations, *ITERATIONS_RANGE)
-        seed = _check_int("seed", seed, 0, MAX_SEED)
-        speed = _check_speed(speed)
+        lo, hi = ITERATIONS_RANGE
+        iterations = validation.integer(
+            "iterations", iterations, ge=lo, le=hi, whole_floats=False, key="field"
+        )
+        seed = validation.integer("seed", seed, ge=0, le=MAX_SEED, whole_floats=False, key="field")
+        speed = validation.in_range("speed", speed, *SPEED_RANGE)
         if not isinstance(plan_id, str) or not plan_id:
             raise InvalidInputError("plan_id must be a non-empty string", field="plan_id")
         if gains is not None:
@@ -984,16 +987,6 @@ def _frozen(changes: Mapping[str, Any]) -> dict[str, Any]:
 # --- helpers --------------------------------------------------------------------------------
 
 
-def _check_int(name: str, value: Any, lo: int, hi: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer):
-        raise InvalidInputError(f"{name} must be an integer, got {value!r}", field=name)
-    if not lo <= int(value) <= hi:
-        raise InvalidInputError(
-            f"{name} must lie in [{lo}, {hi}], got {value}", field=name, min=lo, max=hi
-        )
-    return int(value)
-
-
 def _check_breathing(breathing: Any, trace: Any) -> tuple[str, Any]:
     """``(breathing, trace)`` resolved: a trace implies ``"trace"``; ``"trace"`` needs one."""
     if trace is not None:
@@ -1010,38 +1003,12 @@ def _check_breathing(breathing: Any, trace: Any) -> tuple[str, Any]:
                 field="breathing_trace",
             )
         return "trace", trace
-    breathing = "regular" if breathing is None else breathing
-    if breathing not in BREATHING_MODES:
-        raise InvalidInputError(
-            f"breathing must be one of {', '.join(BREATHING_MODES)}, got {breathing!r}",
-            field="breathing",
-            allowed=list(BREATHING_MODES),
-        )
+    breathing = validation.choice(
+        "breathing", "regular" if breathing is None else breathing, BREATHING_MODES
+    )
     if breathing == "trace":
         raise InvalidInputError('breathing "trace" needs a breathing trace', field="breathing")
     return breathing, None
-
-
-def _check_synchronizer(value: Any) -> str:
-    if value not in SYNCHRONIZERS:
-        raise InvalidInputError(
-            f"synchronizer must be one of {', '.join(SYNCHRONIZERS)}, got {value!r}",
-            field="synchronizer",
-            allowed=list(SYNCHRONIZERS),
-        )
-    return str(value)
-
-
-def _check_speed(value: Any) -> float:
-    lo, hi = SPEED_RANGE
-    if isinstance(value, bool) or not isinstance(value, int | float | np.floating):
-        raise InvalidInputError(f"speed must be a number, got {value!r}", field="speed")
-    f = float(value)
-    if not (math.isfinite(f) and lo <= f <= hi):
-        raise InvalidInputError(
-            f"speed must lie in [{lo:g}, {hi:g}], got {value}", field="speed", min=lo, max=hi
-        )
-    return f
 
 
 def _apply_gains(gains: Gains, patch: Mapping[str, Any]) -> Gains:

@@ -26,7 +26,7 @@ from ppsr_core.control.adaptive import (
 )
 from ppsr_core.control.gains import Gains
 from ppsr_core.control.ilc import learn
-from ppsr_core.control.puncture import PunctureConfig, PunctureRun
+from ppsr_core.control.puncture import ZERO_DEPTH_M, PunctureConfig, PunctureRun
 from ppsr_core.control.simulation import patient_physiology, simulate
 from ppsr_core.errors import InvalidInputError
 from ppsr_core.physiology import BreathingTrace, IrregularBreathing
@@ -304,7 +304,7 @@ def test_no_normal_breath_in_time_defers_without_moving_the_needle(
     refs = drive(run)
     res = run.result()
     assert res.outcome == "deferred" and res.phase == "deferred"
-    assert refs.max() == 0.0 and abs(run.q[6]) < 5e-4
+    assert refs.max() == 0.0 and abs(run.q[6]) < ZERO_DEPTH_M
     assert res.wait_s is None and res.tip_to_focus_mm is None
 
 
@@ -326,7 +326,7 @@ def test_losing_the_laser_while_holding_retracts_and_faults(clinical, learned, r
         phases.append(run.phase)
     assert "holding" in phases and "retracting" in phases
     assert run.phase == "fault" and run.fault_reason == "sensor_dropout"
-    assert abs(run.q[6]) < 5e-4
+    assert abs(run.q[6]) < ZERO_DEPTH_M
 
 
 def test_abort_while_inserting_retracts(clinical, learned, robot) -> None:
@@ -342,7 +342,7 @@ def test_abort_while_inserting_retracts(clinical, learned, robot) -> None:
         run.step()
         phases.append(run.phase)
     assert "retracting" in phases and run.phase == "aborted"
-    assert abs(run.q[6]) < 5e-4
+    assert abs(run.q[6]) < ZERO_DEPTH_M
 
 
 # --- the interlocks with the adaptive synchronizer ----------------------------------------------
@@ -386,7 +386,7 @@ def test_abort_in_every_sub_state_retracts(clinical, learned, robot, sub_state) 
         assert not run.done, run.phase
     run.abort("operator")
     phases, refs, _ = record(run)
-    assert run.phase == "aborted" and abs(run.q[6]) < 5e-4
+    assert run.phase == "aborted" and abs(run.q[6]) < ZERO_DEPTH_M
     assert np.all(np.diff(refs[:, 6]) <= 1e-12)  # the carriage reference never rises again
     assert (sub_state in ("inserting", "holding")) == ("retracting" in phases)
 
@@ -431,4 +431,4 @@ def test_a_long_dropout_mid_insertion_retracts_and_faults(clinical, learned, rob
     phases, _, _ = record(run)
     assert "retracting" in phases
     assert run.phase == "fault" and run.fault_reason == "sensor_dropout"
-    assert abs(run.q[6]) < 5e-4
+    assert abs(run.q[6]) < ZERO_DEPTH_M

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from ppsr_core.control.gains import Gains
 from ppsr_core.control.ilc import learn
-from ppsr_core.control.puncture import PunctureConfig, PunctureRun
+from ppsr_core.control.puncture import ZERO_DEPTH_M, PunctureConfig, PunctureRun
 from ppsr_core.control.synchronizer import CubicPath, DelayLine, SyncConfig, needle_tip
 from ppsr_core.errors import InvalidInputError
 from ppsr_core.physiology import BreathingModel
@@ -195,7 +195,7 @@ def test_abort_retracts_to_zero(robot, short_plan, learned):
         run.step(20)
         depths.append(run.q[6])
     assert run.phase == "aborted"
-    assert abs(run.q[6]) < 5e-4
+    assert abs(run.q[6]) < ZERO_DEPTH_M
     assert np.all(np.diff(depths) < 1e-4)  # monotonically back out
     # at the configured safe speed (40 mm/s here), not faster
     assert (depths[0] - depths[-1]) / (len(depths) * 20 * run.dt_s) < 0.041
@@ -219,7 +219,7 @@ def test_sensor_loss_while_inserting_faults_and_retracts(robot, short_plan, lear
     res = run.run(max_s=20.0)
     assert res.phase == "fault"
     assert res.fault_reason == "sensor_dropout"
-    assert abs(run.q[6]) < 5e-4
+    assert abs(run.q[6]) < ZERO_DEPTH_M
     phases = res.trace["phase"]
     assert "retracting" in phases and "inserting" in phases
     assert res.tip_to_focus_mm is None

@@ -36,6 +36,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from bench._serve import ServeProcess
+from ppsr_core.control.puncture import ZERO_DEPTH_M
 from ppsr_core.marker import MARKER_BALLS_M
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
@@ -334,7 +335,7 @@ def test_sigkill_during_learning_and_insertion_then_restart(tmp_path: Path) -> N
         assert (rec["before"], rec["after"]) == ("inserting", "fault")
         assert rec["details"]["run_id"] == inserting["run_id"]
         assert rec["details"]["needle_may_be_inserted"] is False
-        assert rec["details"]["controller_record"]["depth_m"] < 5e-4
+        assert rec["details"]["controller_record"]["depth_m"] < ZERO_DEPTH_M
         assert "needle retracted" in rec["details"]["controller_record"]["reason"]
         assert not any(
             e["action"] == "simulation.failed_on_restart"

@@ -63,3 +63,23 @@ def auth() -> dict[str, str]:
 @pytest.fixture
 def alice() -> dict[str, str]:
     return {"Authorization": f"Bearer {ALICE_TOKEN}"}
+
+
+# --- the supervision tests (test_session.py, test_controller.py) ------------------------------
+
+
+@pytest.fixture(scope="module")
+def short_plan():
+    """The short clinical plan of ``supervision_support`` (built once per module)."""
+    from supervision_support import short_plan_built
+
+    return short_plan_built()
+
+
+@pytest.fixture
+def store(tmp_path):
+    """An open store in a fresh data dir (modules with their own ``store`` override it)."""
+    from server.store import Store
+
+    with Store.open(tmp_path / "data") as s:
+        yield s

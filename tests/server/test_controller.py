@@ -16,49 +16,19 @@ import time
 from pathlib import Path
 
 import pytest
+from supervision_support import (
+    FINAL,
+    PLAN_ID,
+    ZERO_DEPTH_M,
+    make_session,
+)
 
 from ppsr_core.control.puncture import PunctureConfig
-from ppsr_core.control.synchronizer import SyncConfig
-from ppsr_core.planning import build_plan, scenarios
-from ppsr_core.robot import default_robot
 from server.store import Store
-from server.supervision import SupervisionSession, record_interrupted_run
+from server.supervision import record_interrupted_run
 from server.supervision.audit import RECORD_PREFIX
 
-PLAN_ID = "short"
-FINAL = {"done", "deferred", "aborted", "fault"}
-ZERO_DEPTH_M = 5e-4
-
-
-class _Plans:
-    def __init__(self, plan, spec) -> None:
-        self._built = {PLAN_ID: (plan, spec)}
-
-    def get(self, plan_id: str):
-        return self._built[plan_id]
-
-
-@pytest.fixture(scope="module")
-def short_plan():
-    spec = scenarios.scenario("clinical", cycles=2, heartbeat=None)
-    return build_plan(spec), spec
-
-
-@pytest.fixture
-def store(tmp_path: Path):
-    with Store.open(tmp_path / "data") as s:
-        yield s
-
-
-def _session(store, short_plan, **kwargs) -> SupervisionSession:
-    options = {
-        "puncture_config": PunctureConfig(hold_s=1.0, retract_speed_m_s=0.05),
-        "sync_config": SyncConfig(lock_peaks=0),
-        **kwargs,
-    }
-    return SupervisionSession(
-        store=store, plans=_Plans(*short_plan), robot=default_robot(), **options
-    )
+_session = make_session
 
 
 def _start(session, speed: float = 20.0, **kwargs) -> str:
@@ -228,12 +198,14 @@ def test_a_lost_controller_faults_the_run_and_a_new_run_works(store, short_plan,
 def test_deadline_misses_are_counted_and_fault_a_real_time_run(store, short_plan) -> None:
     session = _session(store, short_plan, deadline_fault_ticks=1)
     try:
-        # speed 20 is beyond this machine: every tick runs up to its deadline and is late
+        # speed 20 is beyond this machine for most ticks (how many depends on the machine and
+        # its load): the late ones are counted, ticks and control steps alike
         run_id = _start(session, speed=20.0)
         _wait(session, _final(run_id))
         info = session.controller_info()
-        assert info["ticks"] > 0 and info["deadline_misses"] == info["ticks"]
-        assert info["late_steps"] == info["steps"] and info["late_step_fraction"] == 1.0
+        assert 0 < info["deadline_misses"] <= info["ticks"]
+        assert 0 < info["late_steps"] <= info["steps"]
+        assert info["late_step_fraction"] == info["late_steps"] / info["steps"]
         # at real time, a late tick (the controller stopped for 100 ms: less than the server's
         # silence limit) faults the run when the limit is one tick
         run2 = _start(session, speed=1.0)

@@ -11,6 +11,7 @@ from fastapi.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
 from ppsr_core.control.gains import Gains
+from ppsr_core.control.puncture import ZERO_DEPTH_M
 
 API = "/api/v1"
 SUP = f"{API}/supervision"
@@ -311,7 +312,7 @@ def test_run_abort_mid_insertion_over_rest_and_stream(client: TestClient, auth, 
     assert all(b["seq"] >= a["seq"] for a, b in zip(run_frames, run_frames[1:], strict=False))
     retracting = [f for f in run_frames if f["workphase"] == "retracting"]
     assert retracting and retracting[0]["depth_m"] > 1e-3
-    assert run_frames[-1]["depth_m"] < 5e-4  # needle back at zero depth
+    assert run_frames[-1]["depth_m"] < ZERO_DEPTH_M  # needle back at zero depth
     # Stream rate while the puncture ran. The session publishes ~100 Hz; in-process, with the
     # simulation running flat out (speed 20) in the same interpreter on the shared 2-core
     # machine, 36-88 Hz arrived. The >= 30 Hz requirement is checked on the real server in
@@ -322,7 +323,7 @@ def test_run_abort_mid_insertion_over_rest_and_stream(client: TestClient, auth, 
     assert t_end - t_abort < 30.0
 
     state = client.get(SUP, headers=auth).json()
-    assert state["workphase"] == "aborted" and state["depth_m"] < 5e-4
+    assert state["workphase"] == "aborted" and state["depth_m"] < ZERO_DEPTH_M
     changes = [(e["before"], e["after"]) for e in _audit(client, auth, "supervision.workphase")]
     assert ("inserting", "retracting") in changes and ("retracting", "aborted") in changes
 
