@@ -36,6 +36,11 @@ from typing import Any
 HEARTBEAT_PERIOD_S = 0.05
 #: Default silence of the server after which the controller aborts the run [s].
 HEARTBEAT_TIMEOUT_S = 0.2
+#: The same while learning [s]: the needle is not in the patient then (learning computes the
+#: next iteration's feed-forward, flat out, with the carriage at its start), so a server
+#: stalled for a fraction of a second on a loaded machine need not end the run; gone for
+#: longer, or closed, it still does.
+LEARNING_HEARTBEAT_TIMEOUT_S = 1.0
 #: Default silence of the controller after which the server faults the run [s].
 CONTROLLER_TIMEOUT_S = 0.5
 #: How often an idle or learning controller says it is alive [s].

@@ -55,6 +55,7 @@ from server.supervision.channel import (
     ALIVE_PERIOD_S,
     HEARTBEAT_PERIOD_S,
     HEARTBEAT_TIMEOUT_S,
+    LEARNING_HEARTBEAT_TIMEOUT_S,
     EventReader,
     EventWriter,
     SharedFlags,
@@ -103,6 +104,8 @@ class ControllerConfig:
         sync_config: ``SyncConfig`` or None.
         sensor_factory: ``seed -> LaserSensor`` (picklable) or None.
         heartbeat_timeout_s: Server silence that aborts the run [s].
+        learning_heartbeat_timeout_s: The same while learning (never below
+            ``heartbeat_timeout_s``) [s].
         record_dir: Where dead-man records go (None: not written).
         deadline_fault_ticks: Late ticks in a row that fault a run at speed <= 1 (0: never).
         realtime: Ask for ``SCHED_FIFO`` during the puncture.
@@ -115,6 +118,7 @@ class ControllerConfig:
     sync_config: Any = None
     sensor_factory: Callable[[int], Any] | None = None
     heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S
+    learning_heartbeat_timeout_s: float = LEARNING_HEARTBEAT_TIMEOUT_S
     record_dir: str | None = None
     deadline_fault_ticks: int = DEADLINE_FAULT_TICKS
     realtime: bool = True
@@ -281,16 +285,17 @@ class _Controller:
         elif kind == "close":
             self.closing = True
 
-    def lost(self) -> str | None:
-        """Why the server counts as gone (pipe closed, heartbeat too old), else None."""
+    def lost(self, *, learning: bool = False) -> str | None:
+        """Why the server counts as gone (pipe closed, heartbeat too old), else None; while
+        ``learning`` the heartbeat may be ``learning_heartbeat_timeout_s`` old."""
         if self.server_gone or self.out.broken:
             return "server process gone"
         age = self.flags.heartbeat_age()
-        if age > self.config.heartbeat_timeout_s:
-            return (
-                f"server heartbeat lost ({1e3 * age:.0f} ms > "
-                f"{1e3 * self.config.heartbeat_timeout_s:.0f} ms)"
-            )
+        limit = self.config.heartbeat_timeout_s
+        if learning:
+            limit = max(limit, self.config.learning_heartbeat_timeout_s)
+        if age > limit:
+            return f"server heartbeat lost ({1e3 * age:.0f} ms > {1e3 * limit:.0f} ms)"
         return None
 
     def send(self, *message: Any, droppable: bool = False) -> None:
@@ -471,7 +476,7 @@ class _Controller:
             def is_set() -> bool:
                 self.check()
                 self.alive()
-                lost = self.lost()
+                lost = self.lost(learning=True)
                 if lost is not None:
                     why.append(lost)
                 return bool(why) or self.abort_actor is not None or self.closing
@@ -501,7 +506,7 @@ class _Controller:
         from ppsr_core.control.simulation import patient_physiology
 
         self.check()
-        lost = self.lost()
+        lost = self.lost(learning=True)
         if self.closing or self.abort_actor is not None or lost:
             self.end_stopped("learning", lost)
             return
@@ -540,7 +545,7 @@ class _Controller:
         # paced loop (a full one would delay an abort by tens of milliseconds).
         gc.collect()
         self.check()
-        lost = self.lost()
+        lost = self.lost(learning=True)
         if self.closing or self.abort_actor is not None or lost:
             self.end_stopped("learning", lost)
             return

@@ -122,6 +122,28 @@ def test_the_controller_keeps_its_pace_while_the_server_burns_the_gil(store, sho
         session.close()
 
 
+def test_while_learning_a_short_server_stall_is_ridden_out_a_long_one_is_not(
+    store, short_plan
+) -> None:
+    # heartbeat limits 0.2 s in the puncture, 1.0 s while learning (LEARNING_HEARTBEAT_TIMEOUT_S)
+    session = _session(store, short_plan)
+    try:
+        run_id = session.start(PLAN_ID, "operator", iterations=200, speed=20.0)["run_id"]
+        _wait(session, lambda s: s.run_id == run_id and s.iteration >= 1)
+        session._link.heartbeat_paused.set()
+        time.sleep(0.5)  # past the puncture's limit, within learning's
+        session._link.heartbeat_paused.clear()
+        _wait(session, lambda s: s.run_id == run_id and s.iteration >= 2)
+        assert session.state.workphase == "learning", session.state.reason
+        session._link.heartbeat_paused.set()  # now for good
+        final = _wait(session, _final(run_id), timeout=10.0)
+        assert final.workphase == "fault" and "heartbeat" in final.reason, final.reason
+        assert "1000 ms" in final.reason and final.depth_m < ZERO_DEPTH_M
+    finally:
+        session._link.heartbeat_paused.clear()
+        session.close()
+
+
 def test_heartbeat_loss_retracts_faults_and_is_audited(store, short_plan) -> None:
     session = _session(store, short_plan)
     try:
