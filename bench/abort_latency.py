@@ -84,13 +84,16 @@ class _Stream(threading.Thread):
         self.join(timeout=5)
 
 
-def run(n: int = MIN_ABORTS, speed: float = 20.0, viewer: bool = True) -> dict[str, Any]:
+def run(
+    n: int = MIN_ABORTS, speed: float = 20.0, viewer: bool = True, realtime: bool = True
+) -> dict[str, Any]:
     """Measure the abort latency over ``n`` start/abort cycles.
 
     Args:
         n: Aborts measured (>= 50 for a meaningful p99).
         speed: Puncture speed factor (20: flat out, the worst case).
         viewer: Run the server with the viewer and its dashboard (as ``ppsr serve`` does).
+        realtime: ``ppsr serve``'s default; False runs it with ``--no-realtime``.
 
     Returns:
         ``{"name", "aborts", "p50_ms", "p99_ms", "max_ms", "mean_ms", "ack_p50_ms",
@@ -107,7 +110,8 @@ def run(n: int = MIN_ABORTS, speed: float = 20.0, viewer: bool = True) -> dict[s
     client_nice = raise_client_priority()
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="ppsr-bench-abort-") as tmp:
-        server = ServeProcess(Path(tmp) / "data", _TOKEN, viewer=viewer)
+        extra = () if realtime else ("--no-realtime",)
+        server = ServeProcess(Path(tmp) / "data", _TOKEN, *extra, viewer=viewer)
         stream = None
         try:
             headers = {"Authorization": f"Bearer {_TOKEN}"}
@@ -180,6 +184,7 @@ def run(n: int = MIN_ABORTS, speed: float = 20.0, viewer: bool = True) -> dict[s
         "meets_target": p99 <= TARGET_P99_MS,
         "speed": speed,
         "viewer": viewer,
+        "realtime": realtime,
         "stages_ms": stage_summary(stages),
         "client_nice": client_nice,
         "wall_s": time.perf_counter() - t_start,
@@ -257,8 +262,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--aborts", type=int, default=MIN_ABORTS)
     parser.add_argument("--speed", type=float, default=20.0)
     parser.add_argument("--no-viewer", action="store_true")
+    parser.add_argument("--no-realtime", action="store_true", help="ppsr serve --no-realtime")
     args = parser.parse_args(argv)
-    print(json.dumps(run(args.aborts, args.speed, not args.no_viewer), indent=2))
+    report = run(args.aborts, args.speed, not args.no_viewer, realtime=not args.no_realtime)
+    print(json.dumps(report, indent=2))
     return 0
 
 

@@ -40,6 +40,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         f"{PLAN_WORKERS}, or PPSR_PLAN_WORKERS; 0: in the API process)",
     )
     parser.add_argument(
+        "--no-realtime",
+        action="store_true",
+        help="no SCHED_FIFO for the controller process during the puncture (niceness only)",
+    )
+    parser.add_argument(
         "--log-level",
         default="info",
         choices=["critical", "error", "warning", "info", "debug"],
@@ -100,7 +105,11 @@ SERVER_NICE = -5
 
 def _raise_priority() -> None:
     """Nice :data:`SERVER_NICE` for this process and every thread it starts from now on (the
-    event loop, the controller link's drain thread, the dashboard); where refused, it says so."""
+    event loop, the controller link's threads, the dashboard); where refused, it says so.
+
+    Not ``SCHED_FIFO``: tried for the event loop and the controller link's threads, an abort's
+    p99 grew from 12 to 37-274 ms (a real-time thread waiting for the GIL behind an ordinary
+    one that the real-time threads keep off the CPU, and the client starved)."""
     try:
         os.nice(SERVER_NICE - os.nice(0))
     except OSError as exc:
@@ -125,6 +134,8 @@ def run(args: argparse.Namespace) -> int:
         )
         if value is not None
     }
+    if args.no_realtime:
+        overrides["realtime"] = False
     if "plan_workers" not in overrides and "PPSR_PLAN_WORKERS" not in os.environ:
         overrides["plan_workers"] = PLAN_WORKERS
     try:

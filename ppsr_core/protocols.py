@@ -52,6 +52,10 @@ class RobotLike(Protocol):
         """(guide origin (3,), needle direction (3,)) at q [m]."""
         ...
 
+    def tip_position(self, q: Any, /) -> np.ndarray:
+        """Needle tip at q, shape (3,) [m]."""
+        ...
+
 
 class PhysiologyLike(Protocol):
     """The patient: where the skin marker M2 and the focus are, and the skin height."""

@@ -114,6 +114,9 @@ class Settings(BaseSettings):
     """Frame rate of the supervision stream [Hz]."""
     viewer: bool = True
     """Serve the Viser dashboard at ``/viewer/`` (``PPSR_VIEWER=0`` turns it off)."""
+    realtime: bool = True
+    """Ask the OS for ``SCHED_FIFO`` for the controller process during the puncture, where it
+    allows it (``PPSR_REALTIME=0`` / ``ppsr serve --no-realtime``: raised niceness only)."""
     plan_workers: int = Field(default=0, ge=0, le=16)
     """Background processes that build plans (:class:`~server.plans.PlanBuildPool`); 0: in the
     API process's request threads. ``ppsr serve`` uses 2 (``--plan-workers``)."""

@@ -214,7 +214,10 @@ def _open_supervision(app: FastAPI, store: Store) -> None:
     if plans is None:
         plans = app.state.plans = PlanProvider(store)
     robot = default_robot()
-    app.state.session = SupervisionSession(store=store, plans=plans, robot=robot)
+    settings: Settings = app.state.settings
+    app.state.session = SupervisionSession(
+        store=store, plans=plans, robot=robot, realtime=settings.realtime
+    )
     runtime = app.state.viewer
     if runtime is None:
         return

@@ -25,9 +25,13 @@ import numpy as np
 
 from ppsr_core import validation
 from ppsr_core.control.gains import Gains
+from ppsr_core.control.plant import PlantConfig
+from ppsr_core.control.puncture import PunctureConfig
 from ppsr_core.control.stability import check_stable
+from ppsr_core.control.synchronizer import SyncConfig
 from ppsr_core.errors import InvalidInputError, PPSRError, WorkphaseConflictError
-from server.store import NotFoundError
+from ppsr_core.protocols import RobotLike
+from server.store import NotFoundError, Store
 from server.supervision.audit import AuditWriter, record_interrupted_run, remove_record
 from server.supervision.channel import CONTROLLER_TIMEOUT_S, HEARTBEAT_TIMEOUT_S
 from server.supervision.controller import (
@@ -150,14 +154,14 @@ class SupervisionSession:
     def __init__(
         self,
         *,
-        store: Any,
+        store: Store,
         plans: PlanProviderLike,
-        robot: Any,
+        robot: RobotLike,
         audit_actor_default: str = "system",
         publish_hz: float = 100.0,
-        plant: Any = None,
-        puncture_config: Any = None,
-        sync_config: Any = None,
+        plant: PlantConfig | None = None,
+        puncture_config: PunctureConfig | None = None,
+        sync_config: SyncConfig | None = None,
         sensor_factory: Callable[[int], Any] | None = None,
         ack_timeout_s: float = 2.0,
         join_timeout_s: float = 5.0,
@@ -194,8 +198,8 @@ class SupervisionSession:
         self._closed = False
         #: The ``supervision.recovered`` entry written at start-up for a run a crash
         #: interrupted (:func:`record_interrupted_run`), else None.
-        if record_dir is None and getattr(store, "path", None) is not None:
-            record_dir = Path(store.path).parent / "controller"
+        if record_dir is None and store.path is not None:
+            record_dir = store.path.parent / "controller"
         self._record_dir = None if record_dir is None else Path(record_dir)
         self.recovered = record_interrupted_run(
             store, actor=self._system, record_dir=self._record_dir
@@ -225,11 +229,8 @@ class SupervisionSession:
         self._info = ControllerInfo()
         self._link: ControllerLink | None = None
 
-        q0 = np.asarray(getattr(robot, "q_home", np.zeros(7)), dtype=float)
-        try:
-            tip0 = robot.tip_position(q0)
-        except Exception:  # a robot without FK still gets a session
-            tip0 = np.zeros(3)
+        q0 = np.asarray(robot.q_home, dtype=float)
+        tip0 = robot.tip_position(q0)
         self._state = SessionState.initial(q0, tip0, self._gains)
         if self.recovered is not None:
             d = self.recovered.details
