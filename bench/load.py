@@ -80,6 +80,7 @@ class _Tally:
     streams: list[list[tuple]] = field(default_factory=list)
     stream_errors: list[str] = field(default_factory=list)
     runs: list[str] = field(default_factory=list)  # final workphase of each supervised run
+    fault_reasons: list[str] = field(default_factory=list)  # why the faulted ones did
     abort_ms: list[float] = field(default_factory=list)  # abort request -> retracting frame
 
 
@@ -220,6 +221,7 @@ async def _operator(
             return
         if frames[i][3] in _FINAL:  # ended before the needle was out (a fault?)
             tally.runs.append(frames[i][3])
+            await fault_reason(client, frames[i][3])
             return
         t0 = time.perf_counter()
         r = await client.post("/api/v1/supervision/abort")
@@ -233,6 +235,16 @@ async def _operator(
             tally.abort_ms.append(1e3 * (frames[j][0] - t0))
         k = await first(lambda f: f[4] == rid and f[3] in _FINAL, i, until)
         tally.runs.append(frames[k][3] if k is not None else "no_end")
+        await fault_reason(client, tally.runs[-1])
+
+    async def fault_reason(client: Any, final: str) -> None:
+        """Why a run ended in fault, as the session says it (the stream frames do not carry
+        the reason): the next start replaces it, so it is read at once."""
+        if final != "fault":
+            return
+        r = await client.get("/api/v1/supervision")
+        reason = r.json().get("reason") if r.status_code == 200 else f"HTTP {r.status_code}"
+        tally.fault_reasons.append(str(reason)[:200])
 
     headers = {"Authorization": f"Bearer {_TOKEN}"}
     async with httpx.AsyncClient(base_url=base, headers=headers, timeout=30.0) as client:
@@ -355,7 +367,7 @@ def run(
         "plans_created", "streams" [{frames, frames_per_s, min_1s_frames, max_gap_ms,
         seq_nondecreasing, delivery_delay_ms {p50, p99}, puncture_publish_hz,
         puncture_pace}], "stream_errors", "supervised_runs" {final workphase: count},
-        "abort_to_retracting_ms" [...], "server_errors", "server_cpu_per_s",
+        "fault_reasons", "abort_to_retracting_ms" [...], "server_errors", "server_cpu_per_s",
         "client_cpu_per_s", "machine_busy_cores", "machine_cores", "viewer", "hogs",
         "controller" {priority, realtime, ticks, steps, deadline_misses, late_steps,
         late_step_fraction} (over the load phase), "wall_s"}``. A tick (``1 / publish_hz`` of
@@ -436,6 +448,7 @@ def run(
         "think_s": think_s,
         "plan_fraction": plan_fraction,
         "plan_workers": plan_workers,
+        "fault_reasons": tally.fault_reasons,
         "requests": len(tally.requests),
         "requests_per_s": len(tally.requests) / (end - start),
         "errors": len(tally.errors),

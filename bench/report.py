@@ -113,9 +113,20 @@ def rows(d: dict[str, Any]) -> list[tuple[str, str, str]]:
             ),
             ("saturated: puncture pace (simulated s per wall s)", _pace(sat), ">= 0.98"),
             ("saturated: 1 kHz control steps in late ticks", _late(sat), ""),
+            ("load / saturated: supervised runs, and why any faulted", _runs(ld, sat), ""),
             ("controller process priority", _priority(ld), ""),
         ]
     return out
+
+
+def _runs(*parts: dict[str, Any]) -> str:
+    out = []
+    for d in parts:
+        runs = d.get("supervised_runs") or {}
+        text = ", ".join(f"{n} {k}" for k, n in sorted(runs.items())) or "n/a"
+        reasons = sorted(set(d.get("fault_reasons") or []))
+        out.append(text + (f" ({'; '.join(reasons)})" if reasons else ""))
+    return " / ".join(out)
 
 
 def breathing_rows(d: dict[str, Any]) -> list[tuple[str, str, str, str]]:
@@ -138,6 +149,13 @@ def markdown(d: dict[str, Any]) -> str:
         "| --- | --- | --- | --- |",
     ]
     lines += [f"| {a} | {b} | {c} | {t} |" for a, b, c, t in breathing_rows(d)]
+    from bench.run import SECTIONS, section_rows
+
+    for key, (_, title) in SECTIONS.items():
+        if key not in d:
+            continue
+        lines += ["", f"{title}:", "", "| figure | measured | target |", "| --- | --- | --- |"]
+        lines += [f"| {a} | {b} | {c} |" for a, b, c in section_rows(key, d[key])]
     return "\n".join(lines)
 
 

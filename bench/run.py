@@ -76,6 +76,36 @@ def _breathing(seeds: int, traces: int, workers: int, iterations: int) -> dict[s
         return {"error": f"{type(exc).__name__}: {exc}"}
 
 
+#: The benchmarks of issues 11-14, each a module with ``run(quick) -> dict`` and
+#: ``rows(result) -> [(figure, measured, target)]``: key in latest.json -> (module, title).
+SECTIONS: dict[str, tuple[str, str]] = {}
+
+
+def _sections(quick: bool) -> dict[str, Any]:
+    """Run every module of :data:`SECTIONS`; one that fails is reported with its error."""
+    import importlib
+
+    out: dict[str, Any] = {}
+    for key, (module_name, title) in SECTIONS.items():
+        print(f"{title} ...", file=sys.stderr)
+        t = time.perf_counter()
+        try:
+            out[key] = importlib.import_module(module_name).run(quick=quick)
+        except Exception as exc:  # reported in the table and the JSON
+            out[key] = {"error": f"{type(exc).__name__}: {exc}"}
+        out[key]["bench_wall_s"] = time.perf_counter() - t
+    return out
+
+
+def section_rows(key: str, result: dict[str, Any]) -> list[tuple[str, str, str]]:
+    """The rows of one :data:`SECTIONS` result (its error as a row when it failed)."""
+    import importlib
+
+    if "error" in result:
+        return [(f"{SECTIONS[key][1]}: not measured", result["error"][:200], "")]
+    return list(importlib.import_module(SECTIONS[key][0]).rows(result))
+
+
 def _server(quick: bool) -> dict[str, Any]:
     """Run the server-side benchmarks; one that fails is reported with its error, not hidden."""
     import importlib
@@ -255,6 +285,15 @@ def _table(out: dict[str, Any]) -> None:
     for r in breathing_rows(b):
         t9.add_row(*r)
     c.print(t9)
+    for key, (_, title) in SECTIONS.items():
+        if key not in out:
+            continue
+        tk = Table(title=title)
+        for col in ("figure", "measured", "target"):
+            tk.add_column(col)
+        for r in section_rows(key, out[key]):
+            tk.add_row(*r)
+        c.print(tk)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -297,6 +336,7 @@ def main(argv: list[str] | None = None) -> int:
     out["ik"] = ik_latency.run()
     if not args.no_server:
         out["server"] = _server(args.quick)
+    out.update(_sections(args.quick))
     out["wall_s"] = time.perf_counter() - t0
     path = Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)

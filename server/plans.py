@@ -220,9 +220,11 @@ def build_from_source(source: Mapping[str, Any]) -> tuple[Plan, PlanSpec]:
 
 # --- building off the API process --------------------------------------------------------------
 
-#: Niceness of the plan-building processes: ordinary work (a user waits for the plan), below
-#: the API process (``ppsr serve`` runs it at nice -5) and the controller process.
-BUILD_NICE = 0
+#: Niceness of the plan-building processes: background work, below the API process (``ppsr
+#: serve`` runs it at nice -5) and the controller process. At nice 0, beside two CPU-bound
+#: processes and four clients building plans, the server's heartbeat thread was starved past
+#: the controller's 200 ms dead-man in 9 of 15 supervised runs (1 in 10 at nice 10).
+BUILD_NICE = 10
 
 
 def _build_worker_init(parent_pid: int) -> None:

@@ -835,6 +835,9 @@ class ControllerPublic(ResponseModel):
     worst_late_ms: float
     dropped_frames: int
     """State frames the controller dropped because the server did not drain its pipe."""
+    heartbeat_worst_gap_ms: float = 0.0
+    """Longest interval between two of the server's heartbeats to this controller (written
+    every 50 ms; the controller's dead-man trips past 200 ms in the puncture) [ms]."""
     last_fault: str | None
     """Why the controller last ended a run in fault or was lost, else None."""
     last_abort: dict[str, float] | None = None

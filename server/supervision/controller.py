@@ -810,6 +810,7 @@ class ControllerInfo:
     stats: dict[str, Any] = field(default_factory=dict)
     last_fault: str | None = None
     last_abort: dict[str, float] | None = None
+    heartbeat_worst_gap_ms: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         p = self.priority
@@ -830,6 +831,7 @@ class ControllerInfo:
             "late_step_fraction": float(self.stats.get("late_step_fraction", 0.0)),
             "worst_late_ms": float(self.stats.get("worst_late_ms", 0.0)),
             "dropped_frames": int(self.stats.get("dropped_frames", 0)),
+            "heartbeat_worst_gap_ms": float(self.heartbeat_worst_gap_ms),
             "last_fault": self.last_fault,
             "last_abort": None if self.last_abort is None else dict(self.last_abort),
         }
@@ -864,6 +866,8 @@ class ControllerLink:
         ctx = mp.get_context("forkserver")
         ctx.set_forkserver_preload(list(PRELOAD))
         self._on_event, self._on_lost, self._busy = on_event, on_lost, busy
+        self._worst_beat_gap_s = 0.0
+        self._last_beat = time.monotonic()
         self.flags = SharedFlags(ctx.RawArray("d", SharedFlags.SLOTS))
         self.flags.beat()
         cmd_r, self._cmd = ctx.Pipe(duplex=False)
@@ -918,10 +922,19 @@ class ControllerLink:
             self.flags.bump()
             return True
 
+    @property
+    def worst_beat_gap_s(self) -> float:
+        """Longest interval between two heartbeats so far, the one running now included [s]:
+        how close a stalled server came to the controller's dead-man."""
+        return max(self._worst_beat_gap_s, time.monotonic() - self._last_beat)
+
     def _heartbeat(self) -> None:
         while not self._halt.wait(HEARTBEAT_PERIOD_S):
             if not self.heartbeat_paused.is_set():
                 self.flags.beat()
+                now = time.monotonic()
+                self._worst_beat_gap_s = max(self._worst_beat_gap_s, now - self._last_beat)
+                self._last_beat = now
 
     def _drain_loop(self) -> None:
         reader = self._reader

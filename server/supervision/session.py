@@ -792,6 +792,8 @@ class SupervisionSession:
         info = self._info
         link = self._link
         info.alive = link is not None and link.alive
+        if link is not None:
+            info.heartbeat_worst_gap_ms = 1e3 * link.worst_beat_gap_s
         return info.to_dict()
 
     def _spawn(self) -> ControllerLink:

@@ -135,6 +135,8 @@ def test_while_learning_a_short_server_stall_is_ridden_out_a_long_one_is_not(
         session._link.heartbeat_paused.clear()
         _wait(session, lambda s: s.run_id == run_id and s.iteration >= 2)
         assert session.state.workphase == "learning", session.state.reason
+        # the stall is on record: the longest gap between two beats the server wrote
+        assert session.controller_info()["heartbeat_worst_gap_ms"] >= 450.0
         session._link.heartbeat_paused.set()  # now for good
         final = _wait(session, _final(run_id), timeout=10.0)
         assert final.workphase == "fault" and "heartbeat" in final.reason, final.reason
