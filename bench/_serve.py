@@ -98,6 +98,8 @@ class ServeProcess:
             cwd=REPO,
         )
         self.url = self.viewer_line = ""
+        #: Port of the OpenIGTLink bridge when started with ``--igtl-port``, else None.
+        self.igtl_port: int | None = None
         deadline = time.monotonic() + start_timeout_s
         try:
             self._read_banner(deadline)
@@ -118,6 +120,8 @@ class ServeProcess:
                 self.url = m.group(1)
             if m := re.search(r"access token \(operator\): (\S+)", line):
                 self.token = m.group(1)
+            if m := re.search(r"OpenIGTLink \(3D Slicer\) on 127\.0\.0\.1:(\d+)", line):
+                self.igtl_port = int(m.group(1))
             if "viewer" in line:
                 self.viewer_line = line.strip()
 

@@ -30,6 +30,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"preload the built-in demo scenario ({DEMO_SCENARIO!r})",
     )
     parser.add_argument(
+        "--igtl-port",
+        type=int,
+        default=None,
+        help="start the OpenIGTLink bridge for 3D Slicer on this port (18944 is Slicer's "
+        "default; 0: any; off unless given)",
+    )
+    parser.add_argument(
+        "--igtl-host", default=None, help="bind address of the OpenIGTLink bridge (127.0.0.1)"
+    )
+    parser.add_argument(
+        "--igtl-allow-remote",
+        action="store_true",
+        help="allow a non-loopback --igtl-host (OpenIGTLink has no authentication)",
+    )
+    parser.add_argument(
         "--log-level",
         default="info",
         choices=["critical", "error", "warning", "info", "debug"],
@@ -101,13 +116,20 @@ def run(args: argparse.Namespace) -> int:
     import uvicorn
     from pydantic import ValidationError
 
-    from server.config import Settings
+    from server.config import Settings, is_loopback_host
     from server.main import create_app
     from server.store import Store, StoreError
 
     overrides = {
         key: value
-        for key, value in (("host", args.host), ("port", args.port), ("data_dir", args.data_dir))
+        for key, value in (
+            ("host", args.host),
+            ("port", args.port),
+            ("data_dir", args.data_dir),
+            ("igtl_port", getattr(args, "igtl_port", None)),
+            ("igtl_host", getattr(args, "igtl_host", None)),
+            ("igtl_allow_remote", getattr(args, "igtl_allow_remote", False) or None),
+        )
         if value is not None
     }
     try:
@@ -115,10 +137,19 @@ def run(args: argparse.Namespace) -> int:
     except ValidationError as exc:
         raise CLIError(_settings_error(exc)) from None
     sock = bind_socket(settings.host, settings.port)
+    igtl_sock = None
+    if settings.igtl_port is not None:
+        try:
+            igtl_sock = bind_socket(settings.igtl_host, settings.igtl_port)
+        except CLIError:
+            sock.close()
+            raise
     try:
         store = Store.open(settings.data_dir)
     except StoreError as exc:
         sock.close()
+        if igtl_sock is not None:
+            igtl_sock.close()
         raise CLIError(str(exc)) from None
     port = sock.getsockname()[1]
     app = create_app(
@@ -126,6 +157,7 @@ def run(args: argparse.Namespace) -> int:
         store=store,
         demo_scenario=DEMO_SCENARIO if args.demo else None,
         freeze_heap=True,
+        igtl_socket=igtl_sock,
     )
 
     url = f"http://{_url_host(settings.host)}:{port}"
@@ -138,6 +170,15 @@ def run(args: argparse.Namespace) -> int:
     else:
         names = ", ".join(settings.named_tokens())
         print(f"ppsr serve: access tokens from PPSR_TOKEN/PPSR_TOKENS ({names})", file=out)
+    if igtl_sock is not None:
+        igtl_port = igtl_sock.getsockname()[1]
+        print(f"ppsr serve: OpenIGTLink (3D Slicer) on {settings.igtl_host}:{igtl_port}", file=out)
+        if not is_loopback_host(settings.igtl_host):
+            print(
+                f"ppsr serve: WARNING: the OpenIGTLink bridge on {settings.igtl_host}:{igtl_port} "
+                "has no authentication: anyone who reaches it can start and abort runs",
+                file=sys.stderr,
+            )
     if not settings.viewer:
         print("ppsr serve: viewer off (PPSR_VIEWER=0)", file=out)
     elif settings.token_generated:

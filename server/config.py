@@ -7,7 +7,9 @@ Safety rules enforced at construction (a :class:`pydantic.ValidationError` other
 
 - ``environment="production"`` refuses a missing ``PPSR_TOKEN``;
 - a non-loopback ``host`` refuses a missing ``PPSR_TOKEN`` in every environment (a generated
-  token printed on a console is fine for a local session, not for a listening network socket).
+  token printed on a console is fine for a local session, not for a listening network socket);
+- a non-loopback ``igtl_host`` (the OpenIGTLink bridge, no authentication) needs
+  ``igtl_allow_remote``.
 
 Without ``PPSR_TOKEN`` a token is generated (``secrets.token_urlsafe(32)``);
 :attr:`Settings.token_generated` then says so, and the CLI prints it once.
@@ -114,6 +116,13 @@ class Settings(BaseSettings):
     """Frame rate of the supervision stream [Hz]."""
     viewer: bool = True
     """Serve the Viser dashboard at ``/viewer/`` (``PPSR_VIEWER=0`` turns it off)."""
+    igtl_port: int | None = Field(default=None, ge=0, le=65535)
+    """OpenIGTLink port of the 3D Slicer bridge (``server/igtl/``); None: no bridge, 0: any."""
+    igtl_host: str = "127.0.0.1"
+    """Bind address of the OpenIGTLink bridge; anything but loopback needs ``igtl_allow_remote``
+    (OpenIGTLink has no authentication)."""
+    igtl_allow_remote: bool = False
+    """Allow a non-loopback ``igtl_host``."""
 
     _token_generated: bool = PrivateAttr(default=False)
 
@@ -164,6 +173,11 @@ class Settings(BaseSettings):
         for name, secret in self.tokens.items():
             if secret.get_secret_value() == main:
                 raise ValueError(f"token {name!r} has the same secret as PPSR_TOKEN")
+        if not self.igtl_allow_remote and not is_loopback_host(self.igtl_host):
+            raise ValueError(
+                f"the OpenIGTLink bridge has no authentication: binding it to {self.igtl_host!r} "
+                "needs --igtl-allow-remote (PPSR_IGTL_ALLOW_REMOTE=1)"
+            )
         if "*" in self.cors_origins and len(self.cors_origins) > 1:
             raise ValueError("CORS origin '*' cannot be combined with other origins")
         return self

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import socket
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
@@ -67,6 +68,7 @@ def create_app(
     store: Store | None = None,
     demo_scenario: str | None = None,
     freeze_heap: bool = False,
+    igtl_socket: socket.socket | None = None,
 ) -> FastAPI:
     """Build the application.
 
@@ -81,6 +83,8 @@ def create_app(
             started server's heap (numpy, scipy, pinocchio, viser, FastAPI: ~150k objects)
             stops every thread for ~100 ms, an abort on its way to the stream included;
             frozen, a full collection only walks what was allocated since.
+        igtl_socket: The listening socket of the OpenIGTLink bridge (the CLI binds it); None:
+            with ``settings.igtl_port`` set the lifespan binds one itself, else no bridge.
 
     Returns:
         The app. Run it with its lifespan (uvicorn does; ``with TestClient(app)`` in tests).
@@ -110,6 +114,7 @@ def create_app(
             },
         )
         _open_supervision(app, opened)
+        _open_igtl(app, igtl_socket)
         if freeze_heap:
             gc.collect()
             gc.freeze()
@@ -138,6 +143,7 @@ def create_app(
     app.state.started_at = None
     app.state.plans = None
     app.state.simulations = None
+    app.state.igtl = None
     install_exception_handlers(app)
 
     api = APIRouter(prefix=API_PREFIX)
@@ -220,8 +226,34 @@ def _open_supervision(app: FastAPI, store: Store) -> None:
         logger.exception("the viewer could not start; the API runs without it")
 
 
+def _open_igtl(app: FastAPI, sock: socket.socket | None) -> None:
+    """Start the OpenIGTLink bridge (``server/igtl/``) on ``sock``, or on
+    ``settings.igtl_host:igtl_port`` when only the port is set; nothing when neither is."""
+    settings = app.state.settings
+    if sock is None and settings.igtl_port is None:
+        return
+    from ppsr_core.robot import default_robot
+    from server.igtl import IGTLBridge
+    from server.igtl.server import listen
+
+    if sock is None:
+        sock = listen(settings.igtl_host, settings.igtl_port)
+    bridge = IGTLBridge(
+        app.state.session, app.state.plans, default_robot(), sock, stream_hz=settings.stream_hz
+    )
+    bridge.start()
+    app.state.igtl = bridge
+
+
 def _close_supervision(app: FastAPI) -> None:
-    """Stop the dashboard, the viewer and the session (each bounded), never raising."""
+    """Stop the OpenIGTLink bridge, the dashboard, the viewer and the session (each bounded),
+    never raising."""
+    bridge, app.state.igtl = app.state.igtl, None
+    if bridge is not None:
+        try:
+            bridge.close()
+        except Exception:
+            logger.exception("closing the OpenIGTLink bridge failed")
     dashboard, app.state.dashboard = app.state.dashboard, None
     if dashboard is not None:
         try:

@@ -1,0 +1,317 @@
+"""The OpenIGTLink TCP server: one reader and one writer thread per client, bounded queues.
+
+pyigtl's ``OpenIGTLinkServer`` is a single-client ``socketserver.TCPServer`` with one shared
+send queue, installs its own SIGTERM/SIGINT handlers, reads a body of any size the header
+claims and never checks the CRC; so the sockets are handled here and pyigtl only packs and
+unpacks (:mod:`server.igtl.protocol`).
+
+* Every client gets a reader thread (it reads one message at a time, bounded by
+  :data:`~server.igtl.protocol.MAX_BODY_BYTES`, CRC checked, and hands it to the handler on
+  that same thread, so a slow command only delays its own client) and a writer thread (it
+  drains the client's two queues: answers first, then the stream; a client that does not read
+  loses the oldest stream messages, never the server's time).
+* A client that sends garbage, an unknown type, a wrong CRC, an oversized body, stalls
+  mid-message for :data:`BODY_TIMEOUT_S` or disconnects mid-message is logged and dropped
+  (told why in a STATUS message first, when it still listens); the other clients go on.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import socket
+import threading
+from collections import deque
+from collections.abc import Callable
+
+from pyigtl.messages import MessageBase  # type: ignore[import-untyped]
+
+from server.igtl.protocol import (
+    HEADER_SIZE,
+    MAX_BODY_BYTES,
+    ProtocolError,
+    StatusMessage,
+    decode,
+    parse_header,
+)
+
+logger = logging.getLogger("ppsr.igtl")
+
+#: How long the rest of a message may take once its first byte arrived [s].
+BODY_TIMEOUT_S = 5.0
+#: How long one send may block on a client that does not read before it is dropped [s].
+SEND_TIMEOUT_S = 5.0
+#: Stream messages kept for a slow client before the oldest are dropped.
+STREAM_BACKLOG = 512
+#: Answers kept for a client (commands, plans, errors).
+REPLY_BACKLOG = 64
+#: Clients served at once; more are refused (closed at once).
+MAX_CLIENTS = 16
+
+
+class Connection:
+    """One connected client.
+
+    Attributes:
+        peer: ``(host, port)`` of the client.
+        actor: The audit actor of its commands, ``igtl:<host>:<port>``.
+        dropped: Stream messages dropped because the client read too slowly.
+    """
+
+    def __init__(
+        self,
+        sock: socket.socket,
+        peer: tuple[str, int],
+        handler: Callable[[Connection, MessageBase], None],
+        on_close: Callable[[Connection], None],
+        *,
+        max_body_bytes: int = MAX_BODY_BYTES,
+    ) -> None:
+        self._sock = sock
+        self.peer = (str(peer[0]), int(peer[1]))
+        self.actor = f"igtl:{self.peer[0]}:{self.peer[1]}"
+        self._handler = handler
+        self._on_close = on_close
+        self._max_body = int(max_body_bytes)
+        self._cond = threading.Condition(threading.Lock())
+        self._stream: deque[bytes] = deque(maxlen=STREAM_BACKLOG)
+        self._replies: deque[bytes] = deque(maxlen=REPLY_BACKLOG)
+        self._closed = False
+        self.dropped = 0
+        self._reader = threading.Thread(
+            target=self._read_loop, name=f"{self.actor} rx", daemon=True
+        )
+        self._writer = threading.Thread(
+            target=self._write_loop, name=f"{self.actor} tx", daemon=True
+        )
+
+    def start(self) -> None:
+        """Start its reader and writer threads."""
+        self._writer.start()
+        self._reader.start()
+
+    @property
+    def closed(self) -> bool:
+        """True once the connection is closed."""
+        return self._closed
+
+    def send(self, data: bytes, *, reply: bool = False) -> None:
+        """Queue packed messages (``reply``: an answer, sent before stream messages)."""
+        with self._cond:
+            if self._closed:
+                return
+            queue = self._replies if reply else self._stream
+            if len(queue) == queue.maxlen and not reply:
+                self.dropped += 1
+            queue.append(data)
+            self._cond.notify()
+
+    def send_message(self, message: MessageBase, *, reply: bool = False) -> None:
+        """Pack and queue one message."""
+        self.send(message.pack(), reply=reply)
+
+    def close(self, why: str = "closed") -> None:
+        """Close the socket (idempotent); both threads end."""
+        with self._cond:
+            if self._closed:
+                return
+            self._closed = True
+            self._cond.notify_all()
+        logger.info("OpenIGTLink client %s dropped: %s", self.actor, why)
+        with contextlib.suppress(OSError):
+            self._sock.shutdown(socket.SHUT_RDWR)
+        with contextlib.suppress(OSError):
+            self._sock.close()
+        self._on_close(self)
+
+    def join(self, timeout: float) -> None:
+        """Wait for both threads (after :meth:`close`)."""
+        for t in (self._reader, self._writer):
+            if t.is_alive() and t is not threading.current_thread():
+                t.join(timeout)
+
+    # --- reading ------------------------------------------------------------------------------
+
+    def _recv_exact(self, n: int, *, first: bool) -> bytes | None:
+        """``n`` bytes; None when the client closed before the first byte of a message."""
+        buf = bytearray()
+        while len(buf) < n:
+            # between messages a client may stay silent for ever; inside one, not for long
+            self._sock.settimeout(None if (first and not buf) else BODY_TIMEOUT_S)
+            try:
+                chunk = self._sock.recv(min(n - len(buf), 65536))
+            except TimeoutError:
+                raise ProtocolError(
+                    f"stalled {BODY_TIMEOUT_S:g} s in the middle of a message", kind="truncated"
+                ) from None
+            if not chunk:
+                if first and not buf:
+                    return None
+                raise ProtocolError("disconnected in the middle of a message", kind="truncated")
+            buf += chunk
+        return bytes(buf)
+
+    def _read_loop(self) -> None:
+        why = "disconnected"
+        try:
+            while not self._closed:
+                raw = self._recv_exact(HEADER_SIZE, first=True)
+                if raw is None:
+                    break
+                header = parse_header(raw, max_body_bytes=self._max_body)
+                body = self._recv_exact(header.body_size, first=False) if header.body_size else b""
+                message = decode(header, body or b"")
+                if message is None:
+                    logger.debug("%s: %s ignored", self.actor, header.message_type)
+                    continue
+                try:
+                    self._handler(self, message)
+                except Exception:  # a handler bug must not kill the server
+                    logger.exception("%s: handling %s failed", self.actor, header.message_type)
+        except ProtocolError as exc:
+            why = f"{exc.kind}: {exc}"
+            logger.warning("OpenIGTLink client %s sent bad data (%s)", self.actor, why)
+            self._tell(exc)
+        except OSError as exc:
+            why = f"socket error: {exc}"
+        self.close(why)
+
+    def _tell(self, exc: ProtocolError) -> None:
+        """Best effort: a STATUS saying why, sent straight away (the client may be gone)."""
+        status = StatusMessage(
+            code=exc.status_code,
+            error_name=exc.kind[:20],
+            status_message=str(exc),
+            device_name="ProtocolError",
+        )
+        with contextlib.suppress(OSError):
+            self._sock.settimeout(0.5)
+            self._sock.sendall(status.pack())
+
+    # --- writing ------------------------------------------------------------------------------
+
+    def _write_loop(self) -> None:
+        while True:
+            with self._cond:
+                while not (self._replies or self._stream or self._closed):
+                    self._cond.wait()
+                if self._closed:
+                    return
+                data = self._replies.popleft() if self._replies else self._stream.popleft()
+            try:
+                self._sock.settimeout(SEND_TIMEOUT_S)
+                self._sock.sendall(data)
+            except OSError as exc:
+                self.close(f"send failed: {exc}")
+                return
+
+
+class IGTLServer:
+    """Accepts clients on a listening socket and keeps their :class:`Connection` objects.
+
+    Args:
+        sock: A bound, listening TCP socket (owned from now on: closed by :meth:`close`).
+        handler: ``(connection, message)`` for every decoded message, on the client's reader
+            thread.
+        on_connect: Called with each new connection before its threads start (queue its
+            first messages there).
+        max_body_bytes: Largest body accepted from a client.
+    """
+
+    def __init__(
+        self,
+        sock: socket.socket,
+        handler: Callable[[Connection, MessageBase], None],
+        on_connect: Callable[[Connection], None] | None = None,
+        *,
+        max_body_bytes: int = MAX_BODY_BYTES,
+    ) -> None:
+        self._sock = sock
+        self._handler = handler
+        self._on_connect = on_connect
+        self._max_body = int(max_body_bytes)
+        self._lock = threading.Lock()
+        self._connections: tuple[Connection, ...] = ()
+        self._closed = False
+        self._thread = threading.Thread(target=self._accept_loop, name="igtl accept", daemon=True)
+        self.address: tuple[str, int] = sock.getsockname()[:2]
+
+    def start(self) -> None:
+        """Start accepting clients."""
+        self._thread.start()
+
+    @property
+    def connections(self) -> tuple[Connection, ...]:
+        """The open connections (a snapshot)."""
+        return self._connections
+
+    def broadcast(self, data: bytes) -> None:
+        """Queue packed stream messages for every client."""
+        for conn in self._connections:
+            conn.send(data)
+
+    def _forget(self, conn: Connection) -> None:
+        with self._lock:
+            self._connections = tuple(c for c in self._connections if c is not conn)
+
+    def _accept_loop(self) -> None:
+        while not self._closed:
+            try:
+                client, peer = self._sock.accept()
+            except OSError:
+                if self._closed:
+                    return
+                continue
+            client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            with self._lock:
+                full = len(self._connections) >= MAX_CLIENTS
+            if full or self._closed:
+                logger.warning("OpenIGTLink client %s refused: %d clients", peer, MAX_CLIENTS)
+                client.close()
+                continue
+            conn = Connection(
+                client, peer, self._handler, self._forget, max_body_bytes=self._max_body
+            )
+            with self._lock:
+                self._connections = (*self._connections, conn)
+            logger.info("OpenIGTLink client %s connected", conn.actor)
+            if self._on_connect is not None:
+                try:
+                    self._on_connect(conn)
+                except Exception:
+                    logger.exception("OpenIGTLink on_connect failed for %s", conn.actor)
+            conn.start()
+
+    def close(self, timeout: float = 2.0) -> None:
+        """Stop accepting, drop every client and wait (bounded) for the threads."""
+        self._closed = True
+        with contextlib.suppress(OSError):
+            self._sock.shutdown(socket.SHUT_RDWR)
+        with contextlib.suppress(OSError):
+            self._sock.close()
+        conns = self._connections
+        for conn in conns:
+            conn.close("server shutting down")
+        for conn in conns:
+            conn.join(timeout)
+        if self._thread.is_alive():
+            self._thread.join(timeout)
+
+
+def listen(host: str, port: int) -> socket.socket:
+    """A listening TCP socket on ``host:port`` (0: any free port).
+
+    Raises:
+        OSError: The address cannot be bound (in use, not local, ...).
+    """
+    infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    family, socktype, proto, _, address = infos[0]
+    sock = socket.socket(family, socktype, proto)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(address)
+        sock.listen(MAX_CLIENTS)
+    except OSError:
+        sock.close()
+        raise
+    return sock

@@ -1,0 +1,407 @@
+"""The OpenIGTLink bridge against a real ``ppsr serve --igtl-port 0`` (loopback, free ports).
+
+A pyigtl-based client plays 3D Slicer: it reads every message the bridge streams, sends a
+``Target`` (RAS, mm) and gets the plan, starts a run with a v3 COMMAND and aborts it with a
+STRING ``CMD_<id>``, checks the values against the REST state and the audit, and sends each
+kind of bad message while a second client (pyigtl's own ``OpenIGTLinkClient``) stays served.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+import struct
+import subprocess
+import threading
+import time
+import xml.etree.ElementTree as ET
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pyigtl
+import pytest
+from pyigtl.messages import CRC64
+from scipy.spatial.transform import Rotation
+
+from bench._serve import PPSR, REPO, ServeProcess
+from ppsr_core import frames
+from ppsr_core.control.puncture import ZERO_DEPTH_M
+from ppsr_core.marker import MARKER_BALLS_M
+from ppsr_core.planning.scenarios import clinical_points
+from server.igtl.protocol import (
+    HEADER_SIZE,
+    MAX_BODY_BYTES,
+    CommandMessage,
+    decode,
+    parse_header,
+)
+
+TOKEN = "igtl-test-token-0123456789"
+MOVING = {"learning", "armed", "waiting_trigger", "inserting", "holding", "retracting"}
+
+
+class SlicerClient(threading.Thread):
+    """A raw-socket OpenIGTLink client decoding with pyigtl (and the bridge's own codec for
+    the types pyigtl lacks), keeping *every* message with the client's receive time (pyigtl's
+    ``OpenIGTLinkClient`` keeps only the newest per device, too few to count a rate)."""
+
+    def __init__(self, port: int) -> None:
+        super().__init__(daemon=True)
+        self.sock = socket.create_connection(("127.0.0.1", port), timeout=10)
+        self.sock.settimeout(None)
+        self.local_port = self.sock.getsockname()[1]
+        self.messages: list[tuple[float, object]] = []
+        self.lock = threading.Lock()
+        self.closed = threading.Event()
+        self.start()
+
+    def _exact(self, n: int) -> bytes | None:
+        buf = b""
+        while len(buf) < n:
+            chunk = self.sock.recv(n - len(buf))
+            if not chunk:
+                return None
+            buf += chunk
+        return buf
+
+    def run(self) -> None:
+        try:
+            while True:
+                raw = self._exact(HEADER_SIZE)
+                if raw is None:
+                    break
+                header = parse_header(raw, max_body_bytes=1 << 30)
+                body = self._exact(header.body_size) if header.body_size else b""
+                if body is None:
+                    break
+                message = decode(header, body)  # the CRC is checked here too
+                with self.lock:
+                    self.messages.append((time.monotonic(), message))
+        except OSError:
+            pass
+        finally:
+            self.closed.set()
+
+    def send(self, message: pyigtl.MessageBase) -> None:
+        self.sock.sendall(message.pack())
+
+    def named(self, device: str, since: int = 0) -> list[tuple[float, object]]:
+        with self.lock:
+            return [(t, m) for t, m in self.messages[since:] if m.device_name == device]
+
+    def count(self) -> int:
+        with self.lock:
+            return len(self.messages)
+
+    def wait_for(self, device: str, since: int = 0, timeout: float = 30.0, pred=None):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for _, m in self.named(device, since):
+                if pred is None or pred(m):
+                    return m
+            time.sleep(0.01)
+        raise AssertionError(f"no {device} message within {timeout} s")
+
+    def workphases(self) -> list[str]:
+        return [m.string for _, m in self.named("Workphase")]
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError):
+            self.sock.shutdown(socket.SHUT_RDWR)  # wakes the blocked recv (close alone does not)
+        self.sock.close()
+        self.join(5)
+
+
+def _reply(message) -> dict[str, str]:
+    text = message.command if isinstance(message, CommandMessage) else message.string
+    root = ET.fromstring(text)
+    return dict(root.attrib)
+
+
+def _scans_ct(T_robot_ct: np.ndarray) -> dict:
+    """The clinical scenario's robot points as CT coordinates (LPS, m)."""
+    T_ct_robot = np.linalg.inv(T_robot_ct)
+    pts = clinical_points()
+
+    def ct(p) -> list[float]:
+        return (T_ct_robot @ np.append(p, 1.0))[:3].tolist()
+
+    return {
+        "expiration": {
+            "focus": ct(pts.focus_expiration),
+            "skin_marker": ct(pts.skin_marker_expiration),
+        },
+        "inhalation": {
+            "focus": ct(pts.focus_inhalation),
+            "skin_marker": ct(pts.skin_marker_inhalation),
+        },
+    }
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory) -> Iterator[ServeProcess]:
+    data_dir = tmp_path_factory.mktemp("igtl") / "data"
+    proc = ServeProcess(data_dir, TOKEN, "--igtl-port", "0", viewer=False, start_timeout_s=60)
+    try:
+        assert proc.igtl_port, "the banner did not say where OpenIGTLink listens"
+        yield proc
+    finally:
+        proc.stop()
+
+
+@pytest.fixture(scope="module")
+def registered_plan(server: ServeProcess) -> dict:
+    """A registration and a short plan from CT scans through it (2 cycles of 2 s breathing)."""
+    balls_ct = MARKER_BALLS_M @ Rotation.from_rotvec([0.2, -0.1, 0.7]).as_matrix().T + [
+        0.05,
+        -0.02,
+        0.3,
+    ]
+    status, reg = server.request(
+        "POST", "/api/v1/registrations", {"fiducials_ct": balls_ct.tolist()}
+    )
+    assert status == 201, reg
+    status, plan = server.request(
+        "POST",
+        "/api/v1/plans",
+        {
+            "registration_id": reg["id"],
+            "scans": _scans_ct(np.array(reg["T_robot_ct"])),
+            "units": "m",
+            "cycles": 2,
+            "breathing": {"period_s": 2.0, "heartbeat": False},
+        },
+    )
+    assert status == 201, plan
+    return plan
+
+
+def test_target_plan_run_abort(server: ServeProcess, registered_plan: dict) -> None:
+    plan = registered_plan
+    T_robot_ct = np.array(plan["summary"]["T_robot_ct"])
+    slicer = SlicerClient(server.igtl_port)
+    try:
+        # a new client gets the workphase and the pose at once
+        assert slicer.wait_for("Workphase").string in ("idle", "aborted", "done", "deferred")
+        slicer.wait_for("NeedleTipToRobot")
+
+        # Target: the scenario's focus shifted 3 mm, picked in Slicer (RAS, mm)
+        focus_robot = clinical_points().focus_expiration + [0.0, 0.003, 0.0]
+        focus_ct_lps = frames.apply(np.linalg.inv(T_robot_ct), focus_robot)
+        target_ras_mm = frames.lps_m_to_ras_mm(focus_ct_lps)
+        # the RAS/LPS flip: x and y change sign, z does not
+        np.testing.assert_allclose(target_ras_mm[:2], -focus_ct_lps[:2] * 1e3)
+        np.testing.assert_allclose(target_ras_mm[2], focus_ct_lps[2] * 1e3)
+        n0 = slicer.count()
+        slicer.send(pyigtl.PointMessage(positions=target_ras_mm, device_name="Target"))
+        answer = _reply(slicer.wait_for("TargetPlan", n0))
+        assert answer["Status"] == "FEASIBLE", answer
+        new_id = answer["PlanId"]
+        assert new_id != plan["id"]
+        np.testing.assert_allclose(
+            [float(v) for v in answer["TargetRobotMm"].split()], focus_robot * 1e3, atol=1e-3
+        )
+        to_robot = slicer.wait_for("TargetToRobot", n0)
+        np.testing.assert_allclose(to_robot.matrix[:3, 3], focus_robot * 1e3, atol=1e-2)
+        # the stored plan (as GET /plans gives it) has its focus there, in the robot frame
+        # (to 1 um: a POINT carries float32 millimetres)
+        stored = server.get(f"/api/v1/plans/{new_id}")
+        np.testing.assert_allclose(
+            stored["summary"]["points_robot_m"]["focus"]["expiration"], focus_robot, atol=1e-6
+        )
+        assert stored["summary"]["feasible"] is True
+        # ... and it is now what the stream's RobotToCT is taken from
+        # a TRANSFORM Target far out of reach is answered infeasible with the reason
+        far = np.eye(4)
+        far[:3, 3] = frames.lps_m_to_ras_mm(frames.apply(np.linalg.inv(T_robot_ct), [3.0, 3, 3]))
+        n1 = slicer.count()
+        slicer.send(pyigtl.TransformMessage(far, device_name="Target"))
+        refused = _reply(slicer.wait_for("TargetPlan", n1))
+        assert refused["Status"] in ("INFEASIBLE", "REFUSED"), refused
+        assert refused["Reason"], refused
+
+        # Start with a v3 COMMAND on the Target's plan (the default), short and fast
+        n2 = slicer.count()
+        slicer.send(
+            CommandMessage(
+                7,
+                "Start",
+                '<Command Name="Start" Iterations="2" Speed="4" Breathing="regular"/>',
+                device_name="ppsr",
+            )
+        )
+        rts = slicer.wait_for("ppsr", n2, pred=lambda m: m.message_type == "RTS_COMMAND")
+        assert rts.command_id == 7
+        started = _reply(rts)
+        assert started["Status"] == "SUCCESS", started
+        assert started["PlanId"] == new_id
+
+        # wait until the puncture runs, then watch the stream for a while
+        slicer.wait_for("Workphase", n2, timeout=60, pred=lambda m: m.string == "waiting_trigger")
+        t_window = time.monotonic()
+        rest = []
+        while time.monotonic() - t_window < 0.6:
+            rest.append(server.get("/api/v1/supervision"))
+            time.sleep(0.1)
+        window = [(t, m) for t, m in slicer.named("NeedleTipToRobot", n2) if t >= t_window]
+        span = window[-1][0] - window[0][0]
+        # >= 30 Hz while something moves (rate count over the window, 10 % margin)
+        assert span > 0.4 and (len(window) - 1) / span >= 27.0, (
+            len(window),
+            span,
+            slicer.workphases(),
+            [m.status_message for _, m in slicer.named("RobotStatus")],
+        )
+        # every REST snapshot of the window was streamed: the same tip, mm, float32
+        streamed = np.array([m.matrix[:3, 3] for _, m in slicer.named("NeedleTipToRobot", n2)])
+        for s in rest:
+            if s["workphase"] in MOVING:
+                err = np.linalg.norm(streamed - np.array(s["tip"]) * 1e3, axis=1).min()
+                assert err < 1e-3, (s["seq"], err)
+
+        # once the needle is out, abort with a STRING CMD_<id>: ACK_<id>, the needle retracts
+        slicer.wait_for("Workphase", n2, timeout=60, pred=lambda m: m.string == "inserting")
+        deadline = time.monotonic() + 10
+        while (s := server.get("/api/v1/supervision"))["depth_m"] < 0.005:
+            assert s["workphase"] in ("inserting", "holding") and time.monotonic() < deadline, s
+            time.sleep(0.02)
+        n3 = slicer.count()
+        slicer.send(pyigtl.StringMessage('<Command Name="Abort"/>', device_name="CMD_42"))
+        ack = _reply(slicer.wait_for("ACK_42", n3, timeout=10))
+        assert ack["Status"] == "SUCCESS", ack
+        assert ack["Workphase"] in ("retracting", "aborted") and ack["Action"] == "retract", ack
+        slicer.wait_for("Workphase", n3, timeout=30, pred=lambda m: m.string == "aborted")
+        time.sleep(0.3)
+        state = server.get("/api/v1/supervision")
+        assert state["workphase"] == "aborted"
+        assert abs(state["depth_m"]) <= ZERO_DEPTH_M
+        last = slicer.named("NeedleTipToRobot")[-1][1]
+        np.testing.assert_allclose(last.matrix[:3, 3], np.array(state["tip"]) * 1e3, atol=1e-3)
+        marker = slicer.named("SkinMarkerToRobot")[-1][1]
+        np.testing.assert_allclose(
+            marker.matrix[:3, 3], np.array(state["skin_marker"]) * 1e3, atol=1e-3
+        )
+        focus = slicer.named("FocusToRobot")[-1][1]
+        np.testing.assert_allclose(focus.matrix[:3, 3], np.array(state["focus"]) * 1e3, atol=1e-3)
+        # RobotToCT is T_ct_robot in RAS, mm; NeedleTipToCT = RobotToCT @ NeedleTipToRobot
+        robot_to_ct = slicer.named("RobotToCT")[-1][1].matrix
+        expected = frames.to_ras(
+            frames.transform_to_mm(np.linalg.inv(T_robot_ct)), target_is_ct=True, source_is_ct=False
+        )
+        np.testing.assert_allclose(robot_to_ct, expected, atol=1e-3)
+        tip_ct = slicer.named("NeedleTipToCT")[-1][1].matrix
+        np.testing.assert_allclose(tip_ct, robot_to_ct @ last.matrix, atol=1e-2)
+        # the workphases reached Slicer in order
+        phases = slicer.workphases()
+        order = [phases.index(p) for p in ("learning", "waiting_trigger", "inserting", "aborted")]
+        assert order == sorted(order) and "retracting" in phases, phases
+
+        audit = server.get("/api/v1/audit?limit=100")["items"]
+        actor = f"igtl:127.0.0.1:{slicer.local_port}"
+        actions = {(e["action"], e["actor"]) for e in audit}
+        assert ("supervision.start", actor) in actions
+        assert ("supervision.abort", actor) in actions
+        assert ("plan.create", actor) in actions
+
+        # a refused command is answered FAIL with the reason, and the connection stays
+        n4 = slicer.count()
+        slicer.send(pyigtl.StringMessage('<Command Name="SetGains" kp="-5"/>', device_name="CMD_9"))
+        bad = _reply(slicer.wait_for("ACK_9", n4, timeout=10))
+        assert bad["Status"] == "FAIL" and bad["Message"], bad
+        slicer.send(pyigtl.StringMessage("not xml", device_name="CMD_10"))
+        assert _reply(slicer.wait_for("ACK_10", n4, timeout=10))["Status"] == "FAIL"
+        slicer.send(pyigtl.StringMessage('<Command Name="Fly"/>', device_name="CMD_11"))
+        assert _reply(slicer.wait_for("ACK_11", n4, timeout=10))["Status"] == "FAIL"
+        assert not slicer.closed.is_set()
+    finally:
+        slicer.close()
+
+
+def _header(mtype: bytes, device: bytes, size: int, crc: int, version: int = 1) -> bytes:
+    return struct.pack("> H 12s 20s I I Q Q", version, mtype, device, 0, 0, size, crc)
+
+
+def _bad_messages() -> dict[str, bytes | None]:
+    body = b"\x00" * 48
+    good = pyigtl.TransformMessage(np.eye(4), device_name="Target").pack()
+    wrong_crc = bytearray(good)
+    wrong_crc[HEADER_SIZE + 3] ^= 0xFF  # the body changes, the CRC in the header does not
+    return {
+        "garbage": b"\xff\xfe GET / HTTP/1.1\r\n" + bytes(range(256)),
+        "unknown_type": _header(b"FOOBAR", b"x", len(body), CRC64(body)) + body,
+        "wrong_crc": bytes(wrong_crc),
+        "oversized": _header(b"STRING", b"x", MAX_BODY_BYTES + 1, 0),
+        "mid_message": good[: HEADER_SIZE + 10],  # then the client disconnects
+    }
+
+
+@pytest.mark.parametrize("kind", list(_bad_messages()))
+def test_bad_client_is_dropped_and_others_go_on(server: ServeProcess, kind: str) -> None:
+    good = pyigtl.OpenIGTLinkClient(host="127.0.0.1", port=server.igtl_port)
+    try:
+        assert good.wait_for_message("Workphase", timeout=10) is not None
+        bad = socket.create_connection(("127.0.0.1", server.igtl_port), timeout=10)
+        bad.sendall(_bad_messages()[kind])
+        if kind == "mid_message":
+            bad.close()
+        else:
+            # the server answers with a STATUS saying why, then closes the connection
+            data = b""
+            bad.settimeout(10)
+            while chunk := bad.recv(65536):
+                data += chunk
+            bad.close()
+            statuses = []
+            while len(data) >= HEADER_SIZE:
+                header = parse_header(data[:HEADER_SIZE], max_body_bytes=1 << 30)
+                msg = decode(header, data[HEADER_SIZE : HEADER_SIZE + header.body_size])
+                data = data[HEADER_SIZE + header.body_size :]
+                if header.message_type == "STATUS":
+                    statuses.append(msg)
+            assert statuses and statuses[-1].device_name == "ProtocolError", kind
+            assert statuses[-1].code != 1
+        # the other client is still served: a command gets its answer
+        good.send_message(
+            pyigtl.StringMessage('<Command Name="Abort"/>', device_name="CMD_1"), wait=True
+        )
+        ack = good.wait_for_message("ACK_1", timeout=10)
+        assert ack is not None, f"the good client lost its server after {kind}"
+        assert _reply(ack)["Status"] == "SUCCESS"
+        # and a new client still connects and gets the pose
+        fresh = SlicerClient(server.igtl_port)
+        try:
+            fresh.wait_for("NeedleTipToRobot", timeout=10)
+        finally:
+            fresh.close()
+        assert server.get("/api/v1/health")["status"] == "ok"
+    finally:
+        good.stop()
+
+
+def test_non_loopback_bind_needs_the_flag(tmp_path: Path) -> None:
+    proc = subprocess.run(
+        [*PPSR, "serve", "--port", "0", "--data-dir", str(tmp_path / "d")]
+        + ["--igtl-port", "0", "--igtl-host", "0.0.0.0"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO,
+        env={"PATH": "/usr/bin:/bin", "PPSR_TOKEN": TOKEN, "PYTHONPATH": str(REPO)},
+    )
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--igtl-allow-remote" in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_remote_bind_allowed_with_the_flag_in_settings() -> None:
+    from pydantic import ValidationError
+
+    from server.config import Settings
+
+    with pytest.raises(ValidationError, match="igtl-allow-remote"):
+        Settings(token=TOKEN, igtl_port=0, igtl_host="0.0.0.0")
+    ok = Settings(token=TOKEN, igtl_port=0, igtl_host="0.0.0.0", igtl_allow_remote=True)
+    assert ok.igtl_host == "0.0.0.0"
+    assert Settings(token=TOKEN).igtl_port is None  # off unless asked for
