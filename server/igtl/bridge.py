@@ -274,7 +274,7 @@ class IGTLBridge:
     def _command(self, conn: Connection, text: str, *, fallback_name: str) -> str:
         """Carry out one command; the reply text (never raises for bad input)."""
         try:
-            name, attrs = parse_command(text)
+            name, attrs = parse_command(text, fallback_name)
         except ProtocolError as exc:
             return command_reply(fallback_name or "?", False, str(exc), Code="bad_command")
         if name not in COMMANDS:

@@ -328,8 +328,13 @@ MESSAGE_TYPES: dict[str, type[MessageBase]] = {
 # --- command text (XML) ---------------------------------------------------------------------
 
 
-def parse_command(text: str) -> tuple[str, dict[str, str]]:
+def parse_command(text: str, default_name: str = "") -> tuple[str, dict[str, str]]:
     """``<Command Name="Start" Iterations="3" .../>`` -> ``("Start", {"Iterations": "3"})``.
+
+    Args:
+        text: The command text.
+        default_name: The name when the element has no ``Name`` attribute, or when the text
+            is blank (a v3 COMMAND carries its name in COMMAND_NAME too).
 
     Raises:
         ProtocolError: Not one XML element named Command with a Name attribute (kind
@@ -339,6 +344,8 @@ def parse_command(text: str) -> tuple[str, dict[str, str]]:
         raise ProtocolError(
             f"a command longer than {MAX_COMMAND_CHARS} characters", kind="bad_command"
         )
+    if not text.strip() and default_name:
+        return default_name, {}
     if "<!" in text:
         raise ProtocolError("DOCTYPE and ENTITY are not accepted in a command", kind="bad_command")
     try:
@@ -350,7 +357,7 @@ def parse_command(text: str) -> tuple[str, dict[str, str]]:
             f"the command element must be <Command>, got <{root.tag}>", kind="bad_command"
         )
     attrs = dict(root.attrib)
-    name = attrs.pop("Name", "")
+    name = attrs.pop("Name", "") or default_name
     if not name:
         raise ProtocolError("the command has no Name attribute", kind="bad_command")
     return name, attrs

@@ -9,6 +9,8 @@ kind of bad message while a second client (pyigtl's own ``OpenIGTLinkClient``) s
 from __future__ import annotations
 
 import contextlib
+import os
+import signal
 import socket
 import struct
 import subprocess
@@ -316,6 +318,47 @@ def test_target_plan_run_abort(server: ServeProcess, registered_plan: dict) -> N
         assert not slicer.closed.is_set()
     finally:
         slicer.close()
+
+
+def test_two_clients_get_the_stream_and_a_fault_is_a_status(
+    server: ServeProcess, registered_plan: dict
+) -> None:
+    """Both clients get the stream while learning (>= 30 Hz: the latest is resent while
+    something moves); the controller process killed mid-run faults the run, and the fault
+    reaches both as STATUS ``RobotStatus`` with the reason."""
+    a, b = SlicerClient(server.igtl_port), SlicerClient(server.igtl_port)
+    try:
+        a.wait_for("Workphase")
+        b.wait_for("Workphase")
+        na, nb = a.count(), b.count()
+        a.send(
+            pyigtl.StringMessage(
+                f'<Command Name="Start" PlanId="{registered_plan["id"]}" Iterations="200"/>',
+                device_name="CMD_start",
+            )
+        )
+        assert _reply(a.wait_for("ACK_start", na))["Status"] == "SUCCESS"
+        for c, n in ((a, na), (b, nb)):
+            c.wait_for("Workphase", n, pred=lambda m: m.string == "learning")
+        t0 = time.monotonic()
+        time.sleep(0.6)
+        for c in (a, b):
+            times = [t for t, _ in c.named("NeedleTipToRobot") if t >= t0]
+            assert len(times) >= 2 and (len(times) - 1) / (times[-1] - times[0]) >= 27.0
+        pid = server.get("/api/v1/supervision")["controller"]["pid"]
+        assert isinstance(pid, int) and pid > 0
+        os.kill(pid, signal.SIGKILL)  # the server's own controller child
+        for c, n in ((a, na), (b, nb)):
+            c.wait_for("Workphase", n, timeout=30, pred=lambda m: m.string == "fault")
+            status = c.wait_for("RobotStatus", n, timeout=5)
+            assert status.code == 2 and status.error_name == "fault"
+            assert status.status_message, status
+        state = server.get("/api/v1/supervision")
+        assert state["workphase"] == "fault"
+        assert a.named("RobotStatus")[-1][1].status_message == state["reason"]
+    finally:
+        a.close()
+        b.close()
 
 
 def _header(mtype: bytes, device: bytes, size: int, crc: int, version: int = 1) -> bytes:
