@@ -33,6 +33,7 @@ import logging
 import math
 import socket
 import threading
+import time
 from typing import Any
 
 import numpy as np
@@ -108,7 +109,8 @@ class IGTLBridge:
         self._plans = plans
         self._robot = robot.copy()
         self._fk_lock = threading.Lock()
-        self._interval = 0.9 / float(stream_hz)
+        # resend period while something moves: 25 % above stream_hz, for wake-up latency
+        self._interval = 0.8 / float(stream_hz)
         self._selected_plan: str | None = None
         self._ct_cache: dict[str, np.ndarray | None] = {}
         self._closed = threading.Event()
@@ -220,14 +222,18 @@ class IGTLBridge:
         sub = self._sub
         state: SessionState = self._session.state
         self._last_workphase = state.workphase
+        due = time.monotonic() + self._interval
         while not self._closed.is_set():
-            got = sub.get(timeout=self._interval)
+            got = sub.get(timeout=max(0.0, due - time.monotonic()))
             if got is None:
                 if sub.closed:
                     return
                 if Workphase(self._session.state.workphase) in MOVING and self.connections:
                     self._server.broadcast(self.state_messages(self._session.state))
+                # on the original schedule, so late wake-ups do not pull the rate down
+                due = max(due + self._interval, time.monotonic())
                 continue
+            due = time.monotonic() + self._interval
             for state in [got, *sub.drain()]:
                 try:
                     self._send_state(state)

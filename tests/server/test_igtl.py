@@ -1,22 +1,20 @@
 """The OpenIGTLink bridge against a real ``ppsr serve --igtl-port 0`` (loopback, free ports).
 
-A pyigtl-based client plays 3D Slicer: it reads every message the bridge streams, sends a
-``Target`` (RAS, mm) and gets the plan, starts a run with a v3 COMMAND and aborts it with a
-STRING ``CMD_<id>``, checks the values against the REST state and the audit, and sends each
-kind of bad message while a second client (pyigtl's own ``OpenIGTLinkClient``) stays served.
+A pyigtl-based client (``bench.igtl_stream.SlicerClient``) plays 3D Slicer: it reads every
+message the bridge streams, sends a ``Target`` (RAS, mm) and gets the plan, starts a run with a
+v3 COMMAND and aborts it with a STRING ``CMD_<id>``, checks the values against the REST state
+and the audit, and sends each kind of bad message while a second client (pyigtl's own
+``OpenIGTLinkClient``) stays served.
 """
 
 from __future__ import annotations
 
-import contextlib
 import os
 import signal
 import socket
 import struct
 import subprocess
-import threading
 import time
-import xml.etree.ElementTree as ET
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -27,6 +25,8 @@ from pyigtl.messages import CRC64
 from scipy.spatial.transform import Rotation
 
 from bench._serve import PPSR, REPO, ServeProcess
+from bench.igtl_stream import SlicerClient
+from bench.igtl_stream import reply as _reply
 from ppsr_core import frames
 from ppsr_core.control.puncture import ZERO_DEPTH_M
 from ppsr_core.marker import MARKER_BALLS_M
@@ -41,84 +41,6 @@ from server.igtl.protocol import (
 
 TOKEN = "igtl-test-token-0123456789"
 MOVING = {"learning", "armed", "waiting_trigger", "inserting", "holding", "retracting"}
-
-
-class SlicerClient(threading.Thread):
-    """A raw-socket OpenIGTLink client decoding with pyigtl (and the bridge's own codec for
-    the types pyigtl lacks), keeping *every* message with the client's receive time (pyigtl's
-    ``OpenIGTLinkClient`` keeps only the newest per device, too few to count a rate)."""
-
-    def __init__(self, port: int) -> None:
-        super().__init__(daemon=True)
-        self.sock = socket.create_connection(("127.0.0.1", port), timeout=10)
-        self.sock.settimeout(None)
-        self.local_port = self.sock.getsockname()[1]
-        self.messages: list[tuple[float, object]] = []
-        self.lock = threading.Lock()
-        self.closed = threading.Event()
-        self.start()
-
-    def _exact(self, n: int) -> bytes | None:
-        buf = b""
-        while len(buf) < n:
-            chunk = self.sock.recv(n - len(buf))
-            if not chunk:
-                return None
-            buf += chunk
-        return buf
-
-    def run(self) -> None:
-        try:
-            while True:
-                raw = self._exact(HEADER_SIZE)
-                if raw is None:
-                    break
-                header = parse_header(raw, max_body_bytes=1 << 30)
-                body = self._exact(header.body_size) if header.body_size else b""
-                if body is None:
-                    break
-                message = decode(header, body)  # the CRC is checked here too
-                with self.lock:
-                    self.messages.append((time.monotonic(), message))
-        except OSError:
-            pass
-        finally:
-            self.closed.set()
-
-    def send(self, message: pyigtl.MessageBase) -> None:
-        self.sock.sendall(message.pack())
-
-    def named(self, device: str, since: int = 0) -> list[tuple[float, object]]:
-        with self.lock:
-            return [(t, m) for t, m in self.messages[since:] if m.device_name == device]
-
-    def count(self) -> int:
-        with self.lock:
-            return len(self.messages)
-
-    def wait_for(self, device: str, since: int = 0, timeout: float = 30.0, pred=None):
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            for _, m in self.named(device, since):
-                if pred is None or pred(m):
-                    return m
-            time.sleep(0.01)
-        raise AssertionError(f"no {device} message within {timeout} s")
-
-    def workphases(self) -> list[str]:
-        return [m.string for _, m in self.named("Workphase")]
-
-    def close(self) -> None:
-        with contextlib.suppress(OSError):
-            self.sock.shutdown(socket.SHUT_RDWR)  # wakes the blocked recv (close alone does not)
-        self.sock.close()
-        self.join(5)
-
-
-def _reply(message) -> dict[str, str]:
-    text = message.command if isinstance(message, CommandMessage) else message.string
-    root = ET.fromstring(text)
-    return dict(root.attrib)
 
 
 def _scans_ct(T_robot_ct: np.ndarray) -> dict:
@@ -422,10 +344,10 @@ def test_bad_client_is_dropped_and_others_go_on(server: ServeProcess, kind: str)
         good.stop()
 
 
-def test_non_loopback_bind_needs_the_flag(tmp_path: Path) -> None:
+def _serve_refused(tmp_path: Path, *igtl_args: str) -> str:
+    """``ppsr serve`` with these OpenIGTLink arguments must refuse: exit 2, one line."""
     proc = subprocess.run(
-        [*PPSR, "serve", "--port", "0", "--data-dir", str(tmp_path / "d")]
-        + ["--igtl-port", "0", "--igtl-host", "0.0.0.0"],
+        [*PPSR, "serve", "--port", "0", "--data-dir", str(tmp_path / "d"), *igtl_args],
         capture_output=True,
         text=True,
         timeout=60,
@@ -434,8 +356,45 @@ def test_non_loopback_bind_needs_the_flag(tmp_path: Path) -> None:
     )
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and "--igtl-allow-remote" in lines[0], proc.stderr
-    assert "Traceback" not in proc.stderr
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    return lines[0]
+
+
+def test_non_loopback_bind_needs_the_flag(tmp_path: Path) -> None:
+    line = _serve_refused(tmp_path, "--igtl-port", "0", "--igtl-host", "0.0.0.0")
+    assert "--igtl-allow-remote" in line and "no authentication" in line
+
+
+def test_igtl_port_in_use_is_one_line(tmp_path: Path) -> None:
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        line = _serve_refused(tmp_path, "--igtl-port", str(port))
+    assert f"port {port} on 127.0.0.1 is already in use" in line
+
+
+def test_lifespan_binds_when_only_the_port_is_set(tmp_path: Path) -> None:
+    """``create_app`` with ``igtl_port`` and no socket (as an embedding app would): the
+    lifespan binds 127.0.0.1, streams, and closes the bridge at shutdown."""
+    from fastapi.testclient import TestClient
+
+    from server.config import Settings
+    from server.main import create_app
+
+    app = create_app(Settings(data_dir=tmp_path / "d", token=TOKEN, viewer=False, igtl_port=0))
+    with TestClient(app):
+        host, port = app.state.igtl.address
+        assert host == "127.0.0.1"
+        client = SlicerClient(port)
+        try:
+            assert client.wait_for("Workphase", timeout=10).string == "idle"
+            client.wait_for("NeedleTipToRobot", timeout=10)
+        finally:
+            client.close()
+    assert app.state.igtl is None
+    with pytest.raises(OSError):
+        socket.create_connection(("127.0.0.1", port), timeout=2).close()
 
 
 def test_remote_bind_allowed_with_the_flag_in_settings() -> None:
