@@ -87,6 +87,16 @@ def _number(name: str, text: str, kind: type) -> Any:
     return value
 
 
+def _gain(name: str, text: str) -> float | list[float]:
+    """A gain attribute: one number, or one per joint separated by spaces or commas."""
+    parts = [p for p in text.replace(",", " ").split() if p]
+    if len(parts) == 1:
+        return float(_number(name, parts[0], float))
+    if not parts:
+        raise InvalidInputError(f"{name} needs a value", field=name)
+    return [float(_number(name, p, float)) for p in parts]
+
+
 def _fmt(v: Any) -> str:
     return " ".join(f"{float(x):.3f}" for x in np.asarray(v).reshape(-1))
 
@@ -308,7 +318,7 @@ class IGTLBridge:
                     Action=result.get("action"),
                     Workphase=result.get("to"),
                 )
-            patch = {k: _number(k, v, float) for k, v in attrs.items()}
+            patch = {k: _gain(k, v) for k, v in attrs.items()}
             result = self._session.update_gains(patch, conn.actor)
             return command_reply(name, True, result.get("message", ""))
         except (PPSRError, NotFoundError) as exc:

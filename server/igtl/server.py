@@ -41,6 +41,10 @@ logger = logging.getLogger("ppsr.igtl")
 BODY_TIMEOUT_S = 5.0
 #: How long one send may block on a client that does not read before it is dropped [s].
 SEND_TIMEOUT_S = 5.0
+#: The one socket timeout of a connection [s], set once: the reader and the writer share the
+#: socket, and a timeout changed by one thread would apply to the other's blocked call. Waits
+#: are made of these slices (the reader between messages waits for ever, slice by slice).
+SLICE_S = 0.25
 #: Stream messages kept for a slow client before the oldest are dropped.
 STREAM_BACKLOG = 512
 #: Answers kept for a client (commands, plans, errors).
@@ -68,6 +72,8 @@ class Connection:
         max_body_bytes: int = MAX_BODY_BYTES,
     ) -> None:
         self._sock = sock
+        sock.settimeout(SLICE_S)  # once, for both threads (SLICE_S)
+        self._send_lock = threading.Lock()
         self.peer = (str(peer[0]), int(peer[1]))
         self.actor = f"igtl:{self.peer[0]}:{self.peer[1]}"
         self._handler = handler
@@ -133,23 +139,49 @@ class Connection:
     # --- reading ------------------------------------------------------------------------------
 
     def _recv_exact(self, n: int, *, first: bool) -> bytes | None:
-        """``n`` bytes; None when the client closed before the first byte of a message."""
+        """``n`` bytes; None when the client closed (or the connection was closed) before the
+        first byte of a message."""
         buf = bytearray()
+        stalled = 0.0
         while len(buf) < n:
-            # between messages a client may stay silent for ever; inside one, not for long
-            self._sock.settimeout(None if (first and not buf) else BODY_TIMEOUT_S)
             try:
                 chunk = self._sock.recv(min(n - len(buf), 65536))
             except TimeoutError:
-                raise ProtocolError(
-                    f"stalled {BODY_TIMEOUT_S:g} s in the middle of a message", kind="truncated"
-                ) from None
+                if self._closed:
+                    return None
+                if first and not buf:
+                    continue  # between messages a client may stay silent for ever
+                stalled += SLICE_S
+                if stalled >= BODY_TIMEOUT_S:
+                    raise ProtocolError(
+                        f"stalled {BODY_TIMEOUT_S:g} s in the middle of a message",
+                        kind="truncated",
+                    ) from None
+                continue
             if not chunk:
                 if first and not buf:
                     return None
                 raise ProtocolError("disconnected in the middle of a message", kind="truncated")
+            stalled = 0.0
             buf += chunk
         return bytes(buf)
+
+    def _send_all(self, data: bytes) -> None:
+        """Send everything, slice by slice; OSError after :data:`SEND_TIMEOUT_S` without
+        progress (``send`` sends some bytes or raises before sending any, so a slice that
+        times out loses nothing)."""
+        view = memoryview(data)
+        stalled = 0.0
+        while view:
+            try:
+                sent = self._sock.send(view)
+            except TimeoutError:
+                stalled += SLICE_S
+                if stalled >= SEND_TIMEOUT_S or self._closed:
+                    raise OSError(f"the client read nothing for {SEND_TIMEOUT_S:g} s") from None
+                continue
+            stalled = 0.0
+            view = view[sent:]
 
     def _read_loop(self) -> None:
         why = "disconnected"
@@ -184,9 +216,14 @@ class Connection:
             status_message=str(exc),
             device_name="ProtocolError",
         )
-        with contextlib.suppress(OSError):
-            self._sock.settimeout(0.5)
-            self._sock.sendall(status.pack())
+        # never between the bytes of a message the writer is sending
+        if not self._send_lock.acquire(timeout=1.0):
+            return
+        try:
+            with contextlib.suppress(OSError):
+                self._sock.send(status.pack())
+        finally:
+            self._send_lock.release()
 
     # --- writing ------------------------------------------------------------------------------
 
@@ -199,8 +236,8 @@ class Connection:
                     return
                 data = self._replies.popleft() if self._replies else self._stream.popleft()
             try:
-                self._sock.settimeout(SEND_TIMEOUT_S)
-                self._sock.sendall(data)
+                with self._send_lock:
+                    self._send_all(data)
             except OSError as exc:
                 self.close(f"send failed: {exc}")
                 return

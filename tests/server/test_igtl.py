@@ -160,6 +160,10 @@ def test_target_plan_run_abort(server: ServeProcess, registered_plan: dict) -> N
         started = _reply(rts)
         assert started["Status"] == "SUCCESS", started
         assert started["PlanId"] == new_id
+        # a second Start while it runs is refused as the REST API refuses it (409)
+        slicer.send(pyigtl.StringMessage('<Command Name="Start"/>', device_name="CMD_again"))
+        again = _reply(slicer.wait_for("ACK_again", n2, timeout=10))
+        assert again["Status"] == "FAIL" and again["Code"] == "workphase_conflict", again
 
         # wait until the puncture runs, then watch the stream for a while
         slicer.wait_for("Workphase", n2, timeout=60, pred=lambda m: m.string == "waiting_trigger")
@@ -374,22 +378,63 @@ def test_igtl_port_in_use_is_one_line(tmp_path: Path) -> None:
     assert f"port {port} on 127.0.0.1 is already in use" in line
 
 
-def test_lifespan_binds_when_only_the_port_is_set(tmp_path: Path) -> None:
+def test_lifespan_binds_when_only_the_port_is_set(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """``create_app`` with ``igtl_port`` and no socket (as an embedding app would): the
-    lifespan binds 127.0.0.1, streams, and closes the bridge at shutdown."""
+    lifespan binds 127.0.0.1, streams, and closes the bridge at shutdown. A client that
+    talks and listens for several times the mid-message stall limit is not dropped (the
+    reader's and the writer's waits share one socket timeout)."""
     from fastapi.testclient import TestClient
 
+    import server.igtl.server as igtl_server
     from server.config import Settings
     from server.main import create_app
 
+    monkeypatch.setattr(igtl_server, "BODY_TIMEOUT_S", 0.5)
+    monkeypatch.setattr(igtl_server, "SEND_TIMEOUT_S", 0.5)
+
     app = create_app(Settings(data_dir=tmp_path / "d", token=TOKEN, viewer=False, igtl_port=0))
-    with TestClient(app):
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    with TestClient(app) as rest:
         host, port = app.state.igtl.address
         assert host == "127.0.0.1"
         client = SlicerClient(port)
         try:
             assert client.wait_for("Workphase", timeout=10).string == "idle"
             client.wait_for("NeedleTipToRobot", timeout=10)
+            # no plan at all, then a plan without a CT frame: a Target is refused, saying why
+            target = pyigtl.PointMessage(positions=[10.0, 20.0, 30.0], device_name="Target")
+            n = client.count()
+            client.send(target)
+            refused = _reply(client.wait_for("TargetPlan", n, timeout=10))
+            assert refused["Status"] == "REFUSED" and "no plan" in refused["Reason"], refused
+            made = rest.post("/api/v1/plans", json={"scenario": "paper"}, headers=auth)
+            assert made.status_code == 201
+            n = client.count()
+            client.send(target)
+            refused = _reply(client.wait_for("TargetPlan", n, timeout=10))
+            assert refused["Status"] == "REFUSED" and "no registration" in refused["Reason"]
+            assert refused["BasePlanId"] == made.json()["id"]
+            # SetGains goes through the session's update_gains, audited with the connection
+            gains = rest.get("/api/v1/supervision/gains", headers=auth).json()["gains"]
+            kd = [round(v * 0.9, 6) for v in gains["arm_kd"]]
+            n = client.count()
+            text = f'<Command Name="SetGains" arm_kd="{" ".join(map(str, kd))}" actuator_kd="50"/>'
+            client.send(pyigtl.StringMessage(text, device_name="CMD_g"))
+            assert _reply(client.wait_for("ACK_g", n, timeout=10))["Status"] == "SUCCESS"
+            after = rest.get("/api/v1/supervision/gains", headers=auth).json()["gains"]
+            assert after["arm_kd"] == pytest.approx(kd) and after["actuator_kd"] == 50.0
+            audit = rest.get("/api/v1/audit?action=supervision.gains", headers=auth).json()
+            assert audit["items"][0]["actor"] == f"igtl:127.0.0.1:{client.local_port}"
+            t0 = time.monotonic()
+            for i in range(12):  # 3 s of commands and answers, 6x the stall limit
+                n = client.count()
+                client.send(pyigtl.StringMessage('<Command Name="Abort"/>', device_name=f"CMD_{i}"))
+                client.wait_for(f"ACK_{i}", n, timeout=10)
+                time.sleep(max(0.0, t0 + 0.25 * (i + 1) - time.monotonic()))
+            assert not client.closed.is_set()
+            assert [c.peer[1] for c in app.state.igtl.connections] == [client.local_port]
         finally:
             client.close()
     assert app.state.igtl is None
