@@ -51,6 +51,17 @@ def test_transform_point_string_roundtrip() -> None:
     assert _roundtrip(StringMessage("Ablation 3 mm ü", device_name="x")).string.endswith("ü")
 
 
+def test_header_version_2_with_metadata() -> None:
+    """An OpenIGTLink v3 client (a Slicer v3 connector) sends header version 2 messages with an
+    extended header and metadata: the content is read past them."""
+    point = pyigtl.PointMessage(positions=[[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]], device_name="Target")
+    point.header_version = 2
+    point.metadata = {"Coordinate": "RAS", "Units": "mm"}
+    got = _roundtrip(point)
+    np.testing.assert_allclose(got.positions, [[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
+    assert got.metadata == {"Coordinate": "RAS", "Units": "mm"}
+
+
 def test_command_rts_status_roundtrip() -> None:
     cmd = _roundtrip(CommandMessage(42, "Start", '<Command Name="Start"/>', device_name="ppsr"))
     assert isinstance(cmd, CommandMessage) and cmd.header_version == 2
