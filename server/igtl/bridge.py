@@ -164,11 +164,11 @@ class IGTLBridge:
         if plan_id is None:
             return None
         if plan_id not in self._ct_cache:
+            # from the stored summary (a read), never a plan build on the streaming thread
             try:
-                _, spec = self._plans.get(plan_id)
+                T = self._plans.record(plan_id).summary.get("T_robot_ct")
             except (LookupError, PPSRError):
                 return None
-            T = getattr(spec, "T_robot_ct", None)
             self._ct_cache[plan_id] = None if T is None else np.asarray(T, dtype=float)
         return self._ct_cache[plan_id]
 
@@ -238,8 +238,12 @@ class IGTLBridge:
             if got is None:
                 if sub.closed:
                     return
-                if Workphase(self._session.state.workphase) in MOVING and self.connections:
-                    self._server.broadcast(self.state_messages(self._session.state))
+                latest = self._session.state
+                if Workphase(latest.workphase) in MOVING and self.connections:
+                    try:
+                        self._server.broadcast(self.state_messages(latest))
+                    except Exception:  # the stream must outlive one bad snapshot
+                        logger.exception("OpenIGTLink: a snapshot could not be sent")
                 # on the original schedule, so late wake-ups do not pull the rate down
                 due = max(due + self._interval, time.monotonic())
                 continue
