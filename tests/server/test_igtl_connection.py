@@ -120,3 +120,28 @@ def test_client_limit(server: IGTLServer, monkeypatch: pytest.MonkeyPatch) -> No
     finally:
         a.close()
         b.close()
+
+
+def test_a_client_stalled_mid_message_is_dropped(
+    server: IGTLServer, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(igtl_server, "BODY_TIMEOUT_S", 0.5)
+    port = server.address[1]
+    other = SlicerClient(port)
+    stalled = socket.create_connection(("127.0.0.1", port), timeout=10)
+    try:
+        message = pyigtl.StringMessage("half", device_name="Ask").pack()
+        stalled.sendall(message[: HEADER_SIZE + 3])  # and then nothing, but still connected
+        t0 = time.monotonic()
+        data = b""
+        while chunk := stalled.recv(4096):  # the server says why, then closes
+            data += chunk
+        assert time.monotonic() - t0 < 5
+        header = parse_header(data[:HEADER_SIZE])
+        status = decode(header, data[HEADER_SIZE : HEADER_SIZE + header.body_size])
+        assert status.device_name == "ProtocolError" and "stalled" in status.status_message
+        other.send(pyigtl.StringMessage("fine", device_name="Ask"))
+        assert other.wait_for("Echo").string == "fine"
+    finally:
+        stalled.close()
+        other.close()
