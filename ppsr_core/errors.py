@@ -215,3 +215,97 @@ class BreathingTraceError(InvalidInputError):
     def __init__(self, message: str, *, field: str, **details: Any) -> None:
         super().__init__(message, field=field, **details)
         self.field = field
+
+
+# --- CT images ----------------------------------------------------------------------------
+
+
+class CTError(InvalidInputError):
+    """A CT series that cannot be read or used (``ppsr_core.ct``).
+
+    ``details`` names what was found (files, series, positions) so the user can act on it.
+    """
+
+    code = "ct_error"
+
+
+class CTEmptyFolderError(CTError):
+    """The folder holds no file at all (or does not exist)."""
+
+    code = "ct_empty_folder"
+
+
+class CTNotDicomError(CTError):
+    """No DICOM file in the folder (``details["files"]``: how many files were looked at)."""
+
+    code = "ct_not_dicom"
+
+
+class CTNotCTError(CTError):
+    """A DICOM series that is not a CT image series (other modality or SOP class)."""
+
+    code = "ct_not_ct"
+
+
+class CTMultipleSeriesError(CTError):
+    """Several series in the folder and none picked: ``details["series"]`` lists them."""
+
+    code = "ct_multiple_series"
+
+
+class CTUnsupportedTransferSyntaxError(CTError):
+    """A compressed transfer syntax this reader does not decode (named in the message)."""
+
+    code = "ct_unsupported_transfer_syntax"
+
+
+class CTTruncatedFileError(CTError):
+    """A file that ends before its pixel data does (or cannot be parsed at all)."""
+
+    code = "ct_truncated_file"
+
+
+class CTInconsistentSeriesError(CTError):
+    """Slices of one series that disagree on rows, columns, pixel spacing, orientation or
+    pixel format, or miss a geometry attribute."""
+
+    code = "ct_inconsistent_series"
+
+
+class CTDuplicateSliceError(CTError):
+    """Two slices at the same position along the slice normal (or the same SOP instance)."""
+
+    code = "ct_duplicate_slice"
+
+
+class CTMissingSliceError(CTError):
+    """A gap in the slice positions that is a multiple of the slice spacing."""
+
+    code = "ct_missing_slice"
+
+
+class CTNonUniformSpacingError(CTError):
+    """Slice spacing that varies along the series (not a missing slice)."""
+
+    code = "ct_non_uniform_spacing"
+
+
+class CTGantryTiltError(CTError):
+    """Slice positions that do not advance along the slice normal (a tilted gantry)."""
+
+    code = "ct_gantry_tilt"
+
+
+class MarkerDetectionError(CTError):
+    """Marker M's four balls or the skin marker M2 could not be found in a CT volume.
+
+    The message says what was found; ``details["found"]`` lists the objects.
+    """
+
+    code = "marker_detection_failed"
+
+
+class MarkupsError(InvalidInputError):
+    """A 3D Slicer markups file (``.mrk.json``) that cannot be read."""
+
+    code = "invalid_markups"
