@@ -23,6 +23,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "plan": ("ppsr_cli.plan", "two-scan puncture planning"),
     "simulate": ("ppsr_cli.simulate", "dual-channel ILC learning + synchronized puncture"),
     "bench": ("ppsr_cli.bench", "speed benchmark of the learning loop"),
+    "phantom": ("ppsr_cli.phantom", "write a synthetic patient's two CT series (DICOM)"),
     "serve": ("ppsr_cli.serve", "start the REST API and the supervision dashboard"),
 }
 

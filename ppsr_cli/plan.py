@@ -4,6 +4,8 @@ Usage::
 
     ppsr plan --scenario paper --json
     ppsr plan FILE.json [--json] [--cycles N] [--standoff-m X] [--trajectory-stride K]
+    ppsr plan --ct-expiration DIR --ct-inhalation DIR (--focus FILE.mrk.json |
+              --focus-expiration X,Y,Z --focus-inhalation X,Y,Z) [--joints Q1,...] --json
 
 FILE holds ``scans`` (``expiration`` and ``inhalation``, each with ``focus`` and
 ``skin_marker`` [x, y, z]), ``units`` ("m" default, or "mm"), and the frame: either
@@ -15,6 +17,11 @@ Optional: ``breathing`` (``period_s``, ``exponent_n``/``exponent``, ``phase_rad`
 ``skin_heartbeat_fraction``, ``hysteresis_mm``), ``cycles``, ``standoff_m``, ``control_rate_hz``,
 ``trigger_delay_s``, ``insertion_cycles``, ``blend_s``, ``name``. Unknown keys, wrong shapes
 and non-finite values are refused (one line on stderr, exit 2).
+
+From two DICOM CT series (``ppsr_core.ct``): marker M and M2 are detected in both, marker M
+must agree between the scans (``ppsr_core.ct.workflow.MARKER_AGREEMENT_MM``), the focus per
+scan comes from a Slicer markups file or as LPS coordinates in metres; the output adds ``ct``
+(the detected positions and reports).
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from ppsr_cli import _ct
 from ppsr_cli._io import print_json, read_json_file
 from ppsr_core.errors import InvalidInputError
 
@@ -37,6 +45,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--scenario", choices=("paper", "clinical"), help="a built-in scenario instead of FILE"
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    parser.add_argument("--ct-expiration", metavar="DIR", help="CT series at end of expiration")
+    parser.add_argument("--ct-inhalation", metavar="DIR", help="CT series at end of inhalation")
+    parser.add_argument("--focus", metavar="FILE.mrk.json", help="focus per scan (Slicer)")
+    parser.add_argument("--focus-expiration", metavar="X,Y,Z", help="focus, LPS [m]")
+    parser.add_argument("--focus-inhalation", metavar="X,Y,Z", help="focus, LPS [m]")
+    _ct.add_common(parser)
     parser.add_argument("--cycles", type=int, help="number of breathing cycles n (even)")
     parser.add_argument("--standoff-m", type=float, help="guide-to-skin standoff [m]")
     parser.add_argument("--control-rate-hz", type=float, help="control rate [Hz] (1000)")
@@ -108,15 +122,69 @@ def _print_table(summary: dict[str, Any]) -> None:
     print("\n".join(lines))
 
 
+def _ct_request(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The plan request from the two CT series (and what was detected)."""
+    from ppsr_core.ct.detect import DEFAULT_THRESHOLD_HU
+    from ppsr_core.ct.markups import focus_points
+    from ppsr_core.ct.workflow import analyse_series, ct_plan_request
+
+    if args.ct_expiration is None or args.ct_inhalation is None:
+        _fail("give both --ct-expiration DIR and --ct-inhalation DIR")
+    pair = args.focus_expiration is not None or args.focus_inhalation is not None
+    if (args.focus is not None) == pair:
+        _fail("give the focus as --focus FILE.mrk.json or --focus-expiration/--focus-inhalation")
+    if args.focus is not None:
+        focus: dict[str, Any] = focus_points(args.focus)
+    else:
+        if args.focus_expiration is None or args.focus_inhalation is None:
+            _fail("give both --focus-expiration X,Y,Z and --focus-inhalation X,Y,Z")
+        focus = {
+            "expiration": _ct.floats(args.focus_expiration, 3, "--focus-expiration"),
+            "inhalation": _ct.floats(args.focus_inhalation, 3, "--focus-inhalation"),
+        }
+    threshold = DEFAULT_THRESHOLD_HU if args.threshold_hu is None else args.threshold_hu
+    exp = analyse_series(args.ct_expiration, threshold_hu=threshold)
+    inh = analyse_series(args.ct_inhalation, threshold_hu=threshold)
+    request, detected = ct_plan_request(
+        exp.detection, inh.detection, focus, joint_positions_rad=_ct.joints(args.joints)
+    )
+    detected["series"] = {"expiration": exp.volume.geometry(), "inhalation": inh.volume.geometry()}
+    return request, detected
+
+
+def _ct_markups(outdir: str, info: dict[str, Any]) -> list[str]:
+    balls = {f"ball-{n + 1}": p for n, p in enumerate(info["balls_ct_m"]["expiration"])}
+    return _ct.write_markups_files(
+        outdir,
+        {
+            "marker_balls": ("Fiducial", balls),
+            "m2": ("Fiducial", {f"M2-{ph}": p for ph, p in info["m2_ct_m"].items()}),
+            "path_expiration": (
+                "Line",
+                {"entry": info["m2_ct_m"]["expiration"], "focus": info["focus_ct_m"]["expiration"]},
+            ),
+            "path_inhalation": (
+                "Line",
+                {"entry": info["m2_ct_m"]["inhalation"], "focus": info["focus_ct_m"]["inhalation"]},
+            ),
+        },
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     """Build the plan and print it."""
     from ppsr_core.planning import PlanSpec, build_plan, spec_from_request
 
-    if (args.file is None) == (args.scenario is None):
-        _fail("give either FILE.json or --scenario NAME")
+    ct = args.ct_expiration is not None or args.ct_inhalation is not None
+    if sum((args.file is not None, args.scenario is not None, ct)) != 1:
+        _fail("give either FILE.json, --scenario NAME or --ct-expiration/--ct-inhalation DIR")
+    ct_info: dict[str, Any] | None = None
     if args.trajectory_stride is not None and args.trajectory_stride < 1:
         _fail("--trajectory-stride must be >= 1")
-    if args.file is not None:
+    if ct:
+        request, ct_info = _ct_request(args)
+        spec = spec_from_request(request)
+    elif args.file is not None:
         spec = spec_from_request(read_json_file(args.file))
     else:
         spec = PlanSpec.scenario(args.scenario)
@@ -131,6 +199,10 @@ def run(args: argparse.Namespace) -> int:
         spec = spec.replace(**overrides)
     plan = build_plan(spec)
     summary = plan.summary()
+    if ct_info is not None:
+        if args.markups_out:
+            ct_info["markups_files"] = _ct_markups(args.markups_out, ct_info)
+        summary["ct"] = ct_info
     if args.json:
         if args.trajectory_stride is not None:
             summary["trajectory"] = plan.trajectory(args.trajectory_stride)

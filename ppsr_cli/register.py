@@ -3,6 +3,7 @@
 Usage::
 
     ppsr register FILE.json [--json] [--fre-threshold-mm X] [--fle-mm X]
+    ppsr register --ct DIR [--series-uid UID] [--joints Q1,...,Q7] [--markups-out DIR] --json
 
 FILE is one JSON object with ``fiducials_ct`` (list of [x, y, z], any order) and optionally
 ``fiducials_marker`` (default: the robot's marker M), ``units`` ("m" default, or "mm"; applies
@@ -11,6 +12,9 @@ position [m] last; default: the robot's home position), ``targets_ct`` (points a
 predict the TRE), ``fre_threshold_mm`` and ``fle_mm`` (the command-line options win). Unknown
 keys, wrong shapes, non-finite values, degenerate or unmatched balls and an FRE above the
 threshold are refused: one line on stderr, exit code 2.
+
+With ``--ct DIR`` the balls come from a DICOM CT series instead (``ppsr_core.ct``): the output
+adds ``balls_ct_m`` (4 x 3, marker model order), ``m2_ct_m``, ``detection`` and ``ct``.
 """
 
 from __future__ import annotations
@@ -18,7 +22,9 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from ppsr_cli import _ct
 from ppsr_cli._io import print_json, read_json_file
+from ppsr_core.errors import InvalidInputError
 from ppsr_core.registration import DEFAULT_FLE_MM, DEFAULT_FRE_THRESHOLD_MM
 from ppsr_core.registration_report import FILE_KEYS, registration_report
 
@@ -27,7 +33,12 @@ __all__ = ["FILE_KEYS", "add_arguments", "format_summary", "registration_report"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the ``register`` options."""
-    parser.add_argument("file", metavar="FILE.json", help="CT ball centres and options (JSON)")
+    parser.add_argument(
+        "file", nargs="?", metavar="FILE.json", help="CT ball centres and options (JSON)"
+    )
+    parser.add_argument("--ct", metavar="DIR", help="a DICOM CT series to detect the balls in")
+    parser.add_argument("--series-uid", metavar="UID", help="the series of DIR (several)")
+    _ct.add_common(parser)
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     parser.add_argument(
         "--fre-threshold-mm",
@@ -47,12 +58,48 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Register, place the CT in the robot frame, print the result. Returns the exit code."""
+    if (args.file is None) == (args.ct is None):
+        raise InvalidInputError("give either FILE.json or --ct DIR")
+    if args.ct is not None:
+        return _run_ct(args)
     doc = read_json_file(args.file)
     result = registration_report(doc, fre_threshold_mm=args.fre_threshold_mm, fle_mm=args.fle_mm)
     if args.json:
         print_json(result)
     else:
         print(format_summary(result))
+    return 0
+
+
+def _run_ct(args: argparse.Namespace) -> int:
+    from ppsr_core.ct.detect import DEFAULT_THRESHOLD_HU
+    from ppsr_core.ct.workflow import analyse_series, ct_registration_report
+
+    threshold = DEFAULT_THRESHOLD_HU if args.threshold_hu is None else args.threshold_hu
+    scan = analyse_series(args.ct, args.series_uid, threshold_hu=threshold)
+    result = ct_registration_report(
+        scan,
+        joint_positions_rad=_ct.joints(args.joints),
+        fre_threshold_mm=args.fre_threshold_mm,
+        fle_mm=args.fle_mm,
+    )
+    if args.markups_out:
+        balls = {f"ball-{n + 1}": p for n, p in enumerate(result["balls_ct_m"])}
+        files = {"marker_balls": ("Fiducial", balls)}
+        if result["m2_ct_m"] is not None:
+            files["m2"] = ("Fiducial", {"M2": result["m2_ct_m"]})
+        result["markups_files"] = _ct.write_markups_files(args.markups_out, files)
+    if args.json:
+        print_json(result)
+        return 0
+    print(format_summary(result))
+    print(f"  detection: {result['detection']['summary']}")
+    for n, b in enumerate(result["detection"]["balls"]):
+        c = ", ".join(f"{v * 1e3:.2f}" for v in b["centre_ct_m"])
+        print(f"    ball {n}: ({c}) mm LPS, radius {b['radius_mm']:.2f} mm, fit {b['quality']:.3f}")
+    if result["m2_ct_m"] is not None:
+        c = ", ".join(f"{v * 1e3:.2f}" for v in result["m2_ct_m"])
+        print(f"    M2: ({c}) mm LPS")
     return 0
 
 

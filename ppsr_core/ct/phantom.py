@@ -341,10 +341,6 @@ def _paint_ball(
     box[...] = box * (1 - cov) + BALL_HU * cov
 
 
-def _uid(root: str, *parts: int) -> str:
-    return root + ".".join(str(p) for p in parts)
-
-
 def write_series(
     folder: str | os.PathLike[str],
     vol: CTVolume,
@@ -429,24 +425,30 @@ def write_phantom(outdir: str | os.PathLike[str], ph: Phantom) -> dict[str, Any]
 
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
-    root = f"2.25.{(ph.seed * 7919 + 104729) % 10**12}{int(ph.voxel_mm[2] * 1000)}."
-    study = _uid(root, 1)
-    frame = _uid(root, 2)
+    from pydicom.uid import generate_uid
+
+    key = [str(ph.seed), repr(ph.voxel_mm), repr(ph.noise_hu), repr(ph.joint_positions_rad)]
+
+    def uid(*parts: str) -> str:
+        return str(generate_uid(prefix=None, entropy_srcs=[*key, *parts]))
+
+    study = uid("study")
+    frame = uid("frame")
     truth = ph.to_dict()
     truth["series"] = {}
     for n, phase in enumerate(PHASES):
         vol = render(ph, phase)
-        uid = _uid(root, 3, n + 1)
+        series_uid = uid("series", phase)
         write_series(
             out / phase,
             vol,
-            series_uid=uid,
+            series_uid=series_uid,
             study_uid=study,
             frame_uid=frame,
             series_number=n + 1,
             description=f"ppsr phantom end of {phase}",
         )
-        truth["series"][phase] = {"series_uid": uid, "folder": phase, **_shape(vol)}
+        truth["series"][phase] = {"series_uid": series_uid, "folder": phase, **_shape(vol)}
     (out / "ground_truth.json").write_text(json.dumps(truth, indent=1, allow_nan=False))
     write_markups(
         out / "lesion.mrk.json",

@@ -1,0 +1,155 @@
+"""From CT series to a registration and a two-scan plan request (CLI and REST alike).
+
+* :func:`analyse_series`: read a folder, detect marker M and M2.
+* :func:`ct_registration_report`: the ``ppsr register --json`` report of the detected balls,
+  plus ``balls_ct_m`` (model order), ``m2_ct_m`` and the ``detection`` report.
+* :func:`ct_plan_request`: a plan request document (``ppsr_core.planning.spec_from_request``)
+  from the two scans' detections and the focus per scan; marker M must agree between the scans
+  within ``MARKER_AGREEMENT_MM`` (the robot did not move), else it is refused.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ppsr_core.ct.detect import DEFAULT_THRESHOLD_HU, Detection, detect_markers
+from ppsr_core.ct.dicom import CTVolume, read_series
+from ppsr_core.errors import CTError, InvalidInputError
+
+__all__ = [
+    "MARKER_AGREEMENT_MM",
+    "CTScan",
+    "MarkerMovedError",
+    "analyse_series",
+    "balls_in_model_order",
+    "ct_plan_request",
+    "ct_registration_report",
+]
+
+#: Largest distance between a ball of marker M in one scan and the same ball in the other [mm].
+MARKER_AGREEMENT_MM: float = 1.0
+
+
+class MarkerMovedError(CTError):
+    """Marker M is not at the same place in the two scans: the robot or the table moved."""
+
+    code = "marker_moved"
+
+
+@dataclass(frozen=True)
+class CTScan:
+    """One read and analysed CT series."""
+
+    volume: CTVolume
+    detection: Detection
+
+
+def analyse_series(
+    folder: str | os.PathLike[str],
+    series_uid: str | None = None,
+    *,
+    threshold_hu: float = DEFAULT_THRESHOLD_HU,
+) -> CTScan:
+    """Read the series of ``folder`` and detect marker M's balls and M2 in it."""
+    vol = read_series(folder, series_uid)
+    return CTScan(vol, detect_markers(vol, threshold_hu=threshold_hu))
+
+
+def balls_in_model_order(balls_ct_m: np.ndarray) -> tuple[np.ndarray, Any]:
+    """The balls reordered as marker M's model (matched by distances), and the Registration."""
+    from ppsr_core.registration import register
+
+    reg = register(np.asarray(balls_ct_m))
+    return np.asarray(balls_ct_m)[list(reg.matched_order)], reg
+
+
+def ct_registration_report(
+    scan: CTScan,
+    *,
+    joint_positions_rad: list[float] | None = None,
+    fre_threshold_mm: float | None = None,
+    fle_mm: float | None = None,
+    targets_ct: list[list[float]] | None = None,
+) -> dict[str, Any]:
+    """The registration report of a scan's detected balls (``ppsr register --ct``)."""
+    from ppsr_core.registration_report import registration_report
+
+    det = scan.detection
+    doc: dict[str, Any] = {"fiducials_ct": det.balls_ct_m.tolist()}
+    if joint_positions_rad is not None:
+        doc["joint_positions_rad"] = list(joint_positions_rad)
+    if targets_ct is not None:
+        doc["targets_ct"] = targets_ct
+    out = registration_report(doc, fre_threshold_mm=fre_threshold_mm, fle_mm=fle_mm)
+    ordered, _ = balls_in_model_order(det.balls_ct_m)
+    out["balls_ct_m"] = ordered.tolist()
+    out["m2_ct_m"] = None if det.m2 is None else det.m2.centre_ct_m.tolist()
+    out["detection"] = det.report()
+    out["ct"] = scan.volume.geometry()
+    return out
+
+
+def _point(value: Any, name: str) -> np.ndarray:
+    try:
+        p = np.array(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"{name} must be 3 numbers [m]") from None
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        raise InvalidInputError(f"{name} must be 3 finite numbers [m]")
+    return p
+
+
+def ct_plan_request(
+    expiration: Detection,
+    inhalation: Detection,
+    focus_ct_m: dict[str, Any],
+    *,
+    joint_positions_rad: list[float] | None = None,
+    agreement_mm: float = MARKER_AGREEMENT_MM,
+    name: str = "ct",
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """A plan request document from the two scans, and what was detected.
+
+    The registration uses the mean of each ball's two detected positions. Returns
+    ``(request, detected)``; ``detected`` holds ``balls_ct_m`` per scan (model order),
+    ``marker_disagreement_mm`` (per ball), ``m2_ct_m`` and ``focus_ct_m`` per scan.
+
+    Raises:
+        MarkerMovedError: a ball moved more than ``agreement_mm`` between the scans.
+        MarkerDetectionError: M2 missing in a scan.
+    """
+    b_exp, _ = balls_in_model_order(expiration.balls_ct_m)
+    b_inh, _ = balls_in_model_order(inhalation.balls_ct_m)
+    moved = np.linalg.norm(b_exp - b_inh, axis=1) * 1e3
+    if float(moved.max()) > agreement_mm:
+        raise MarkerMovedError(
+            f"marker M moved between the two scans: its balls are {moved.max():.2f} mm apart "
+            f"(tolerance {agreement_mm:g} mm); the robot or the table moved, scan again",
+            moved_mm=moved.tolist(),
+            tolerance_mm=agreement_mm,
+        )
+    focus = {ph: _point(focus_ct_m.get(ph), f"focus {ph}") for ph in ("expiration", "inhalation")}
+    m2 = {"expiration": expiration.m2_ct_m, "inhalation": inhalation.m2_ct_m}
+    registration: dict[str, Any] = {"fiducials_ct": ((b_exp + b_inh) / 2).tolist()}
+    if joint_positions_rad is not None:
+        registration["joint_positions_rad"] = list(joint_positions_rad)
+    request = {
+        "name": name,
+        "scans": {
+            ph: {"focus": focus[ph].tolist(), "skin_marker": m2[ph].tolist()}
+            for ph in ("expiration", "inhalation")
+        },
+        "registration": registration,
+    }
+    detected = {
+        "balls_ct_m": {"expiration": b_exp.tolist(), "inhalation": b_inh.tolist()},
+        "marker_disagreement_mm": moved.tolist(),
+        "m2_ct_m": {ph: m2[ph].tolist() for ph in m2},
+        "focus_ct_m": {ph: focus[ph].tolist() for ph in focus},
+        "detection": {"expiration": expiration.report(), "inhalation": inhalation.report()},
+    }
+    return request, detected
