@@ -110,6 +110,9 @@ class Settings(BaseSettings):
     """Largest body of the two routes that take a recorded breathing trace
     (``POST /plans/{id}/simulations``, ``POST /supervision/start``) [bytes]: a trace of
     200,000 samples per array at full float precision is about 10 MB of JSON."""
+    max_ct_body_bytes: int = Field(default=1024**3, ge=1024, le=8 * 1024**3)
+    """Largest zip of a CT series accepted by ``POST /ct-series`` [bytes] (a 512 x 512 x 300
+    series is ~160 MB unpacked)."""
     stream_hz: float = Field(default=30.0, ge=1.0, le=200.0)
     """Frame rate of the supervision stream [Hz]."""
     viewer: bool = True

@@ -28,7 +28,15 @@ from fastapi import APIRouter, FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
 from ppsr_core import __version__
-from server.api.routes import audit, health, plans, registrations, simulations, supervision
+from server.api.routes import (
+    audit,
+    ct_series,
+    health,
+    plans,
+    registrations,
+    simulations,
+    supervision,
+)
 from server.auth import BearerAuthMiddleware, TokenRegistry
 from server.config import Settings
 from server.errors import BodySizeLimitMiddleware, install_exception_handlers
@@ -147,6 +155,7 @@ def create_app(
     api.include_router(plans.router)
     api.include_router(simulations.router)
     api.include_router(supervision.router)
+    api.include_router(ct_series.router)
     app.include_router(api)
     app.state.session = None
     app.state.dashboard = None
@@ -162,6 +171,7 @@ def create_app(
     trace_routes = [
         ("POST", rf"{API_PREFIX}/plans/[^/]+/simulations", settings.max_trace_body_bytes),
         ("POST", rf"{API_PREFIX}/supervision/start", settings.max_trace_body_bytes),
+        ("POST", rf"{API_PREFIX}/ct-series", settings.max_ct_body_bytes),
     ]
     app.add_middleware(
         BodySizeLimitMiddleware,

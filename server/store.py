@@ -1,7 +1,8 @@
 """Embedded persistence: one SQLite file (stdlib ``sqlite3``, WAL) behind a typed :class:`Store`.
 
-Tables: ``registrations``, ``plans``, ``simulations`` and an append-only ``audit`` log (SQLite
-triggers refuse UPDATE and DELETE on it), plus ``schema_version``. Every JSON column is written
+Tables: ``registrations``, ``plans``, ``simulations``, ``ct_series`` (schema 2) and an
+append-only ``audit`` log (SQLite triggers refuse UPDATE and DELETE on it), plus
+``schema_version``. Every JSON column is written
 with ``allow_nan=False``: no NaN ever reaches the disk.
 
 Thread-safety: one connection shared by all threads of the process, behind a lock (the API's
@@ -44,7 +45,7 @@ RESTART_REASON = "server restarted while the run was in flight"
 #: Actor name of entries written by the server itself.
 SYSTEM_ACTOR = "system"
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 _SCHEMA_V1 = """
 CREATE TABLE registrations (
@@ -107,8 +108,24 @@ BEGIN
 END;
 """
 
+#: Version 2: uploaded CT series (``POST /ct-series``; files under ``<data_dir>/ct/<id>/``).
+_SCHEMA_V2 = """
+CREATE TABLE ct_series (
+    id          TEXT PRIMARY KEY,
+    created_at  TEXT NOT NULL,
+    actor       TEXT NOT NULL,
+    series_uid  TEXT NOT NULL,
+    folder      TEXT NOT NULL,
+    n_files     INTEGER NOT NULL CHECK (n_files >= 0),
+    bytes       INTEGER NOT NULL CHECK (bytes >= 0),
+    geometry    TEXT NOT NULL,
+    detection   TEXT NOT NULL
+);
+CREATE INDEX ct_series_created ON ct_series (created_at);
+"""
+
 #: version -> DDL bringing the schema from version-1 to version.
-_MIGRATIONS: dict[int, str] = {1: _SCHEMA_V1}
+_MIGRATIONS: dict[int, str] = {1: _SCHEMA_V1, 2: _SCHEMA_V2}
 
 
 # --- errors -------------------------------------------------------------------------------
@@ -433,6 +450,44 @@ class Store:
         )
         total = self._read("SELECT COUNT(*) FROM registrations")[0][0]
         return Page([_registration(r) for r in rows], int(total), limit, offset)
+
+    # --- CT series (schema 2) -------------------------------------------------------------
+
+    def create_ct_series(self, record: Mapping[str, Any], *, actor: str) -> dict[str, Any]:
+        """Store an uploaded CT series: ``id``, ``series_uid``, ``folder`` (relative to the
+        data dir), ``n_files``, ``bytes``, ``geometry`` and ``detection`` (JSON-ready)."""
+        row = {**to_jsonable(dict(record)), "created_at": utc_now(), "actor": actor}
+        with self._tx() as c:
+            c.execute(
+                "INSERT INTO ct_series (id, created_at, actor, series_uid, folder, n_files,"
+                " bytes, geometry, detection) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (
+                    row["id"],
+                    row["created_at"],
+                    actor,
+                    row["series_uid"],
+                    row["folder"],
+                    int(row["n_files"]),
+                    int(row["bytes"]),
+                    _dumps(row["geometry"]),
+                    _dumps(row["detection"]),
+                ),
+            )
+        return row
+
+    def get_ct_series(self, series_id: str) -> dict[str, Any]:
+        """The CT series with that id. Raises :class:`NotFoundError`."""
+        rows = self._read("SELECT * FROM ct_series WHERE id = ?", (series_id,))
+        if not rows:
+            raise NotFoundError("ct series", series_id)
+        r = rows[0]
+        return {
+            **{k: r[k] for k in ("id", "created_at", "actor", "series_uid", "folder")},
+            "n_files": int(r["n_files"]),
+            "bytes": int(r["bytes"]),
+            "geometry": _loads(r["geometry"]),
+            "detection": _loads(r["detection"]),
+        }
 
     # --- plans ----------------------------------------------------------------------------
 

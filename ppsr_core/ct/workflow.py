@@ -27,6 +27,7 @@ __all__ = [
     "analyse_series",
     "balls_in_model_order",
     "ct_plan_request",
+    "ct_plan_request_points",
     "ct_registration_report",
 ]
 
@@ -112,7 +113,30 @@ def ct_plan_request(
     agreement_mm: float = MARKER_AGREEMENT_MM,
     name: str = "ct",
 ) -> tuple[dict[str, Any], dict[str, Any]]:
-    """A plan request document from the two scans, and what was detected.
+    """A plan request document from the two scans' detections (:func:`ct_plan_request_points`),
+    with both detection reports under ``detected["detection"]``."""
+    request, detected = ct_plan_request_points(
+        {"expiration": expiration.balls_ct_m, "inhalation": inhalation.balls_ct_m},
+        {"expiration": expiration.m2_ct_m, "inhalation": inhalation.m2_ct_m},
+        focus_ct_m,
+        joint_positions_rad=joint_positions_rad,
+        agreement_mm=agreement_mm,
+        name=name,
+    )
+    detected["detection"] = {"expiration": expiration.report(), "inhalation": inhalation.report()}
+    return request, detected
+
+
+def ct_plan_request_points(
+    balls_ct_m: dict[str, Any],
+    m2_ct_m: dict[str, Any],
+    focus_ct_m: dict[str, Any],
+    *,
+    joint_positions_rad: list[float] | None = None,
+    agreement_mm: float = MARKER_AGREEMENT_MM,
+    name: str = "ct",
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """A plan request document from the detected points of the two scans (LPS, metres).
 
     The registration uses the mean of each ball's two detected positions. Returns
     ``(request, detected)``; ``detected`` holds ``balls_ct_m`` per scan (model order),
@@ -120,10 +144,11 @@ def ct_plan_request(
 
     Raises:
         MarkerMovedError: a ball moved more than ``agreement_mm`` between the scans.
-        MarkerDetectionError: M2 missing in a scan.
+        InvalidInputError: a point that is not 3 finite numbers.
     """
-    b_exp, _ = balls_in_model_order(expiration.balls_ct_m)
-    b_inh, _ = balls_in_model_order(inhalation.balls_ct_m)
+    phases = ("expiration", "inhalation")
+    b_exp, _ = balls_in_model_order(np.asarray(balls_ct_m["expiration"], dtype=float))
+    b_inh, _ = balls_in_model_order(np.asarray(balls_ct_m["inhalation"], dtype=float))
     moved = np.linalg.norm(b_exp - b_inh, axis=1) * 1e3
     if float(moved.max()) > agreement_mm:
         raise MarkerMovedError(
@@ -132,24 +157,22 @@ def ct_plan_request(
             moved_mm=moved.tolist(),
             tolerance_mm=agreement_mm,
         )
-    focus = {ph: _point(focus_ct_m.get(ph), f"focus {ph}") for ph in ("expiration", "inhalation")}
-    m2 = {"expiration": expiration.m2_ct_m, "inhalation": inhalation.m2_ct_m}
+    focus = {ph: _point(focus_ct_m.get(ph), f"focus {ph}") for ph in phases}
+    m2 = {ph: _point(m2_ct_m.get(ph), f"M2 {ph}") for ph in phases}
     registration: dict[str, Any] = {"fiducials_ct": ((b_exp + b_inh) / 2).tolist()}
     if joint_positions_rad is not None:
         registration["joint_positions_rad"] = list(joint_positions_rad)
     request = {
         "name": name,
         "scans": {
-            ph: {"focus": focus[ph].tolist(), "skin_marker": m2[ph].tolist()}
-            for ph in ("expiration", "inhalation")
+            ph: {"focus": focus[ph].tolist(), "skin_marker": m2[ph].tolist()} for ph in phases
         },
         "registration": registration,
     }
     detected = {
         "balls_ct_m": {"expiration": b_exp.tolist(), "inhalation": b_inh.tolist()},
         "marker_disagreement_mm": moved.tolist(),
-        "m2_ct_m": {ph: m2[ph].tolist() for ph in m2},
-        "focus_ct_m": {ph: focus[ph].tolist() for ph in focus},
-        "detection": {"expiration": expiration.report(), "inhalation": inhalation.report()},
+        "m2_ct_m": {ph: m2[ph].tolist() for ph in phases},
+        "focus_ct_m": {ph: focus[ph].tolist() for ph in phases},
     }
     return request, detected
