@@ -143,11 +143,10 @@ def _ct_request(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any
             "inhalation": _ct.floats(args.focus_inhalation, 3, "--focus-inhalation"),
         }
     threshold = DEFAULT_THRESHOLD_HU if args.threshold_hu is None else args.threshold_hu
+    q = _ct.joints(args.joints)  # checked before the series are read
     exp = analyse_series(args.ct_expiration, threshold_hu=threshold)
     inh = analyse_series(args.ct_inhalation, threshold_hu=threshold)
-    request, detected = ct_plan_request(
-        exp.detection, inh.detection, focus, joint_positions_rad=_ct.joints(args.joints)
-    )
+    request, detected = ct_plan_request(exp.detection, inh.detection, focus, joint_positions_rad=q)
     detected["series"] = {"expiration": exp.volume.geometry(), "inhalation": inh.volume.geometry()}
     return request, detected
 
@@ -177,7 +176,7 @@ def run(args: argparse.Namespace) -> int:
 
     ct = args.ct_expiration is not None or args.ct_inhalation is not None
     if sum((args.file is not None, args.scenario is not None, ct)) != 1:
-        _fail("give either FILE.json, --scenario NAME or --ct-expiration/--ct-inhalation DIR")
+        _fail("give either FILE.json or --scenario NAME (or --ct-expiration/--ct-inhalation DIR)")
     ct_info: dict[str, Any] | None = None
     if args.trajectory_stride is not None and args.trajectory_stride < 1:
         _fail("--trajectory-stride must be >= 1")

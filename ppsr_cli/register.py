@@ -76,10 +76,11 @@ def _run_ct(args: argparse.Namespace) -> int:
     from ppsr_core.ct.workflow import analyse_series, ct_registration_report
 
     threshold = DEFAULT_THRESHOLD_HU if args.threshold_hu is None else args.threshold_hu
+    q = _ct.joints(args.joints)  # checked before the series is read
     scan = analyse_series(args.ct, args.series_uid, threshold_hu=threshold)
     result = ct_registration_report(
         scan,
-        joint_positions_rad=_ct.joints(args.joints),
+        joint_positions_rad=q,
         fre_threshold_mm=args.fre_threshold_mm,
         fle_mm=args.fle_mm,
     )

@@ -111,9 +111,9 @@ def summarize(objects: tuple[DetectedObject, ...] | list[DetectedObject]) -> str
     others = [o for o in objects if o.kind == "other"]
     if others:
         big = max(others, key=lambda o: o.n_voxels)
-        text += " (largest {:.0f} x {:.0f} x {:.0f} mm{})".format(
-            *big.size_mm, f", {big.reason}" if big.reason else ""
-        )
+        sx, sy, sz = big.size_mm
+        why = f", {big.reason}" if big.reason else ""
+        text += f" (largest {sx:.0f} x {sy:.0f} x {sz:.0f} mm{why})"
     return text
 
 

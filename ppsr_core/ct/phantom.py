@@ -359,7 +359,7 @@ def write_series(
     """
     import pydicom
     from pydicom.dataset import FileMetaDataset
-    from pydicom.uid import PYDICOM_IMPLEMENTATION_UID, ExplicitVRLittleEndian
+    from pydicom.uid import PYDICOM_IMPLEMENTATION_UID, UID, ExplicitVRLittleEndian
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -370,8 +370,8 @@ def write_series(
     paths = []
     for k in range(nk):
         meta = FileMetaDataset()
-        meta.MediaStorageSOPClassUID = CT_IMAGE_STORAGE
-        sop_uid = f"{series_uid}.{k + 1}"
+        meta.MediaStorageSOPClassUID = UID(CT_IMAGE_STORAGE)
+        sop_uid = UID(f"{series_uid}.{k + 1}")
         meta.MediaStorageSOPInstanceUID = sop_uid
         meta.TransferSyntaxUID = ExplicitVRLittleEndian
         meta.ImplementationClassUID = PYDICOM_IMPLEMENTATION_UID
