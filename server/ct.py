@@ -152,7 +152,7 @@ def store_series(
     Raises:
         UploadError, CTError (MarkerDetectionError included): nothing is kept then.
     """
-    from ppsr_core.ct.workflow import analyse_series, balls_in_model_order
+    from ppsr_core.ct.workflow import analyse_series
 
     series_id = uuid.uuid4().hex
     root = ct_root(data_dir)
@@ -162,25 +162,106 @@ def store_series(
         if not any(dest.iterdir()):
             raise CTError("the zip holds no file")
         scan = analyse_series(dest, series_uid)
-        ordered, _ = balls_in_model_order(scan.detection.balls_ct_m)
-        detection = scan.detection.report()
-        detection["balls_ct_m"] = ordered.tolist()
-        detection["m2_ct_m"] = scan.detection.m2_ct_m.tolist()
-        record = {
-            "id": series_id,
-            "series_uid": scan.volume.series_uid,
-            "folder": f"ct/{series_id}",
-            "n_files": len(scan.volume.meta.get("files", [])),
-            "bytes": nbytes,
-            "geometry": scan.volume.geometry(),
-            "detection": detection,
-        }
+        record = _record(series_id, scan, f"ct/{series_id}", nbytes)
         return store.create_ct_series(record, actor=actor)
     except BaseException:
         shutil.rmtree(dest, ignore_errors=True)
         raise
 
 
+def _record(series_id: str, scan: Any, folder: str, nbytes: int) -> dict[str, Any]:
+    """The ``ct_series`` row of an analysed scan (balls in marker model order)."""
+    from ppsr_core.ct.workflow import balls_in_model_order
+
+    ordered, _ = balls_in_model_order(scan.detection.balls_ct_m)
+    detection = scan.detection.report()
+    detection["balls_ct_m"] = ordered.tolist()
+    detection["m2_ct_m"] = scan.detection.m2_ct_m.tolist()
+    return {
+        "id": series_id,
+        "series_uid": scan.volume.series_uid,
+        "folder": folder,
+        "n_files": len(scan.volume.meta.get("files", [])),
+        "bytes": nbytes,
+        "geometry": scan.volume.geometry(),
+        "detection": detection,
+    }
+
+
+def ct_plan_source(
+    request: dict[str, Any], expiration_id: str, inhalation_id: str, detected: dict[str, Any]
+) -> dict[str, Any]:
+    """The stored source of a CT plan: the plain request document (it alone rebuilds the
+    plan) plus ``ct`` (the series ids and the detected points, for the dashboard)."""
+    from server.plans import request_source
+
+    return {
+        **request_source(request),
+        "ct": {"expiration_id": expiration_id, "inhalation_id": inhalation_id, **detected},
+    }
+
+
 def series_folder(data_dir: Path, record: dict[str, Any]) -> Path:
     """The folder of a stored series' files."""
     return Path(data_dir) / record["folder"]
+
+
+#: Name of the CT-based plan ``ppsr serve --demo`` creates beside the scenario one.
+DEMO_CT_PLAN_NAME = "demo-ct"
+#: Voxel of the demo phantom [mm]: coarse, so the first start stays fast (~2 s).
+DEMO_VOXEL_MM = (1.0, 1.0, 2.0)
+
+
+def analyse_folder(store: Store, data_dir: Path, folder: Path, *, actor: str) -> dict[str, Any]:
+    """Read, detect and store a series already under the data dir (no upload)."""
+    from ppsr_core.ct.workflow import analyse_series
+
+    scan = analyse_series(folder)
+    nbytes = sum(p.stat().st_size for p in folder.iterdir() if p.is_file())
+    record = _record(uuid.uuid4().hex, scan, folder.relative_to(data_dir).as_posix(), nbytes)
+    return store.create_ct_series(record, actor=actor)
+
+
+def ensure_demo_ct_plan(provider: Any, data_dir: Path) -> tuple[Any, bool]:
+    """The plan named :data:`DEMO_CT_PLAN_NAME`, made from the phantom if none exists.
+
+    The phantom is written once under ``<data_dir>/ct/demo-phantom/`` (kept: a later start
+    that lost the plan reuses it); both series are stored as CT series records; the plan is
+    built as ``POST /ct-series/plans`` builds one, with the phantom's joints and lesion.
+    Returns ``(record, created)``.
+    """
+    import json
+
+    from ppsr_core.ct.markups import focus_points
+    from ppsr_core.ct.phantom import make_phantom, write_phantom
+    from ppsr_core.ct.workflow import ct_plan_request_points
+    from server.plans import find_plan_by_name
+    from server.store import SYSTEM_ACTOR
+
+    store: Store = provider.store
+    existing = find_plan_by_name(store, DEMO_CT_PLAN_NAME)
+    if existing is not None:
+        return existing, False
+    folder = ct_root(data_dir) / "demo-phantom"
+    truth_file = folder / "ground_truth.json"
+    if not truth_file.is_file():
+        shutil.rmtree(folder, ignore_errors=True)
+        write_phantom(folder, make_phantom(voxel_mm=DEMO_VOXEL_MM, noise_hu=20.0, seed=0))
+    truth = json.loads(truth_file.read_text())
+    records = {
+        phase: analyse_folder(store, Path(data_dir), folder / phase, actor=SYSTEM_ACTOR)
+        for phase in ("expiration", "inhalation")
+    }
+    focus = focus_points(folder / "lesion.mrk.json")
+    request, detected = ct_plan_request_points(
+        {ph: r["detection"]["balls_ct_m"] for ph, r in records.items()},
+        {ph: r["detection"]["m2_ct_m"] for ph, r in records.items()},
+        focus,
+        joint_positions_rad=truth["joint_positions_rad"],
+        name=DEMO_CT_PLAN_NAME,
+    )
+    source = ct_plan_source(
+        request, records["expiration"]["id"], records["inhalation"]["id"], detected
+    )
+    record, _ = provider.create(source, actor=SYSTEM_ACTOR, name=DEMO_CT_PLAN_NAME)
+    return record, True

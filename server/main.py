@@ -106,6 +106,8 @@ def create_app(
         app.state.plans = PlanProvider(opened)
         app.state.simulations = SimulationRunner(opened)
         demo_plan_id = _demo_plan(app.state.plans, demo_scenario) if demo_scenario else None
+        if demo_scenario:
+            _demo_ct_plan(app.state.plans, settings)
         opened.append_audit(
             actor=SYSTEM_ACTOR,
             action="server.start",
@@ -202,6 +204,19 @@ def _demo_plan(provider: PlanProvider, scenario: str) -> str | None:
     if created:
         logger.info("demo plan %s created from scenario %r", record.id, scenario)
     return record.id
+
+
+def _demo_ct_plan(provider: PlanProvider, settings: Settings) -> None:
+    """The CT-based demo plan beside the scenario one (``server/ct.py``); never fatal."""
+    from server.ct import ensure_demo_ct_plan
+
+    try:
+        record, created = ensure_demo_ct_plan(provider, settings.data_dir)
+    except Exception:
+        logger.exception("CT demo plan not created")
+        return
+    if created:
+        logger.info("CT demo plan %s created from the phantom", record.id)
 
 
 def _open_supervision(app: FastAPI, store: Store) -> None:

@@ -13,7 +13,8 @@ L = +x_robot, P = -z_robot, S = +y_robot (:func:`T_robot_ct_default`). The phant
 * the skin marker M2: a ceramic ball of radius :data:`M2_RADIUS_M` on the anterior skin
   (the body's AP axis grows by the skin's 6 mm rise on inhalation, so M2 stays on it);
 * marker M's four balls (:data:`ppsr_core.marker.BALL_RADIUS_M`) at the robot's pose of the
-  scan (the clinical plan's first configuration, perturbed per seed for random poses).
+  scan (the needle guide on the entry line at end of expiration, 30 mm above M2; perturbed
+  per seed for random poses).
 
 Balls are rendered with their exact partial volume (the chord of the sphere through each
 slice's thickness, averaged over 8 x 8 points in the pixel), the whole image is blurred by a
@@ -79,11 +80,14 @@ def T_robot_ct_default() -> np.ndarray:  # noqa: N802
 
 @functools.lru_cache(maxsize=1)
 def _scan_pose() -> tuple[float, ...]:
-    """The robot configuration during the scans: the clinical plan's first one."""
-    from ppsr_core.planning import PlanSpec, build_plan
+    """The robot configuration during the scans: the needle guide on the clinical scenario's
+    entry line at end of expiration (through M2, aiming at the focus, 30 mm standoff)."""
+    from ppsr_core.planning.scenarios import clinical_points
+    from ppsr_core.robot import default_robot
 
-    plan = build_plan(PlanSpec.scenario("clinical"))
-    return tuple(float(v) for v in plan.q_d[0])
+    pts = clinical_points()
+    q = default_robot().solve_guide_ik(pts.skin_marker_expiration, pts.focus_expiration, 0.03)
+    return tuple(float(v) for v in q)
 
 
 @dataclass(frozen=True)

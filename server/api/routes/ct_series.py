@@ -24,8 +24,7 @@ from starlette.concurrency import run_in_threadpool
 
 from server.api.deps import ActorDep, SettingsDep, StoreDep, get_actor
 from server.api.routes.plans import PlansDep
-from server.ct import store_series
-from server.plans import request_source
+from server.ct import ct_plan_source, store_series
 from server.schemas import (
     AUTH_RESPONSES,
     NOT_FOUND_RESPONSES,
@@ -183,17 +182,6 @@ def create_ct_plan(
         },
     )
     return PlanPublic.from_record(record)
-
-
-def ct_plan_source(
-    request: dict[str, Any], expiration_id: str, inhalation_id: str, detected: dict[str, Any]
-) -> dict[str, Any]:
-    """The stored source of a CT plan: the plain request document (it alone rebuilds the
-    plan) plus ``ct`` (the series ids and the detected points, for the dashboard)."""
-    return {
-        **request_source(request),
-        "ct": {"expiration_id": expiration_id, "inhalation_id": inhalation_id, **detected},
-    }
 
 
 @router.get(
