@@ -335,6 +335,7 @@ class Dashboard:
         try:
             plan, spec = self._plans.get(plan_id)
             self.scene.set_plan(plan.tip_d, spec.points, plan.q_d[0])
+            self.scene.ct.show_plan(self._plans, plan_id, plan)
         except (KeyError, PPSRError) as exc:
             _log.warning("viewer: plan %s not drawn: %s", plan_id, exc)
             return
@@ -354,6 +355,7 @@ class Dashboard:
         try:
             plan, spec = self._plans.get(plan_id)
             self.scene.set_plan(plan.tip_d, spec.points, plan.q_d[0])
+            self.scene.ct.show_plan(self._plans, plan_id, plan)
         except (KeyError, PPSRError) as exc:
             _log.warning("viewer: plan %s not previewed: %s", plan_id, exc)
             return False

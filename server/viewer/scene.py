@@ -350,6 +350,9 @@ class SupervisionScene:
         self._needle_colour: tuple[int, int, int] = _C_NEEDLE
         self._skin_rotation = np.eye(3)
         self.last_frame: SceneFrame | None = None
+        from server.viewer.ct_layer import CTLayer
+
+        self.ct = CTLayer(server)  # the CT slice of a plan made from CT (ct_layer.py)
         self._build()
         q_home = getattr(robot, "q_home", None)
         q0 = pin.neutral(self._model) if q_home is None else _vec("robot.q_home", q_home, 7)
