@@ -217,7 +217,34 @@ def existing_ids(shared_client: TestClient) -> dict[str, str]:
                 break
             time.sleep(0.1)
         assert status == "done", f"the 1-iteration simulation ended {status!r}"
+    if "/api/v1/ct-series" in paths:
+        ids["series_id"] = _ct_series_id(client)
     return ids
+
+
+def _ct_series_id(client: TestClient) -> str:
+    """Upload a small phantom series (``ppsr_core/ct/phantom.py``) and return its id."""
+    import io
+    import tempfile
+    import zipfile
+    from pathlib import Path
+
+    from ppsr_core.ct.phantom import make_phantom, render, write_series
+
+    with tempfile.TemporaryDirectory() as tmp:
+        vol = render(make_phantom(voxel_mm=(1.2, 1.2, 2.5), seed=1), "expiration")
+        write_series(tmp, vol, series_uid="2.25.4242", study_uid="2.25.4243", frame_uid="2.25.4")
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+            for p in sorted(Path(tmp).iterdir()):
+                zf.write(p, p.name)
+    r = client.post(
+        "/api/v1/ct-series",
+        content=buf.getvalue(),
+        headers={**AUTH, "Content-Type": "application/zip"},
+    )
+    assert r.status_code == 201, r.text
+    return str(r.json()["id"])
 
 
 def test_fuzz_operation_with_real_ids(

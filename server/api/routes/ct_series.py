@@ -100,7 +100,11 @@ class CTPlanCreate(RequestModel):
     openapi_extra={
         "requestBody": {
             "required": True,
-            "content": {"application/zip": {"schema": {"type": "string", "format": "binary"}}},
+            "description": "A zip of the series' DICOM files (sent as application/zip or "
+            "application/octet-stream; the bytes are what counts)",
+            "content": {
+                "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}
+            },
         }
     },
 )
