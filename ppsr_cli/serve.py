@@ -153,7 +153,11 @@ def run(args: argparse.Namespace) -> int:
         n = len(store.recovered_simulation_ids)
         print(f"ppsr serve: {n} run(s) in flight at the last stop marked failed", file=out)
     if args.demo:
-        print(f"ppsr serve: demo scenario {DEMO_SCENARIO!r} will be preloaded", file=out)
+        print(
+            f"ppsr serve: demo scenario {DEMO_SCENARIO!r} and the CT plan 'demo-ct' (phantom) "
+            "will be preloaded",
+            file=out,
+        )
     out.flush()
 
     config = uvicorn.Config(

@@ -413,7 +413,7 @@ def test_provider_builds_once_per_id_and_evicts_lru(data_dir: Path, paper: dict,
 # --- ppsr serve --demo -------------------------------------------------------------------------
 
 
-def test_demo_creates_the_paper_plan_once(tmp_path: Path) -> None:
+def test_demo_creates_the_paper_and_ct_plans_once(tmp_path: Path) -> None:
     settings = Settings(data_dir=tmp_path / "d", token=TOKEN, viewer=False)
     ids = []
     for _ in range(2):
@@ -423,8 +423,12 @@ def test_demo_creates_the_paper_plan_once(tmp_path: Path) -> None:
             start = client.get(
                 "/api/v1/audit", params={"action": "server.start", "limit": 1}, headers=AUTH
             ).json()["items"][0]
-        assert page["total"] == 1
-        demo = page["items"][0]
+        # The paper demo and, beside it, the CT-based one (server/ct.py), each once.
+        assert page["total"] == 2
+        by_name = {p["name"]: p for p in page["items"]}
+        assert set(by_name) == {"demo", "demo-ct"}
+        assert by_name["demo-ct"]["source"]["ct"]["expiration_id"]
+        demo = by_name["demo"]
         assert demo["name"] == "demo" and demo["actor"] == "system"
         assert demo["summary"]["scenario"] == "paper"
         assert start["details"]["demo_plan_id"] == demo["id"]
