@@ -86,6 +86,15 @@ def _print_table(summary: dict[str, Any]) -> None:
     ]
     if "tre_at_focus_mm" in summary:
         lines.append(f"  predicted TRE at the focus: {summary['tre_at_focus_mm']:.3f} mm")
+    if "ct" in summary:
+        ct = summary["ct"]
+        lines.append(
+            "  from CT: marker M agrees between the scans within "
+            f"{max(ct['marker_disagreement_mm']):.3f} mm; expiration: "
+            f"{ct['detection']['expiration']['summary']}"
+        )
+        if "markups_files" in ct:
+            lines.append(f"  markups written: {', '.join(ct['markups_files'])}")
     lines.append("  feasibility:")
     lines.append("    joint       margin[rad]  peak speed / limit [rad/s]  peak acc [rad/s^2]")
     for j in range(6):
