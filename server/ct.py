@@ -1,4 +1,5 @@
-"""Uploaded CT series: a zip of DICOM files in, a stored, analysed series out.
+"""Uploaded CT series: a zip (or multipart files) of DICOM files in, a stored, analysed
+series out.
 
 The body of ``POST /api/v1/ct-series`` (a zip) is streamed to a temporary file under
 ``<data_dir>/ct/`` and refused before anything is unpacked when
@@ -10,10 +11,13 @@ The body of ``POST /api/v1/ct-series`` (a zip) is streamed to a temporary file u
   expands more than :data:`MAX_RATIO` times (a zip bomb); while unpacking, the bytes actually
   produced are counted too, so a zip lying about its sizes stops at the limit.
 
-The unpacked files are read (``ppsr_core.ct.dicom.read_series``, ``series_uid`` to pick one
-of several) and marker M and M2 detected; a series that cannot be read or has no marker is
-refused (422, with what was found) and its files removed. A kept one lives in
-``<data_dir>/ct/<id>/`` and in the ``ct_series`` table (schema 2): it survives restarts.
+A ``multipart/form-data`` body (one part per file) is parsed by the standard library's email
+parser (in memory, so at most :data:`MAX_MULTIPART_BYTES`); its parts' file names are never
+used as paths either. The unpacked files are read (``ppsr_core.ct.dicom.read_series``,
+``series_uid`` to pick one of several) and marker M and M2 detected; a series that cannot be
+read or has no marker is refused (422, with what was found) and its files removed. A kept
+one lives in ``<data_dir>/ct/<id>/`` and in the ``ct_series`` table (schema 2): it survives
+restarts.
 """
 
 from __future__ import annotations
@@ -35,6 +39,9 @@ MAX_MEMBERS = 5000
 MAX_RATIO = 200.0
 #: Largest total of unpacked bytes [bytes].
 MAX_UNPACKED_BYTES = 2 * 1024**3
+#: Largest multipart body (parsed in memory by the standard library's email parser) [bytes];
+#: a larger series goes as a zip.
+MAX_MULTIPART_BYTES = 256 * 1024**2
 
 
 class UploadError(InvalidInputError):
@@ -138,6 +145,58 @@ def unpack_zip(zip_path: Path, dest: Path, *, max_unpacked_bytes: int = MAX_UNPA
         return written
 
 
+def unpack_multipart(
+    body_path: Path, content_type: str, dest: Path, *, max_unpacked_bytes: int = MAX_UNPACKED_BYTES
+) -> int:
+    """Write the file parts of a ``multipart/form-data`` body into ``dest`` as ``NNNN.dcm``
+    (the part's file name is never used as a path). Returns the bytes written.
+
+    Raises:
+        UploadError: over :data:`MAX_MULTIPART_BYTES`, not multipart, no boundary, too many
+            parts or bytes.
+    """
+    import email.parser
+    import email.policy
+
+    size = body_path.stat().st_size
+    if size > MAX_MULTIPART_BYTES:
+        raise UploadError(
+            f"a multipart upload is at most {MAX_MULTIPART_BYTES} bytes (got {size}); send "
+            "a larger series as a zip",
+            bytes=size,
+            limit=MAX_MULTIPART_BYTES,
+        )
+    if "boundary=" not in content_type:
+        raise UploadError("multipart/form-data without a boundary")
+    head = f"Content-Type: {content_type}\r\nMIME-Version: 1.0\r\n\r\n".encode("latin-1")
+    msg = email.parser.BytesParser(policy=email.policy.HTTP).parsebytes(
+        head + body_path.read_bytes()
+    )
+    if not msg.is_multipart():
+        raise UploadError("the body is not a multipart/form-data message")
+    parts = [p for p in msg.iter_parts() if p.get_filename() is not None]
+    if len(parts) > MAX_MEMBERS:
+        raise UploadError(
+            f"the upload holds {len(parts)} files; at most {MAX_MEMBERS}",
+            members=len(parts),
+            limit=MAX_MEMBERS,
+        )
+    dest.mkdir(parents=True, exist_ok=True)
+    written = 0
+    for n, part in enumerate(parts):
+        data = part.get_payload(decode=True)
+        if not isinstance(data, bytes):
+            raise UploadError(f"file part {n} cannot be decoded")
+        written += len(data)
+        if written > max_unpacked_bytes:
+            raise UploadError(
+                f"the files add up to more than {max_unpacked_bytes} bytes",
+                limit=max_unpacked_bytes,
+            )
+        (dest / f"{n:04d}.dcm").write_bytes(data)
+    return written
+
+
 def store_series(
     store: Store,
     data_dir: Path,
@@ -146,8 +205,10 @@ def store_series(
     actor: str,
     series_uid: str | None = None,
     max_unpacked_bytes: int = MAX_UNPACKED_BYTES,
+    content_type: str = "application/zip",
 ) -> dict[str, Any]:
-    """Unpack, read, detect and store one uploaded series. Returns the stored record.
+    """Unpack (a zip, or a ``multipart/form-data`` body of files), read, detect and store one
+    uploaded series. Returns the stored record.
 
     Raises:
         UploadError, CTError (MarkerDetectionError included): nothing is kept then.
@@ -158,9 +219,14 @@ def store_series(
     root = ct_root(data_dir)
     dest = root / series_id
     try:
-        nbytes = unpack_zip(zip_path, dest, max_unpacked_bytes=max_unpacked_bytes)
-        if not any(dest.iterdir()):
-            raise CTError("the zip holds no file")
+        if content_type.lower().startswith("multipart/form-data"):
+            nbytes = unpack_multipart(
+                zip_path, content_type, dest, max_unpacked_bytes=max_unpacked_bytes
+            )
+        else:
+            nbytes = unpack_zip(zip_path, dest, max_unpacked_bytes=max_unpacked_bytes)
+        if not dest.is_dir() or not any(dest.iterdir()):
+            raise CTError("the upload holds no file")
         scan = analyse_series(dest, series_uid)
         record = _record(series_id, scan, f"ct/{series_id}", nbytes)
         return store.create_ct_series(record, actor=actor)

@@ -184,3 +184,24 @@ def test_series_without_marker_says_what_was_found(client: TestClient, tmp_path:
 def test_unknown_series_404_and_auth(client: TestClient) -> None:
     assert client.get("/api/v1/ct-series/" + "a" * 32, headers=AUTH).status_code == 404
     assert client.post("/api/v1/ct-series", content=b"x").status_code == 401
+
+
+def test_multipart_upload(client: TestClient, phantom: Path) -> None:
+    files = [
+        ("files", (f"../{p.name}", p.read_bytes(), "application/dicom"))
+        for p in sorted((phantom / "inhalation").iterdir())
+    ]
+    r = client.post("/api/v1/ct-series", files=files, headers=AUTH)
+    assert r.status_code == 201, r.text
+    truth = json.loads((phantom / "ground_truth.json").read_text())
+    assert r.json()["series_uid"] == truth["series"]["inhalation"]["series_uid"]
+    np.testing.assert_allclose(r.json()["detection"]["balls_ct_m"], truth["balls_ct_m"], atol=1e-4)
+    # The parts' names ("../CT0001.dcm") were not used as paths.
+    folder = Path(client.app.state.settings.data_dir) / r.json()["folder"]
+    assert sorted(p.name for p in folder.iterdir())[0] == "0000.dcm"
+    r = client.post(
+        "/api/v1/ct-series",
+        files=[("files", ("a.txt", b"hello", "text/plain"))],
+        headers=AUTH,
+    )
+    assert r.status_code == 422 and "no DICOM file" in r.json()["detail"]["message"]

@@ -1,7 +1,7 @@
 """``/ct-series``: upload a DICOM CT series (zip), see what was detected, register and plan
 from stored series (``server/ct.py``).
 
-* ``POST /ct-series`` (body: a zip, ``Content-Type: application/zip``; ``?series_uid=`` picks
+* ``POST /ct-series`` (body: a zip, or ``multipart/form-data`` files; ``?series_uid=`` picks
   one of several series): 201 with the geometry and the detected marker M and M2; 413 over
   ``max_ct_body_bytes``, 422 for a refused zip (traversal, bomb) or series (``ct_*`` codes,
   ``marker_detection_failed`` saying what was found).
@@ -101,9 +101,10 @@ class CTPlanCreate(RequestModel):
         "requestBody": {
             "required": True,
             "description": "A zip of the series' DICOM files (sent as application/zip or "
-            "application/octet-stream; the bytes are what counts)",
+            "application/octet-stream; the bytes are what counts), or multipart/form-data "
+            "with one file part per DICOM file (at most 256 MB)",
             "content": {
-                "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}
+                "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
             },
         }
     },
@@ -115,7 +116,8 @@ async def upload_series(
     actor: ActorDep,
     series_uid: Annotated[str | None, Query(min_length=1, max_length=64)] = None,
 ) -> CTSeriesPublic:
-    """Upload one DICOM CT series as a zip; it is read, marker M and M2 detected, stored."""
+    """Upload one DICOM CT series as a zip, or as ``multipart/form-data`` files (at most
+    256 MB); it is read, marker M and M2 detected, stored."""
     from server.ct import UploadError, new_upload_file
 
     data_dir = FsPath(settings.data_dir)
@@ -130,7 +132,13 @@ async def upload_series(
             raise UploadError("the body is empty: send the zip of the series")
         async with _ANALYSIS:
             record = await run_in_threadpool(
-                store_series, store, data_dir, tmp, actor=actor, series_uid=series_uid
+                store_series,
+                store,
+                data_dir,
+                tmp,
+                actor=actor,
+                series_uid=series_uid,
+                content_type=request.headers.get("content-type", "application/zip"),
             )
     finally:
         tmp.unlink(missing_ok=True)
