@@ -111,7 +111,8 @@ class CTLayer:
         with self._lock, self._server.atomic():
             self._nodes[SLICE_NODE] = scene.add_image(
                 SLICE_NODE,
-                sl.image,
+                # Viser maps image row 0 to the plane's -y edge: flip so the top row is at +v.
+                np.ascontiguousarray(sl.image[::-1]),
                 sl.width_m,
                 sl.height_m,
                 format="png",
