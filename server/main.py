@@ -29,7 +29,15 @@ from fastapi import APIRouter, FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
 from ppsr_core import __version__
-from server.api.routes import audit, health, plans, registrations, simulations, supervision
+from server.api.routes import (
+    audit,
+    ct_series,
+    health,
+    plans,
+    registrations,
+    simulations,
+    supervision,
+)
 from server.auth import BearerAuthMiddleware, TokenRegistry
 from server.config import Settings
 from server.errors import BodySizeLimitMiddleware, install_exception_handlers
@@ -106,6 +114,8 @@ def create_app(
         app.state.plans = PlanProvider(opened, build=None if pool is None else pool.build)
         app.state.simulations = SimulationRunner(opened)
         demo_plan_id = _demo_plan(app.state.plans, demo_scenario) if demo_scenario else None
+        if demo_scenario:
+            _demo_ct_plan(app.state.plans, settings)
         opened.append_audit(
             actor=SYSTEM_ACTOR,
             action="server.start",
@@ -160,6 +170,7 @@ def create_app(
     api.include_router(plans.router)
     api.include_router(simulations.router)
     api.include_router(supervision.router)
+    api.include_router(ct_series.router)
     app.include_router(api)
     app.state.session = None
     app.state.dashboard = None
@@ -175,6 +186,7 @@ def create_app(
     trace_routes = [
         ("POST", rf"{API_PREFIX}/plans/[^/]+/simulations", settings.max_trace_body_bytes),
         ("POST", rf"{API_PREFIX}/supervision/start", settings.max_trace_body_bytes),
+        ("POST", rf"{API_PREFIX}/ct-series", settings.max_ct_body_bytes),
     ]
     app.add_middleware(
         BodySizeLimitMiddleware,
@@ -205,6 +217,19 @@ def _demo_plan(provider: PlanProvider, scenario: str) -> str | None:
     if created:
         logger.info("demo plan %s created from scenario %r", record.id, scenario)
     return record.id
+
+
+def _demo_ct_plan(provider: PlanProvider, settings: Settings) -> None:
+    """The CT-based demo plan beside the scenario one (``server/ct.py``); never fatal."""
+    from server.ct import ensure_demo_ct_plan
+
+    try:
+        record, created = ensure_demo_ct_plan(provider, settings.data_dir)
+    except Exception:
+        logger.exception("CT demo plan not created")
+        return
+    if created:
+        logger.info("CT demo plan %s created from the phantom", record.id)
 
 
 def _open_supervision(app: FastAPI, store: Store) -> None:
