@@ -22,6 +22,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "register": ("ppsr_cli.register", "CT-marker registration of fiducial balls"),
     "plan": ("ppsr_cli.plan", "two-scan puncture planning"),
     "simulate": ("ppsr_cli.simulate", "dual-channel ILC learning + synchronized puncture"),
+    "study": ("ppsr_cli.study", "virtual-patient study on a process pool or Ray"),
     "bench": ("ppsr_cli.bench", "speed benchmark of the learning loop"),
     "serve": ("ppsr_cli.serve", "start the REST API and the supervision dashboard"),
 }
