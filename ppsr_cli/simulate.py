@@ -23,6 +23,8 @@ cannot be combined with ``--breathing``. A file the core refuses (wrong header, 
 time not increasing, too short, flat, too few breaths, implausible values, too large): one
 line on stderr naming the file and the problem, exit 2. The JSON then carries
 ``breathing_trace``: the file and a summary of the samples (``server.traces.trace_summary``).
+``--figures DIR`` writes the paper's figures of the run and the puncture as PNG
+(``ppsr_core.figures.SIMULATION_FIGURES``); the JSON then lists them in ``figures``.
 """
 
 from __future__ import annotations
@@ -71,6 +73,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tolerance-mm", type=float, help="stop learning below this error")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     parser.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
+    parser.add_argument(
+        "--figures",
+        metavar="DIR",
+        default=None,
+        help="write the paper's Figs. 15-22 and the puncture as PNG into DIR",
+    )
 
 
 def parse_gain_overrides(items: list[str]) -> dict[str, Any]:
@@ -257,6 +265,14 @@ def run(args: argparse.Namespace) -> int:
                 **options,
             )
     d = result.to_dict()
+    if args.figures:
+        from ppsr_core.figures import write_simulation_figures
+
+        try:
+            paths = write_simulation_figures(result, args.figures)
+        except OSError as exc:
+            raise InvalidInputError(f"--figures {args.figures}: {exc.strerror or exc}") from None
+        d["figures"] = [str(p) for p in paths]
     if trace is not None:
         from server.traces import summary_of
 

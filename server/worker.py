@@ -29,10 +29,12 @@ import logging
 import multiprocessing
 import os
 import signal
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Mapping
 from multiprocessing.connection import Connection, wait
+from pathlib import Path
 from typing import Any
 
 from server.store import (
@@ -53,6 +55,8 @@ WORKER_DIED = "worker_died"
 PARENT_POLL_S = 0.25
 #: Built plans the child keeps (by plan id).
 CHILD_PLAN_CACHE = 2
+#: File of a run's figure data in its figures folder (``ppsr_core.figures.save_figure_data``).
+FIGURE_DATA = "figure_data.npz"
 
 
 # --- child ------------------------------------------------------------------------------------
@@ -123,6 +127,14 @@ def run_simulation(
             iteration=result.learning.iterations,
             phase="puncture",
         )
+    figures_dir = request.get("figures_dir")
+    if figures_dir:  # what GET .../figures/{name}.png draws from (ms to write)
+        from ppsr_core.figures import save_figure_data
+
+        try:
+            save_figure_data(result, Path(str(figures_dir)) / FIGURE_DATA)
+        except OSError as exc:  # the run stands without its figures
+            logger.warning("simulation figures not saved in %s: %s", figures_dir, exc)
     return result.to_dict()
 
 
@@ -240,8 +252,18 @@ class SimulationRunner:
         cancel_wait_s: How long :meth:`cancel` waits for a running run to stop.
     """
 
-    def __init__(self, store: Store, *, cancel_wait_s: float = 10.0) -> None:
+    def __init__(
+        self, store: Store, *, cancel_wait_s: float = 10.0, figures_root: Path | None = None
+    ) -> None:
         self._store = store
+        if figures_root is None:
+            if store.path is not None:
+                figures_root = store.path.parent / "simulations"
+            else:  # an in-memory store: the figures live as long as this runner
+                self._figures_tmp = tempfile.TemporaryDirectory(prefix="ppsr-figures-")
+                figures_root = Path(self._figures_tmp.name)
+        self.figures_root: Path = figures_root
+        """Where each run's figure data goes: ``<figures_root>/<simulation id>/``."""
         self._ctx = multiprocessing.get_context("spawn")
         self._cancel_wait_s = float(cancel_wait_s)
         self._lock = threading.Lock()
@@ -260,6 +282,10 @@ class SimulationRunner:
         """Number of worker processes started so far."""
 
     # --- public ---------------------------------------------------------------------------
+
+    def figures_dir(self, simulation_id: str) -> Path:
+        """The folder of a run's figure data (and of its rendered PNGs)."""
+        return self.figures_root / simulation_id
 
     @property
     def worker_pid(self) -> int | None:
@@ -447,7 +473,11 @@ class SimulationRunner:
         record = self._store.get_simulation(sim_id)
         plan = self._store.get_plan(record.plan_id)
         conn = self._ensure_child()
-        request = {**record.request, **self._inputs.get(sim_id, {})}
+        request = {
+            **record.request,
+            **self._inputs.get(sim_id, {}),
+            "figures_dir": str(self.figures_dir(sim_id)),
+        }
         conn.send(("run", sim_id, plan.id, plan.spec, request))
         proc = self._proc
         while True:

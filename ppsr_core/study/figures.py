@@ -12,23 +12,20 @@ import numpy as np
 STUDY_FIGURES: tuple[str, ...] = ("error_cdf", "error_vs_variability")
 
 
-def pyplot() -> Any:
-    """matplotlib's pyplot on the Agg backend (no display needed)."""
-    import matplotlib
+def _subplots(**kwargs: Any) -> tuple[Any, Any]:
+    """One axes on a bare ``Figure`` (Agg when saved; no pyplot, so thread-safe)."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
-    return plt
+    fig = Figure(**kwargs)
+    return fig, fig.subplots()
 
 
 def study_figures(rows: list[dict[str, Any]], spec: Any, out_dir: str | Path) -> list[Path]:
     """Write ``error_cdf.png`` and ``error_vs_variability.png`` into ``out_dir``."""
-    plt = pyplot()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
-    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=100)
+    fig, ax = _subplots(figsize=(6.4, 4.2), dpi=100)
     for sync in spec.synchronizers:
         sub = [r for r in rows if r["synchronizer"] == sync]
         ttf = np.sort(
@@ -59,14 +56,13 @@ def study_figures(rows: list[dict[str, Any]], spec: Any, out_dir: str | Path) ->
     fig.tight_layout()
     paths.append(out / "error_cdf.png")
     fig.savefig(paths[-1])
-    plt.close(fig)
 
     x_name = "period_cv" if spec.breathing == "irregular" else "period_s"
     x_label = {
         "period_cv": "breath-length variability (coefficient of variation)",
         "period_s": "breathing period T [s]",
     }[x_name]
-    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=100)
+    fig, ax = _subplots(figsize=(6.4, 4.2), dpi=100)
     for sync, marker in zip(spec.synchronizers, "os^", strict=False):
         pts = [
             (r[x_name], r["tip_to_focus_mm"])
@@ -88,5 +84,4 @@ def study_figures(rows: list[dict[str, Any]], spec: Any, out_dir: str | Path) ->
     fig.tight_layout()
     paths.append(out / "error_vs_variability.png")
     fig.savefig(paths[-1])
-    plt.close(fig)
     return paths

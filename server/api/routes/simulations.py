@@ -3,9 +3,11 @@
 
 from __future__ import annotations
 
+import os
+import threading
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, Path, Query, Request, Response, status
+from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, Response, status
 
 from server.api.deps import ActorDep, StoreDep, get_actor
 from server.plans import check_gains_for_source
@@ -183,3 +185,79 @@ def cancel_simulation(
     if not settled:
         response.status_code = status.HTTP_202_ACCEPTED
     return SimulationPublic.from_record(record)
+
+
+def _figure_data(runner: SimulationRunner, simulation_id: str, status_: str) -> Any:
+    from server.worker import FIGURE_DATA
+
+    path = runner.figures_dir(simulation_id) / FIGURE_DATA
+    if not path.exists():
+        raise HTTPException(
+            404,
+            detail={
+                "code": "not_found",
+                "message": f"simulation {simulation_id} has no figures ({status_}): a run has "
+                "them once it is done",
+                "details": {"status": status_},
+            },
+        )
+    return path
+
+
+@router.get(
+    "/simulations/{simulation_id}/figures",
+    responses={**NOT_FOUND_RESPONSES, **VALIDATION_RESPONSES},
+)
+def list_figures(simulation_id: RecordId, store: StoreDep, runner: RunnerDep) -> dict[str, Any]:
+    """The figure names of a done run (``GET .../figures/{name}.png`` each)."""
+    from ppsr_core.figures import SIMULATION_FIGURES
+
+    record = store.get_simulation(simulation_id)
+    _figure_data(runner, simulation_id, record.status)
+    return {
+        "names": list(SIMULATION_FIGURES),
+        "urls": [f"figures/{n}.png" for n in SIMULATION_FIGURES],
+    }
+
+
+@router.get(
+    "/simulations/{simulation_id}/figures/{name}.png",
+    response_class=Response,
+    responses={
+        200: {"content": {"image/png": {}}, "description": "The figure (PNG)."},
+        **NOT_FOUND_RESPONSES,
+        **VALIDATION_RESPONSES,
+    },
+)
+def get_figure(
+    simulation_id: RecordId,
+    name: Annotated[str, Path(min_length=1, max_length=64)],
+    store: StoreDep,
+    runner: RunnerDep,
+) -> Response:
+    """A figure of a done run as PNG: the paper's Figs. 15-22 (``fig15_actuator``,
+    ``fig16_joints_convergence``, ``fig17_joint1`` .. ``fig22_joint6``) and ``puncture``.
+    404 for an unknown run, a run without figures (not done) or an unknown name (the known
+    ones in ``details.known``). Drawn once, then served from the run's folder."""
+    from ppsr_core.figures import SIMULATION_FIGURES, load_figure_data, render
+
+    record = store.get_simulation(simulation_id)
+    if name not in SIMULATION_FIGURES:
+        raise HTTPException(
+            404,
+            detail={
+                "code": "not_found",
+                "message": f"no figure {name!r}; known: {', '.join(SIMULATION_FIGURES)}",
+                "details": {"known": list(SIMULATION_FIGURES)},
+            },
+        )
+    data = _figure_data(runner, simulation_id, record.status)
+    png = data.parent / f"{name}.png"
+    if png.exists():
+        body = png.read_bytes()
+    else:
+        body = render(load_figure_data(data), name)
+        tmp = png.with_name(f"{png.name}.{threading.get_ident()}.tmp")
+        tmp.write_bytes(body)
+        os.replace(tmp, png)
+    return Response(content=body, media_type="image/png")
