@@ -28,12 +28,21 @@ from fastapi import APIRouter, FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
 from ppsr_core import __version__
-from server.api.routes import audit, health, plans, registrations, simulations, supervision
+from server.api.routes import (
+    audit,
+    health,
+    plans,
+    registrations,
+    simulations,
+    studies,
+    supervision,
+)
 from server.auth import BearerAuthMiddleware, TokenRegistry
 from server.config import Settings
 from server.errors import BodySizeLimitMiddleware, install_exception_handlers
 from server.plans import PlanProvider, ensure_demo_plan
 from server.store import SYSTEM_ACTOR, Store, utc_now
+from server.studies import StudyRunner
 from server.worker import SimulationRunner
 
 API_PREFIX = "/api/v1"
@@ -97,6 +106,7 @@ def create_app(
         app.state.started_at = utc_now()
         app.state.plans = PlanProvider(opened)
         app.state.simulations = SimulationRunner(opened)
+        app.state.studies = StudyRunner(opened)
         demo_plan_id = _demo_plan(app.state.plans, demo_scenario) if demo_scenario else None
         opened.append_audit(
             actor=SYSTEM_ACTOR,
@@ -106,6 +116,7 @@ def create_app(
                 "demo_scenario": demo_scenario,
                 "token_names": list(tokens.names),
                 "recovered_simulations": list(opened.recovered_simulation_ids),
+                "interrupted_studies": list(app.state.studies.recovered),
                 "demo_plan_id": demo_plan_id,
             },
         )
@@ -118,6 +129,7 @@ def create_app(
         finally:
             _close_supervision(app)
             app.state.simulations.close()
+            app.state.studies.close()
             if owned:
                 opened.close()
                 app.state.store = None
@@ -138,6 +150,7 @@ def create_app(
     app.state.started_at = None
     app.state.plans = None
     app.state.simulations = None
+    app.state.studies = None
     install_exception_handlers(app)
 
     api = APIRouter(prefix=API_PREFIX)
@@ -146,6 +159,7 @@ def create_app(
     api.include_router(audit.router)
     api.include_router(plans.router)
     api.include_router(simulations.router)
+    api.include_router(studies.router)
     api.include_router(supervision.router)
     app.include_router(api)
     app.state.session = None
