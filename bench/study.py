@@ -1,0 +1,221 @@
+"""Issue 13: virtual-patient studies — throughput, scaling, Ray overhead, memory, and a paper
+plan of a 1,000-patient study on a Ray cluster.
+
+One study (``clinical``, ``iterations`` ILC iterations and ``punctures`` punctures per patient,
+adaptive synchronizer, the sampled population of ``ui_assets/examples/study_small.json``) is
+run three times, one after the other in this one process: local backend with 1 worker, local
+with 2 workers, Ray (local, 2 CPUs) with 2 workers. Measured:
+
+* patients per minute on this machine (2 workers);
+* speed-up 2 workers vs 1 (wall of the same study; target >= 1.8x);
+* Ray overhead vs local on the same study with 2 workers (target <= 10 %), the study's wall
+  time apart from ``ray.init()`` (timed on its own and reported beside it);
+* memory per worker: peak RSS (``VmHWM``) of each local worker process;
+* the per-patient cost (CPU seconds: the 1-worker wall divided by the patients), and from it
+  the wall time of a 1,000-patient study on a Ray cluster of ``CLUSTER_CPUS`` CPUs.
+
+The rows of the three runs must be the same (wall times aside); the bench says whether they
+were. Usage: ``python -m bench.study [--quick]``.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "ui_assets" / "examples" / "study_small.json"
+#: Issue 13 targets.
+SPEEDUP_TARGET = 1.8
+RAY_OVERHEAD_TARGET = 0.10
+#: The cluster of the paper estimate.
+CLUSTER_CPUS = 64
+PLANNED_PATIENTS = 1000
+
+
+def _spec(patients: int, punctures: int, iterations: int) -> dict[str, Any]:
+    spec = json.loads(EXAMPLE.read_text(encoding="utf-8"))
+    spec.update(
+        name="bench",
+        patients=patients,
+        punctures=punctures,
+        iterations=iterations,
+        synchronizers=["adaptive"],
+    )
+    return spec
+
+
+def _hwm_mb(pid: int) -> float | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
+def _run(spec: Any, out: Path, backend: str, workers: int) -> dict[str, Any]:
+    from ppsr_core.study import TIMING_COLUMNS, read_rows, run_study
+
+    pids: dict[int, int] = {}
+    peaks: dict[int, float] = {}
+
+    def on_event(kind: str, d: dict[str, Any]) -> None:
+        if kind == "started":
+            pids[d["patient"]] = d["pid"]
+
+    def on_progress(p: Any) -> None:
+        for row in p.last_rows[:1]:
+            pid = pids.get(row["patient"])
+            mb = _hwm_mb(pid) if pid else None
+            if pid and mb is not None:
+                peaks[pid] = max(peaks.get(pid, 0.0), mb)
+
+    t0 = time.perf_counter()
+    res = run_study(
+        spec,
+        out,
+        backend=backend,
+        workers=workers,
+        on_event=on_event,
+        on_progress=on_progress,
+        figures=False,
+    )
+    wall = time.perf_counter() - t0
+    rows = read_rows(out)
+    drop = set(TIMING_COLUMNS) | {"attempts"}
+    return {
+        "backend": backend,
+        "workers": workers,
+        "state": res["state"],
+        "wall_s": wall,
+        "rows": [{k: v for k, v in r.items() if k not in drop} for r in rows],
+        "learn_wall_s": [r["learn_wall_s"] for r in rows if r["puncture"] == 0],
+        "puncture_wall_s": [r["wall_s"] for r in rows if r["wall_s"] is not None],
+        "worker_peak_rss_mb": sorted(peaks.values()),
+        "summary": res["summary"]["all"],
+    }
+
+
+def run(quick: bool = False) -> dict[str, Any]:
+    """The three runs (module docstring); ``quick``: 2 patients, 5 iterations, 2 punctures."""
+    import ray
+
+    from ppsr_core.study import parse_spec
+
+    patients, punctures, iterations = (2, 2, 5) if quick else (4, 5, 20)
+    spec = parse_spec(_spec(patients, punctures, iterations))
+    tmp = Path(tempfile.mkdtemp(prefix="ppsr-bench-study-"))
+    try:
+        one = _run(spec, tmp / "local1", "local", 1)
+        two = _run(spec, tmp / "local2", "local", 2)
+        t0 = time.perf_counter()
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        ray_init_s = time.perf_counter() - t0
+        try:
+            on_ray = _run(spec, tmp / "ray2", "ray", 2)
+        finally:
+            ray.shutdown()
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    per_patient_s = one["wall_s"] / patients
+    cluster_h = PLANNED_PATIENTS * per_patient_s / CLUSTER_CPUS / 3600.0
+    out = {
+        "quick": quick,
+        "patients": patients,
+        "punctures": punctures,
+        "iterations": iterations,
+        "scenario": spec.scenario,
+        "synchronizers": list(spec.synchronizers),
+        "wall_s": {"local_1": one["wall_s"], "local_2": two["wall_s"], "ray_2": on_ray["wall_s"]},
+        "ray_init_s": ray_init_s,
+        "patients_per_min_2_workers": 60.0 * patients / two["wall_s"],
+        "patients_per_min_1_worker": 60.0 * patients / one["wall_s"],
+        "speedup_2_vs_1": one["wall_s"] / two["wall_s"],
+        "ray_overhead": on_ray["wall_s"] / two["wall_s"] - 1.0,
+        "ray_overhead_with_init": (on_ray["wall_s"] + ray_init_s) / two["wall_s"] - 1.0,
+        "worker_peak_rss_mb": two["worker_peak_rss_mb"],
+        "learn_wall_s_1_worker": one["learn_wall_s"],
+        "puncture_wall_s_median_1_worker": sorted(one["puncture_wall_s"])[
+            len(one["puncture_wall_s"]) // 2
+        ],
+        "per_patient_cpu_s": per_patient_s,
+        "cluster_estimate": {
+            "patients": PLANNED_PATIENTS,
+            "cpus": CLUSTER_CPUS,
+            "hours": cluster_h,
+            "cpu_hours": PLANNED_PATIENTS * per_patient_s / 3600.0,
+        },
+        "same_rows": one["rows"] == two["rows"] == on_ray["rows"],
+        "states": [one["state"], two["state"], on_ray["state"]],
+        "summary_local_1": one["summary"],
+    }
+    from ppsr_core.jsonable import json_safe
+
+    return json_safe(out)
+
+
+def rows(res: dict[str, Any]) -> list[tuple[str, str, str]]:
+    """(figure, measured, target)."""
+    if "error" in res:
+        return [("issue 13: studies", "error: " + str(res["error"])[:80], "")]
+    size = (
+        f"{res['patients']} patients x ({res['iterations']} iterations + {res['punctures']} "
+        f"punctures), {res['scenario']}" + (" [quick]" if res["quick"] else "")
+    )
+    w = res["wall_s"]
+    rss = res["worker_peak_rss_mb"]
+    est = res["cluster_estimate"]
+    verdict_s = "meets" if res["speedup_2_vs_1"] >= SPEEDUP_TARGET else "FALLS SHORT"
+    verdict_r = "meets" if res["ray_overhead"] <= RAY_OVERHEAD_TARGET else "FALLS SHORT"
+    return [
+        (
+            f"study patients per minute, 2 workers ({size})",
+            f"{res['patients_per_min_2_workers']:.2f} (1 worker: "
+            f"{res['patients_per_min_1_worker']:.2f})",
+            "reported",
+        ),
+        (
+            "study speed-up, 2 workers vs 1 (same study, side by side)",
+            f"{res['speedup_2_vs_1']:.2f}x ({w['local_1']:.0f} s -> {w['local_2']:.0f} s), "
+            f"{verdict_s}",
+            f">= {SPEEDUP_TARGET}x",
+        ),
+        (
+            "Ray backend overhead vs local, 2 workers, same study",
+            f"{100 * res['ray_overhead']:+.1f} % ({w['ray_2']:.0f} s vs {w['local_2']:.0f} s; "
+            f"ray.init {res['ray_init_s']:.1f} s more: "
+            f"{100 * res['ray_overhead_with_init']:+.1f} %), "
+            f"{verdict_r}",
+            f"<= {100 * RAY_OVERHEAD_TARGET:.0f} %",
+        ),
+        (
+            "memory per worker (peak RSS)",
+            ", ".join(f"{x:.0f}" for x in rss) + " MB" if rss else "n/a",
+            "reported, bounded",
+        ),
+        (
+            f"{est['patients']}-patient study on a {est['cpus']}-CPU Ray cluster (paper plan)",
+            f"{res['per_patient_cpu_s']:.0f} CPU s per patient -> {est['cpu_hours']:.1f} CPU h, "
+            f"~{est['hours']:.2f} h wall",
+            "in the README",
+        ),
+        (
+            "same rows on local 1, local 2 and Ray 2",
+            "yes" if res["same_rows"] else "NO",
+            "identical",
+        ),
+    ]
+
+
+if __name__ == "__main__":
+    result = run(quick="--quick" in sys.argv[1:])
+    print(json.dumps({k: v for k, v in result.items() if k != "summary_local_1"}, indent=1))
+    for figure, measured, target in rows(result):
+        print(f"{figure}: {measured} (target {target})")
