@@ -109,10 +109,17 @@ def run_local(
         while queue or any(w.job is not None for w in pool):
             if cancel.is_set():
                 return False
-            for w in pool:
+            for i, w in enumerate(pool):
                 if w.job is None and queue:
-                    w.job = queue.popleft()
-                    w.conn.send(w.job[0])
+                    job = queue.popleft()
+                    try:
+                        w.conn.send(job[0])
+                    except OSError:  # it died idle: a fresh one, the patient not yet tried
+                        queue.appendleft(job)
+                        w.stop()
+                        pool[i] = _Worker(ctx)
+                        continue
+                    w.job = job
             busy = [w for w in pool if w.job is not None]
             ready = wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], timeout=0.2)
             for i, w in enumerate(pool):
