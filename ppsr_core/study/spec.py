@@ -275,10 +275,14 @@ def parse_spec(data: Any, base_dir: str | Path | None = None) -> StudySpec:
 
     if not isinstance(data, dict):
         raise InvalidInputError("a study spec must be a JSON object", field="spec")
+    _check_finite(data, "")
     unknown = sorted(set(data) - _TOP_KEYS)
     if unknown:
         raise _fail(
-            f"unknown field; known: {', '.join(sorted(_TOP_KEYS))}", unknown[0], unknown=unknown
+            f"unknown field{'s' if len(unknown) > 1 else ''} "
+            f"{', '.join(repr(k) for k in unknown)}; known: {', '.join(sorted(_TOP_KEYS))}",
+            unknown[0],
+            unknown=unknown,
         )
     name = data.get("name", "study")
     if not isinstance(name, str) or not name or len(name) > 200:
@@ -314,13 +318,15 @@ def parse_spec(data: Any, base_dir: str | Path | None = None) -> StudySpec:
     if not isinstance(raw, dict):
         raise _fail("must be an object: parameter name -> distribution", "parameters")
     params: dict[str, Distribution] = {}
+    strangers = [k for k in raw if k not in PARAMETERS]
+    if strangers:
+        raise _fail(
+            f"unknown parameter{'s' if len(strangers) > 1 else ''} "
+            f"{', '.join(repr(k) for k in strangers)}; known: {', '.join(PARAMETERS)}",
+            f"parameters.{strangers[0]}",
+            known=list(PARAMETERS),
+        )
     for key, value in raw.items():
-        if key not in PARAMETERS:
-            raise _fail(
-                f"unknown parameter; known: {', '.join(PARAMETERS)}",
-                f"parameters.{key}",
-                known=list(PARAMETERS),
-            )
         if breathing != "irregular" and key in IRREGULAR_ONLY:
             raise _fail(
                 f"applies to the irregular breathing generator only (breathing is {breathing!r})",
@@ -342,6 +348,19 @@ def parse_spec(data: Any, base_dir: str | Path | None = None) -> StudySpec:
         parameters=params,
         source=dict(data),
     )
+
+
+def _check_finite(value: Any, path: str) -> None:
+    """Refuse a NaN or infinite number anywhere in the spec, naming where (JSON allows
+    neither, but Python's parser reads ``NaN`` and ``Infinity``)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        raise _fail(f"must be a finite number, got {value!r}", path or "spec")
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _check_finite(v, f"{path}.{k}" if path else str(k))
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            _check_finite(v, f"{path}[{i}]")
 
 
 def _parse_breathing(value: Any, base_dir: str | Path | None) -> tuple[str, str, tuple[str, ...]]:

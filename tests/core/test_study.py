@@ -113,6 +113,11 @@ BAD_SPECS = [
     ),
     (_with(**{"parameters.fle_mm": -0.5}), "parameters.fle_mm.value"),
     (_with(**{"parameters.blood_type": 1.0}), "parameters.blood_type"),
+    (_with(**{"parameters.fle_mm": float("nan")}), "parameters.fle_mm"),
+    (
+        _with(**{"parameters.period_s": {"dist": "uniform", "low": 3, "high": float("inf")}}),
+        "parameters.period_s.high",
+    ),
     (_with(breathing="regular"), "parameters.period_cv"),
     (_with(patients=100_000, punctures=100, synchronizers=["fixed", "adaptive"]), "patients"),
 ]

@@ -217,6 +217,20 @@ def existing_ids(shared_client: TestClient) -> dict[str, str]:
                 break
             time.sleep(0.1)
         assert status == "done", f"the 1-iteration simulation ended {status!r}"
+        ids["name"] = "puncture"  # a figure of the run (and, below, of the study)
+    if "/api/v1/studies" in paths:
+        spec = {"patients": 1, "scenario": "paper", "iterations": 1, "synchronizers": ["fixed"]}
+        r = client.post("/api/v1/studies", json={"spec": spec}, headers=AUTH)
+        assert r.status_code == 202, r.text
+        ids["study_id"] = study_id = r.json()["id"]
+        ids["file"] = "results.csv"
+        deadline = time.monotonic() + SIMULATION_TIMEOUT_S
+        while time.monotonic() < deadline:
+            state = client.get(f"/api/v1/studies/{study_id}", headers=AUTH).json()["state"]
+            if state not in ("queued", "running"):
+                break
+            time.sleep(0.1)
+        assert state == "done", f"the 1-patient study ended {state!r}"
     return ids
 
 
