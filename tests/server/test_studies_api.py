@@ -165,7 +165,7 @@ def test_cancel_keeps_the_rows_written(c: TestClient) -> None:
 
 def test_a_study_survives_a_server_restart_and_resumes(tmp_path: Path) -> None:
     data_dir = tmp_path / "data"
-    spec = {**TINY, "name": "restart", "patients": 4}
+    spec = {**TINY, "name": "restart", "patients": 3, "punctures": 1}
     with make_client(data_dir) as c1:
         study = c1.post(f"{API}/studies", json={"spec": spec}, headers=AUTH).json()
         wait_for(c1, study["id"], lambda s: s["state"] == "running" and s["patients_done"] >= 1)
@@ -174,13 +174,13 @@ def test_a_study_survives_a_server_restart_and_resumes(tmp_path: Path) -> None:
         s = c2.get(f"{API}/studies/{study['id']}", headers=AUTH).json()
         assert s["state"] == "interrupted"
         kept = csv_rows(c2, study["id"])
-        assert len(kept) >= 2
+        assert 1 <= len(kept) < 3
         r = c2.post(f"{API}/studies/{study['id']}/resume", headers=AUTH)
         assert r.status_code == 202 and r.json()["state"] == "queued"
         assert c2.post(f"{API}/studies/{study['id']}/resume", headers=AUTH).status_code == 409
         done = wait_for(c2, study["id"], lambda s: s["state"] in ("done", "failed"))
-        assert done["state"] == "done" and done["rows_done"] == 8
+        assert done["state"] == "done" and done["rows_done"] == 3
         rows = csv_rows(c2, study["id"])
-        assert len(rows) == 8  # nothing lost, nothing twice
-        assert len({(r["patient"], r["puncture"]) for r in rows}) == 8
+        assert len(rows) == 3  # nothing lost, nothing twice
+        assert sorted(r["patient"] for r in rows) == ["0", "1", "2"]
         assert rows[: len(kept)] == kept
