@@ -187,8 +187,13 @@ def run_ray(
     *,
     cancel: threading.Event | None = None,
     address: str | None = None,
+    task_fn: Callable[[Any], list[dict[str, Any]]] | None = None,
 ) -> bool:
-    """Run ``tasks`` as Ray tasks (module docstring); False when cancelled first."""
+    """Run ``tasks`` as Ray tasks (module docstring); False when cancelled first.
+
+    ``task_fn`` replaces :func:`run_patient` (Ray ships it by value): for a test of what a
+    worker that dies does to the rows.
+    """
     import ray
 
     cancel = cancel or threading.Event()
@@ -208,7 +213,7 @@ def run_ray(
             kwargs["num_cpus"] = max(1, int(workers))
         ray.init(**kwargs)
     try:
-        remote = ray.remote(num_cpus=1, max_retries=MAX_ATTEMPTS - 1)(_ray_patient)
+        remote = ray.remote(num_cpus=1, max_retries=MAX_ATTEMPTS - 1)(task_fn or _ray_patient)
         refs = {remote.remote(t): t for t in tasks}
         while refs:
             if cancel.is_set():

@@ -218,10 +218,40 @@ def test_rows_are_the_same_with_two_workers(reference: dict, tmp_path: Path) -> 
     assert comparable(read_rows(tmp_path)) == comparable(reference["rows"])
 
 
-def test_rows_are_the_same_on_ray(reference: dict, tmp_path: Path) -> None:
+@pytest.fixture(scope="module")
+def local_ray() -> Any:
+    """One local Ray with 2 CPUs for the Ray tests (the backend joins it, not shutting it)."""
+    import ray
+
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    yield ray
+    ray.shutdown()
+
+
+def test_rows_are_the_same_on_ray(reference: dict, tmp_path: Path, local_ray: Any) -> None:
     res = run_study(parse_spec(TINY), tmp_path, backend="ray", workers=2)
     assert res["state"] == "done"
     assert comparable(read_rows(tmp_path)) == comparable(reference["rows"])
+
+
+def _dies_on_patient_0(task: Any) -> list[dict[str, Any]]:
+    if task.patient == 0:
+        os._exit(9)  # the Ray worker process dies holding the task
+    return [{"patient": task.patient, "puncture": 0, "synchronizer": "fixed", "outcome": "done"}]
+
+
+def test_a_ray_task_whose_worker_dies_is_recorded_failed(local_ray: Any) -> None:
+    from ppsr_core.study.backends import run_ray
+
+    got: dict[int, list[dict[str, Any]]] = {}
+    tasks = patient_tasks(parse_spec(TINY))[:2]
+    done = run_ray(
+        tasks, 2, lambda t, rows: got.update({t.patient: rows}), task_fn=_dies_on_patient_0
+    )
+    assert done and sorted(got) == [0, 1]  # nothing dropped
+    assert [r["outcome"] for r in got[0]] == ["failed", "failed"]  # both punctures
+    assert all(r["fault_reason"] == "worker_died" and r["attempts"] == 2 for r in got[0])
+    assert got[1][0]["outcome"] == "done"
 
 
 def test_a_killed_worker_is_retried_once_then_its_patient_is_recorded_failed(
