@@ -36,6 +36,7 @@ from server.api.routes import (
     plans,
     registrations,
     simulations,
+    studies,
     supervision,
 )
 from server.auth import BearerAuthMiddleware, TokenRegistry
@@ -43,6 +44,7 @@ from server.config import Settings
 from server.errors import BodySizeLimitMiddleware, install_exception_handlers
 from server.plans import PlanBuildPool, PlanProvider, ensure_demo_plan
 from server.store import SYSTEM_ACTOR, Store, utc_now
+from server.studies import StudyRunner
 from server.worker import SimulationRunner
 
 API_PREFIX = "/api/v1"
@@ -113,6 +115,7 @@ def create_app(
             pool.warm()
         app.state.plans = PlanProvider(opened, build=None if pool is None else pool.build)
         app.state.simulations = SimulationRunner(opened)
+        app.state.studies = StudyRunner(opened)
         demo_plan_id = _demo_plan(app.state.plans, demo_scenario) if demo_scenario else None
         if demo_scenario:
             _demo_ct_plan(app.state.plans, settings)
@@ -124,6 +127,7 @@ def create_app(
                 "demo_scenario": demo_scenario,
                 "token_names": list(tokens.names),
                 "recovered_simulations": list(opened.recovered_simulation_ids),
+                "interrupted_studies": list(app.state.studies.recovered),
                 "demo_plan_id": demo_plan_id,
             },
         )
@@ -139,6 +143,7 @@ def create_app(
             app.state.simulations.close()
             if pool is not None:
                 pool.close()
+            app.state.studies.close()
             if owned:
                 opened.close()
                 app.state.store = None
@@ -161,6 +166,7 @@ def create_app(
     app.state.plan_pool = None
     app.state.simulations = None
     app.state.igtl = None
+    app.state.studies = None
     install_exception_handlers(app)
 
     api = APIRouter(prefix=API_PREFIX)
@@ -169,6 +175,7 @@ def create_app(
     api.include_router(audit.router)
     api.include_router(plans.router)
     api.include_router(simulations.router)
+    api.include_router(studies.router)
     api.include_router(supervision.router)
     api.include_router(ct_series.router)
     app.include_router(api)

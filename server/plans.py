@@ -230,14 +230,14 @@ BUILD_NICE = 10
 def _build_worker_init(parent_pid: int) -> None:
     """Initializer of a plan-building process: its priority, Ctrl-C left to the parent, and an
     exit as soon as the parent is gone (a killed server leaves no builder behind)."""
-    from server.worker import watch_parent
+    from ppsr_core._process import start_parent_watch
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         os.nice(BUILD_NICE - os.nice(0))
     except OSError:  # pragma: no cover - a raised priority could not be lowered
         pass
-    threading.Thread(target=watch_parent, args=(parent_pid,), daemon=True).start()
+    start_parent_watch(parent_pid)
 
 
 def _ready() -> int:
