@@ -882,6 +882,15 @@ class SupervisionStatePublic(ResponseModel):
     """Where the patient is in the breathing cycle as the synchronizer estimates it, else None."""
     period_estimate_s: float | None = None
     """The synchronizer's estimate of the breathing period [s], else None."""
+    breathing: str | None = None
+    """The breathing of the current/last run (``regular``, ``irregular``, ``trace``)."""
+    seed: int | None = None
+    """The seed of the current/last run."""
+    breathing_signal: dict[str, Any] | None = None
+    """During the puncture, what the synchronizer acts on (bounded per frame):
+    ``laser_t_s``/``laser_m`` (valid laser samples of the last 0.5 s, at most 64),
+    ``peaks_t_s`` (latest wave peak times, at most 16), ``trigger_s``,
+    ``needle_start_s``, ``insertion_end_s`` [s, m]; else None."""
     history_length: int | None = None
     last_record: dict[str, Any] | None = None
     history: list[dict[str, Any]] | None = None

@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -63,6 +64,9 @@ ZERO_DEPTH_M = 5e-4
 #: Carriage limit margin per radian of ``PunctureConfig.joint_limit_margin_rad`` [m/rad]: the
 #: default 0.05 rad allows 0.5 mm past the stroke ends.
 CARRIAGE_MARGIN_M_PER_RAD = 1e-2
+#: Bounds of :attr:`PunctureRun.laser_recent` (samples) and :attr:`PunctureRun.peaks_s`.
+LASER_RECENT_MAX = 64
+PEAKS_RECENT_MAX = 16
 #: Workphases in which the needle is being inserted or held in tissue.
 _INSERTION = frozenset({Workphase.INSERTING, Workphase.HOLDING})
 #: Workphases in which the laser is watched (the needle may be in tissue).
@@ -294,6 +298,10 @@ class PunctureRun:
         self._sensor_i = 0
         self._sensor_until = 0.0
         self._last_quality: Any = None
+        #: The latest laser samples ``(t_s, value_m, valid)`` and detected wave peak times [s],
+        #: for display (bounded: a supervisor watches the trace the synchronizer acts on).
+        self.laser_recent: deque[tuple[float, float, bool]] = deque(maxlen=LASER_RECENT_MAX)
+        self.peaks_s: deque[float] = deque(maxlen=PEAKS_RECENT_MAX)
         # one dropout the user tolerates must not fail the window's valid-fraction check
         window = self.config.quality_window_s
         self._min_valid_fraction = min(
@@ -520,7 +528,10 @@ class PunctureRun:
             status = self.monitor.update(ts, value, ok)
             self._last_quality = status
             self.sync.on_sample(ts, value, ok)
+            self.laser_recent.append((ts, value, ok))
             peak = self.detector.update(ts, value, ok)
+            if peak is not None:
+                self.peaks_s.append(float(peak))
             if peak is not None and self.phase in _WATCHED:
                 if (
                     self.sync.on_peak(peak, t) == "triggered"

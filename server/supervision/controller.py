@@ -41,7 +41,7 @@ import math
 import os
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -744,6 +744,7 @@ class _PunctureView:
         self._run = puncture
         self._dt = float(plan.dt_s)
         self._n = int(plan.n_samples)
+        self._insertion_end_s: float | None = None
 
     def snapshot(self) -> dict[str, Any]:
         run = self._run
@@ -775,6 +776,7 @@ class _PunctureView:
             "depth_m": float(q[6]),
             "errors": _finite_errors(errors),
         }
+        out["breathing_signal"] = self._signal(t, status)
         if "sync_state" in status:
             state = status["sync_state"]
             out["sync_state"] = None if state is None else str(state)
@@ -783,6 +785,29 @@ class _PunctureView:
                 out[key] = _finite_or_none(status[key])
         return out
 
+    def _signal(self, t: float, status: Mapping[str, Any]) -> dict[str, Any]:
+        """What the synchronizer acts on, bounded per frame: the valid laser samples of the
+        last :data:`SIGNAL_WINDOW_S` (at most ``LASER_RECENT_MAX``), the latest detected wave
+        peaks, the trigger, the needle's start and the end of the insertion (None until then).
+        """
+        run = self._run
+        recent = [(ts, v) for ts, v, ok in run.laser_recent if ok and ts > t - SIGNAL_WINDOW_S]
+        if self._insertion_end_s is None and run.phase in _AFTER_INSERTION:
+            self._insertion_end_s = getattr(run.sync, "insertion_end_s", None) or t
+        return {
+            "laser_t_s": [ts for ts, _ in recent],
+            "laser_m": [v for _, v in recent],
+            "peaks_t_s": list(run.peaks_s),
+            "trigger_s": _finite_or_none(status.get("trigger_s")),
+            "needle_start_s": _finite_or_none(run.sync.needle_start_s),
+            "insertion_end_s": self._insertion_end_s,
+        }
+
+
+#: Laser samples of the last this many simulated seconds go with every frame (the dashboard
+#: reads every few frames and joins them into its 30 s trace).
+SIGNAL_WINDOW_S = 0.5
+_AFTER_INSERTION = frozenset({"holding", "done"})
 
 #: Numbers of ``PunctureRun.status()`` copied into the snapshot as they are (finite or None).
 _SYNC_NUMBERS = ("breathing_fraction", "period_estimate_s")

@@ -216,6 +216,13 @@ class SessionState:
             breathing cycle, else None (finite only).
         period_estimate_s: The synchronizer's estimate of the breathing period [s], else None
             (finite only).
+        breathing: The breathing of the current/last run (``BREATHING_MODES``), or None.
+        seed: The seed of the current/last run, or None.
+        breathing_signal: During the puncture, what the synchronizer acts on, bounded per
+            frame (read-only): ``laser_t_s`` / ``laser_m`` (the valid laser samples of the last
+            0.5 s of simulated time, at most 64), ``peaks_t_s`` (the latest
+            detected wave peak times, at most 16), ``trigger_s``, ``needle_start_s``,
+            ``insertion_end_s`` (None until they happen); else None.
     """
 
     seq: int
@@ -242,6 +249,9 @@ class SessionState:
     sync_state: str | None = None
     breathing_fraction: float | None = None
     period_estimate_s: float | None = None
+    breathing: str | None = None
+    seed: int | None = None
+    breathing_signal: Mapping[str, Any] | None = None
 
     @classmethod
     def initial(cls, q: Iterable[float], tip: Iterable[float], gains: Gains) -> SessionState:
@@ -291,6 +301,9 @@ class SessionState:
             "sync_state": self.sync_state,
             "breathing_fraction": self.breathing_fraction,
             "period_estimate_s": self.period_estimate_s,
+            "breathing": self.breathing,
+            "seed": self.seed,
+            "breathing_signal": _thaw(self.breathing_signal),
         }
         if history:
             out["history"] = _thaw(self.history)
@@ -322,6 +335,7 @@ class SessionState:
             "sync_state": self.sync_state,
             "breathing_fraction": self.breathing_fraction,
             "period_estimate_s": self.period_estimate_s,
+            "breathing_signal": _thaw(self.breathing_signal),
         }
 
     @cached_property

@@ -488,3 +488,38 @@ def test_snapshot_keeps_only_finite_sync_numbers() -> None:
     assert _finite_or_none(float("nan")) is None and _finite_or_none(float("inf")) is None
     assert _finite_or_none(True) is None and _finite_or_none("1") is None
     assert _finite_or_none(np.float64(0.25)) == 0.25 and _finite_or_none(None) is None
+
+
+def test_the_puncture_snapshot_carries_the_breathing_signal_bounded(
+    session: SupervisionSession,
+) -> None:
+    """The laser trace the synchronizer acts on reaches the snapshots: recent valid samples
+    (at most 64, within the last 0.5 s), the detected peaks, trigger, needle start and the end
+    of the insertion; the mode and seed of the run ride along for the dashboard's mirror."""
+    sub = session.subscribe(maxsize=100_000)
+    _start(session, synchronizer="fixed", seed=3)
+    final = _wait(session, FINAL, timeout=120.0)
+    assert final.breathing == "regular" and final.seed == 3
+    states = [s for s in sub.drain() if s.breathing_signal is not None]
+    assert states, "no snapshot carried the breathing signal"
+    seen_t: set[float] = set()
+    for s in states:
+        sig = s.breathing_signal
+        t, v = sig["laser_t_s"], sig["laser_m"]
+        assert len(t) == len(v) <= 64 and len(sig["peaks_t_s"]) <= 16
+        assert all(s.t_s - 0.5 - 1e-9 <= ts <= s.t_s + 1e-9 for ts in t), (s.t_s, t[:3])
+        assert all(math.isfinite(x) for x in v)
+        seen_t.update(t)
+        json.dumps(s.stream_frame(), allow_nan=False)
+    # the samples of consecutive frames join into one trace (100 Hz laser)
+    span = max(seen_t) - min(seen_t)
+    assert len(seen_t) >= 0.8 * 100 * span
+    last = states[-1].breathing_signal
+    assert last["peaks_t_s"], "no wave peak reported"
+    trig, start, end = last["trigger_s"], last["needle_start_s"], last["insertion_end_s"]
+    if final.workphase == "done":
+        assert trig is not None and start is not None and end is not None
+        assert trig < start < end
+        assert any(abs(p - trig) < 0.5 for p in last["peaks_t_s"])
+    d = states[-1].to_dict(history=False)
+    assert d["breathing_signal"]["laser_t_s"] == list(last["laser_t_s"])
