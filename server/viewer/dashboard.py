@@ -41,8 +41,10 @@ from ppsr_core.control.workphase import Workphase
 from ppsr_core.errors import InvalidInputError, PPSRError
 from server.traces import load_trace_file, shipped_traces
 
+from .breathing_plot import BreathingPlot
 from .proxy import ANONYMOUS_TOKEN_NAME
 from .scene import SceneFrame, SupervisionScene
+from .view_panels import LayersPanel, ViewPanel
 from .widgets import (
     STARTABLE_WORKPHASES,
     ErrorPlots,
@@ -183,7 +185,10 @@ class Dashboard:
                 on_select=self.preview,
                 traces=shipped_traces() if traces is None else traces,
             )
+            self.breathing = BreathingPlot(server)
             self.plots = ErrorPlots(server)
+            self.view = ViewPanel(server, self.scene)
+            self.layers = LayersPanel(server, self.scene)
             self.gains = GainsPanel(
                 server, Gains.limits(), state.gains, on_change=self._update_gains
             )
@@ -286,6 +291,9 @@ class Dashboard:
             if self._learned_run_id is not None:
                 self._learned_run_id = None
                 self.scene.clear_learned_path()
+            if state.run_id is not None:
+                # whoever started it (this dashboard, REST, ...): show the run's options
+                self.controls.mirror(state)
         self._show_learned(state.run_id)
         frame = self._frame(state)
         if frame is not None:
@@ -295,6 +303,7 @@ class Dashboard:
         if isinstance(state.gains, Mapping):
             self.gains.update(state.gains)
         self.plots.update(tuple(state.history or ()), state.run_id)
+        self.breathing.update(state)
 
     def _show_learned(self, run_id: str | None) -> None:
         if run_id is None or run_id == self._learned_run_id:
@@ -309,6 +318,12 @@ class Dashboard:
             _log.warning("viewer: learned path of run %s not drawn: %s", run_id, exc)
 
     def _frame(self, state: Any) -> SceneFrame | None:
+        skin_marker, focus = state.skin_marker, state.focus
+        start = self.scene.plan_start_points
+        if state.run_id is None and start is not None:
+            # No run yet: the session has no patient; show M2 and the focus where the drawn
+            # plan puts them (where the run will start), not at the origin.
+            skin_marker, focus = start
         errors = {
             k: float(v)
             for k, v in dict(state.errors or {}).items()
@@ -319,8 +334,8 @@ class Dashboard:
                 t_s=float(state.t_s),
                 q=state.q,
                 tip=state.tip,
-                skin_marker=state.skin_marker,
-                focus=state.focus,
+                skin_marker=skin_marker,
+                focus=focus,
                 workphase=str(state.workphase),
                 errors=errors,
             )
@@ -334,7 +349,7 @@ class Dashboard:
             return
         try:
             plan, spec = self._plans.get(plan_id)
-            self.scene.set_plan(plan.tip_d, spec.points, plan.q_d[0])
+            self.scene.set_plan(plan.tip_d, spec.points, plan.q_d[0], _start_points(plan))
         except (KeyError, PPSRError) as exc:
             _log.warning("viewer: plan %s not drawn: %s", plan_id, exc)
             return
@@ -353,10 +368,12 @@ class Dashboard:
             return False
         try:
             plan, spec = self._plans.get(plan_id)
-            self.scene.set_plan(plan.tip_d, spec.points, plan.q_d[0])
+            self.scene.set_plan(plan.tip_d, spec.points, plan.q_d[0], _start_points(plan))
         except (KeyError, PPSRError) as exc:
             _log.warning("viewer: plan %s not previewed: %s", plan_id, exc)
             return False
+        # an idle scene shows the previewed plan's M2 and focus at once
+        self._last_seq = None
         return True
 
     def _notify(self, previous: Any, state: Any) -> None:
@@ -504,3 +521,11 @@ class Dashboard:
         except (KeyError, PPSRError):
             return  # an unknown plan is the session's to refuse
         check_stable(Gains.from_dict(state.gains or {}).replace(**patch), spec.control_rate_hz)
+
+
+def _start_points(plan: Any) -> tuple[Any, Any] | None:
+    """``(skin_marker, focus)`` at the plan's start (where a run waits), or None."""
+    try:
+        return plan.skin_marker[0], plan.focus[0]
+    except (AttributeError, IndexError, TypeError):
+        return None

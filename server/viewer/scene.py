@@ -12,14 +12,20 @@ metres; labels show millimetres. Node names are stable (tests and the GUI look t
 ``/ppsr/robot/marker/label``        "marker M"
 ``/ppsr/robot/marker/ball_<k>``     k = 1..4, spheres at the marker balls (children of the
                                     marker link, local offsets from FK: rigidly attached)
-``/ppsr/needle/shaft``              exposed needle: guide exit -> tip (colour by workphase)
-``/ppsr/needle/aim``                faint line along the needle axis over the full stroke
-``/ppsr/needle/tip``                tip sphere (the frame's actual tip); label ``.../label``
-                                    "tip · d mm to focus"
-``/ppsr/patient/skin_marker``       M2 (moving); label ``.../label``
-``/ppsr/patient/focus``             the focus (moving); label ``.../label``
-``/ppsr/patient/skin_marker/skin``  translucent skin patch through M2 (child of M2: it rises
-                                    and falls with breathing; oriented by :meth:`set_plan`)
+``/ppsr/needle/shaft``              the needle outside the body: guide exit -> skin (or the tip
+                                    while it is not in yet), dark blue, 2.2 mm
+``/ppsr/needle/in_tissue``          its depth in tissue: skin -> tip, red (orange retracting);
+                                    hidden while the tip is outside
+``/ppsr/needle/aim``                the guide axis as a faint line: guide exit -> the focus
+``/ppsr/needle/tip``                tip ball (the frame's actual tip), yellow, in a halo
+                                    ``.../halo``; label ``.../label`` "tip d mm to focus"
+``/ppsr/patient/body``              the patient (after :meth:`set_plan`): ``.../torso`` (a torso
+                                    phantom, :mod:`server.viewer.patient`) on ``.../table``
+``/ppsr/patient/skin_marker``       M2 (moving), a small ball on the skin; label "M2"
+``/ppsr/patient/focus``             the lesion, a sphere at the moving focus; label "lesion"
+``/ppsr/patient/skin_marker/skin``  the breathing skin patch around M2 (child of M2: it rises
+                                    and falls with the breathing; shaped and oriented by
+                                    :meth:`set_plan`)
 ``/ppsr/ct/<point>``                static CT positions: ``skin_marker_expiration``,
                                     ``skin_marker_inhalation``, ``focus_expiration``,
                                     ``focus_inhalation`` (after :meth:`set_plan`); labels
@@ -29,6 +35,12 @@ metres; labels show millimetres. Node names are stable (tests and the GUI look t
 ``/ppsr/paths/trail``               actual tip trail, at most ``trail_max_points`` points
 ``/ppsr/floor``                     floor grid at z = 0 (0.1 m cells)
 ==================================  =========================================================
+
+Layers (:attr:`SupervisionScene.layers`, toggled in the dashboard's Layers panel): Patient,
+CT positions, Planned / Learned / Actual path, Guide axis, Labels; one more is one entry of
+``_LAYERS`` or a ``scene.layers.add(...)`` call (:mod:`server.viewer.layers`). Labels are short
+and placed so that they do not overlap at the default camera (:mod:`server.viewer.labels`),
+again on every workphase change. Camera presets: :data:`CAMERA_PRESETS`.
 """
 
 from __future__ import annotations
@@ -52,11 +64,17 @@ from ppsr_core.control.workphase import Workphase
 from ppsr_core.errors import InvalidInputError
 from ppsr_core.marker import BALL_FRAME_NAMES, BALL_RADIUS_M
 
+from .labels import LabelSpec, ViewCamera, place_labels
+from .layers import LayerSet
+from .patient import skin_patch, table_box, torso_mesh, torso_placement
+
 if TYPE_CHECKING:
     import viser
 
 __all__ = [
+    "CAMERA_PRESETS",
     "CT_POINT_NAMES",
+    "MAX_NODE_UPDATES_PER_FRAME",
     "SceneFrame",
     "SupervisionScene",
     "ball_node_name",
@@ -73,36 +91,61 @@ CT_POINT_NAMES: tuple[str, ...] = (
     "focus_inhalation",
 )
 _CT_LABELS = {
-    "skin_marker_expiration": "M2 CT end-exp",
-    "skin_marker_inhalation": "M2 CT end-insp",
-    "focus_expiration": "focus CT end-exp",
-    "focus_inhalation": "focus CT end-insp",
+    "skin_marker_expiration": "CT M2 exp",
+    "skin_marker_inhalation": "CT M2 insp",
+    "focus_expiration": "CT lesion exp",
+    "focus_inhalation": "CT lesion insp",
 }
+_LABEL_NODES: tuple[str, ...] = (
+    f"{ROOT}/needle/tip/label",
+    f"{ROOT}/patient/skin_marker/label",
+    f"{ROOT}/patient/focus/label",
+    *(f"{ROOT}/ct/{name}/label" for name in CT_POINT_NAMES),
+    f"{ROOT}/robot/marker/label",
+)
+#: The layers (name, nodes, on at start); one more is one entry (or ``scene.layers.add``).
+_LAYERS: tuple[tuple[str, tuple[str, ...], bool], ...] = (
+    ("Patient", (f"{ROOT}/patient/body", SKIN_NODE), True),
+    ("CT positions", (f"{ROOT}/ct",), True),
+    ("Planned path", (f"{ROOT}/paths/planned",), True),
+    ("Learned path", (f"{ROOT}/paths/learned",), True),
+    ("Actual path", (f"{ROOT}/paths/trail",), True),
+    ("Guide axis", (f"{ROOT}/needle/aim",), True),
+    ("Labels", _LABEL_NODES, True),
+)
 _TIP_FRAME = "needle_tip"
 _GUIDE_FRAME = "needle_guide"
 _MARKER_LINK = "marker"
 _MAX_PATH_POINTS = 2000
 
 # Colours (RGB 0-255).
-_C_TIP = (230, 30, 30)
-_C_SKIN_MARKER = (255, 150, 20)
-_C_FOCUS = (170, 20, 90)
-_C_SKIN = (235, 185, 160)
-_C_CT = (120, 120, 120)
+_C_TIP = (255, 205, 0)
+_C_SHAFT = (25, 55, 110)
+_C_IN_TISSUE = (225, 25, 45)
+_C_AIM = (120, 125, 140)
+_C_SKIN_MARKER = (255, 120, 0)
+_C_FOCUS = (150, 30, 160)
+_C_SKIN = (235, 190, 165)
+_C_SKIN_PATCH = (215, 140, 110)
+_C_TABLE = (120, 130, 145)
+_C_CT = (110, 110, 110)
 _C_BALL = (235, 235, 240)
 _C_PLANNED = (30, 170, 60)
 _C_LEARNED = (40, 110, 230)
-_C_TRAIL = (250, 200, 0)
-_C_AIM = (200, 200, 200)
+_C_TRAIL = (250, 160, 0)
+#: Colour of the needle's part in tissue per workphase (default: inserting red).
 _NEEDLE_COLOURS = {
-    Workphase.INSERTING: (230, 30, 30),
-    "insertion": (230, 30, 30),
-    "puncture": (230, 30, 30),
     Workphase.RETRACTING: (240, 140, 20),
     Workphase.ABORTED: (240, 140, 20),
     Workphase.FAULT: (240, 140, 20),
 }
-_C_NEEDLE = (90, 90, 100)
+
+#: Bound on the node updates one :meth:`SupervisionScene.update` sends: 2 per moving robot
+#: link (9 links), needle 5 (+2 on a colour/visibility change), patient 2, tip label 1, trail 2,
+#: and the 8 labels re-placed on a workphase change.
+MAX_NODE_UPDATES_PER_FRAME = 40
+#: The camera presets of :meth:`SupervisionScene.camera_preset`.
+CAMERA_PRESETS: tuple[str, ...] = ("overview", "puncture site", "along the needle")
 
 
 def link_node_name(link: str) -> str:
@@ -272,19 +315,6 @@ def _rotation_z_to(n: np.ndarray) -> np.ndarray:
     return pin.exp3(v / s * math.atan2(s, c))
 
 
-def _skin_patch(half_size_m: float = 0.09, n: int = 31, curvature_per_m: float = 2.5):
-    """A gently curved skin patch: z = -k (x^2 + y^2) / 2, apex at the local origin."""
-    u = np.linspace(-half_size_m, half_size_m, n)
-    x, y = np.meshgrid(u, u, indexing="ij")
-    z = -0.5 * curvature_per_m * (x**2 + y**2)
-    vertices = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
-    i, j = np.meshgrid(np.arange(n - 1), np.arange(n - 1), indexing="ij")
-    a = (i * n + j).ravel()
-    b, c, d = a + n, a + 1, a + n + 1
-    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([c, b, d], 1)])
-    return vertices, faces
-
-
 class SupervisionScene:
     """Builds and animates the named scene nodes on a Viser server.
 
@@ -300,8 +330,14 @@ class SupervisionScene:
     Raises:
         InvalidInputError: The model lacks a required frame, or bad arguments.
 
-    Thread-safety: :meth:`update`, :meth:`set_plan`, :meth:`set_learned_path` and
-    :meth:`clear_trail` may be called from any thread; they are serialised by a lock.
+    Thread-safety: :meth:`update`, :meth:`set_plan`, :meth:`set_learned_path`,
+    :meth:`clear_trail` and the layer toggles may be called from any thread; they are
+    serialised by a lock.
+
+    Budget: :meth:`update` sends at most :data:`MAX_NODE_UPDATES_PER_FRAME` node updates
+    (pose, points, text, colour or visibility assignments; counted in
+    :attr:`updates_last_frame`): two per moving robot link, a fixed handful for the needle
+    and the patient, the trail, and the moving labels re-placed on a workphase change.
     """
 
     def __init__(
@@ -328,7 +364,7 @@ class SupervisionScene:
         if self._model.nq != 7:
             raise InvalidInputError(f"expected a 7-DOF model, got nq={self._model.nq}")
         self._data = self._model.createData()
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
         self._nodes: dict[str, Any] = {}
         self._visuals = _read_visuals(Path(urdf_path))
         self._links = list(dict.fromkeys(v.link for v in self._visuals))
@@ -342,15 +378,30 @@ class SupervisionScene:
         self._last_q: np.ndarray | None = None
         self._tip_fid = self._frame_id(_TIP_FRAME)
         self._guide_fid = self._frame_id(_GUIDE_FRAME)
+        self._marker_fid = self._frame_id(_MARKER_LINK)
         self._ball_fids = [self._frame_id(n) for n in BALL_FRAME_NAMES]
         self._stroke_m = float(self._model.upperPositionLimit[6])
         self._trail: deque[np.ndarray] = deque(maxlen=trail_max_points)
         self._trail_min_step_m = float(trail_min_step_m)
         self._label_text: dict[str, str] = {}
-        self._needle_colour: tuple[int, int, int] = _C_NEEDLE
+        self._label_scale: dict[str, float] = {}
+        self._needle_colour: tuple[int, int, int] = _C_IN_TISSUE
         self._skin_rotation = np.eye(3)
+        self._plan_points: dict[str, np.ndarray] | None = None
+        self._plan_start: tuple[np.ndarray, np.ndarray] | None = None
+        self._placement: Any = None
+        self._last_workphase: str | None = None
+        self._updates = 0
+        self.updates_last_frame = 0
+        """Node updates sent by the last :meth:`update` (<= MAX_NODE_UPDATES_PER_FRAME)."""
+        self.label_boxes: dict[str, tuple[float, float, float, float]] = {}
+        """Estimated screen boxes [px] of the labels at the default camera (last placement)."""
         self.last_frame: SceneFrame | None = None
         self._build()
+        self.layers = LayerSet(self._nodes)
+        """The layers the user can toggle (:mod:`server.viewer.layers`)."""
+        for name, nodes, on in _LAYERS:
+            self.layers.add(name, nodes, visible=on)
         q_home = getattr(robot, "q_home", None)
         q0 = pin.neutral(self._model) if q_home is None else _vec("robot.q_home", q_home, 7)
         self._forward(q0)
@@ -375,6 +426,23 @@ class SupervisionScene:
         with self._lock:
             return np.array(self._trail, dtype=np.float64).reshape(-1, 3)
 
+    @property
+    def plan_start_points(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(skin_marker, focus)`` (3,) [m] where the drawn plan puts them at its start (the
+        pose the run waits in), or None before :meth:`set_plan` got a plan's start."""
+        with self._lock:
+            return self._plan_start
+
+    @property
+    def torso(self) -> Any:
+        """The drawn torso's :class:`~server.viewer.patient.TorsoPlacement`, or None."""
+        return self._placement
+
+    def set_layer(self, layer: str, on: bool) -> bool:
+        """Switch a layer on or off (:meth:`LayerSet.set`); True if anything changed."""
+        with self._lock, self._server.atomic():
+            return self.layers.set(layer, on)
+
     def update(self, frame: SceneFrame) -> None:
         """Pose everything that moves from ``frame``, in one ``server.atomic()`` batch.
 
@@ -384,47 +452,61 @@ class SupervisionScene:
         if not isinstance(frame, SceneFrame):
             raise InvalidInputError("update() takes a SceneFrame")
         with self._lock, self._server.atomic():
+            self._updates = 0
             self._forward(frame.q)
             if self._last_q is None or not np.array_equal(frame.q, self._last_q):
                 self._pose_robot(self._moving_link_fids)
                 self._last_q = frame.q
             guide = self._data.oMf[self._guide_fid]
-            guide_origin = guide.translation
-            axis = guide.rotation[:, 2]
-            n = self._nodes
-            n[f"{ROOT}/needle/shaft"].points = _segments(np.stack([guide_origin, frame.tip]))
-            n[f"{ROOT}/needle/aim"].points = _segments(
-                np.stack([guide_origin, guide_origin + self._stroke_m * axis])
-            )
-            colour = _NEEDLE_COLOURS.get(frame.workphase.lower(), _C_NEEDLE)
+            origin = np.array(guide.translation)
+            axis = np.array(guide.rotation[:, 2])
+            travel = float((frame.tip - origin) @ axis)
+            to_skin = float((frame.skin_marker - origin) @ axis)
+            outside_end = frame.tip if travel <= to_skin else origin + to_skin * axis
+            self._put(f"{ROOT}/needle/shaft", "points", _segments(np.stack([origin, outside_end])))
+            in_tissue = travel > to_skin + 1e-4 and to_skin > -1e-3
+            node = f"{ROOT}/needle/in_tissue"
+            if in_tissue:
+                self._put(node, "points", _segments(np.stack([outside_end, frame.tip])))
+            if self.layers.drawn(node) != in_tissue:
+                self.layers.show(node, in_tissue)
+                self._updates += 1
+            colour = _NEEDLE_COLOURS.get(frame.workphase.lower(), _C_IN_TISSUE)
             if colour != self._needle_colour:
-                n[f"{ROOT}/needle/shaft"].colors = np.array(colour, dtype=np.uint8)
+                self._put(node, "colors", np.array(colour, dtype=np.uint8))
                 self._needle_colour = colour
-            n[f"{ROOT}/needle/tip"].position = frame.tip
-            n[f"{ROOT}/patient/skin_marker"].position = frame.skin_marker
-            n[f"{ROOT}/patient/focus"].position = frame.focus
+            self._put(f"{ROOT}/needle/aim", "points", _segments(np.stack([origin, frame.focus])))
+            self._put(f"{ROOT}/needle/tip", "position", frame.tip)
+            self._put(f"{ROOT}/patient/skin_marker", "position", frame.skin_marker)
+            self._put(f"{ROOT}/patient/focus", "position", frame.focus)
 
             distance_mm = 1e3 * float(np.linalg.norm(frame.focus - frame.tip))
-            text = f"tip · {distance_mm:.1f} mm to focus"
-            if "tip_error_mm" in frame.errors:
-                text += f" · error {frame.errors['tip_error_mm']:.2f} mm"
-            self._set_label(f"{ROOT}/needle/tip/label", text)
+            self._set_label(f"{ROOT}/needle/tip/label", f"tip {distance_mm:.1f} mm to focus")
 
             if not self._trail or (
                 np.linalg.norm(frame.tip - self._trail[-1]) >= self._trail_min_step_m
             ):
                 self._trail.append(frame.tip.copy())
-                trail = n[f"{ROOT}/paths/trail"]
                 if len(self._trail) >= 2:
-                    trail.points = _segments(np.array(self._trail))
-                    trail.visible = True
+                    self._put(f"{ROOT}/paths/trail", "points", _segments(np.array(self._trail)))
+                    if not self.layers.drawn(f"{ROOT}/paths/trail"):
+                        self.layers.show(f"{ROOT}/paths/trail", True)
+            if frame.workphase != self._last_workphase:
+                self._last_workphase = frame.workphase
+                self._place_labels(frame)
             self.last_frame = frame
+            self.updates_last_frame = self._updates
 
-    def set_plan(self, tip_path: Any, points: Any, q_start: Any = None) -> None:
-        """Draw the static parts of a plan: the planned tip path and the four CT positions.
+    def set_plan(
+        self, tip_path: Any, points: Any, q_start: Any = None, start_points: Any = None
+    ) -> None:
+        """Draw the static parts of a plan: the patient, the planned tip path and the four CT
+        positions; put M2 and the focus where the plan starts.
 
-        Also orients the skin patch (its normal along the M2 breathing motion, turned to point
-        up) and aims the initial camera at the puncture site with the robot in view.
+        The torso lies with its skin at M2 (end of expiration) and both CT focus positions
+        inside; the breathing skin patch around M2 is oriented along the M2 breathing motion
+        (turned to point up). The initial camera is aimed at the puncture site with the robot
+        in view, and the labels placed so that they do not overlap there.
 
         Args:
             tip_path: Planned tip positions, shape (N, 3) [m] (e.g. ``Plan.tip_d``; decimated
@@ -432,6 +514,10 @@ class SupervisionScene:
             points: The CT positions (a ``MotionPoints`` or anything with its four attributes
                 ``skin_marker_expiration``, ``skin_marker_inhalation``, ``focus_expiration``,
                 ``focus_inhalation``, each (3,) [m], robot frame).
+            q_start: The plan's initial joint positions (7,) (framed by the camera), or None.
+            start_points: ``(skin_marker, focus)`` at the plan's start, each (3,) [m]
+                (``Plan.skin_marker[0]``, ``Plan.focus[0]``), or None: the CT positions at
+                end of expiration.
 
         Raises:
             InvalidInputError: Bad shapes or non-finite values.
@@ -443,6 +529,11 @@ class SupervisionScene:
             if not hasattr(points, name):
                 raise InvalidInputError(f"points lacks {name!r}", field=name)
             ct[name] = _vec(name, getattr(points, name), 3)
+        if start_points is None:
+            m2_start, focus_start = ct["skin_marker_expiration"], ct["focus_expiration"]
+        else:
+            m2_start = _vec("start skin_marker", start_points[0], 3)
+            focus_start = _vec("start focus", start_points[1], 3)
         motion = ct["skin_marker_inhalation"] - ct["skin_marker_expiration"]
         amplitude_mm = 1e3 * float(np.linalg.norm(motion))
         focus_motion_mm = 1e3 * float(
@@ -451,30 +542,38 @@ class SupervisionScene:
         normal = motion / np.linalg.norm(motion) if amplitude_mm > 1e-3 else np.array([0, 0, 1.0])
         if normal[2] < 0.0:  # the breathing axis, oriented away from the floor (skin dome up)
             normal = -normal
+        base = self._data.oMf[self._link_fids[self._links[0]]].translation.copy()
+        placement = torso_placement(
+            ct["skin_marker_expiration"],
+            np.stack([ct["focus_expiration"], ct["focus_inhalation"], focus_start]),
+            base,
+        )
         with self._lock, self._server.atomic():
             n = self._nodes
             planned = n[f"{ROOT}/paths/planned"]
             planned.points = _segments(path)
-            planned.visible = True
+            self.layers.show(f"{ROOT}/paths/planned", True)
             for name, position in ct.items():
                 n[f"{ROOT}/ct/{name}"].position = position
-                n[f"{ROOT}/ct/{name}"].visible = True
+                self.layers.show(f"{ROOT}/ct/{name}", True)
             self._set_label(
                 f"{ROOT}/ct/skin_marker_inhalation/label",
-                f"{_CT_LABELS['skin_marker_inhalation']} (+{amplitude_mm:.1f} mm)",
+                f"{_CT_LABELS['skin_marker_inhalation']} +{amplitude_mm:.1f} mm",
             )
             self._set_label(
                 f"{ROOT}/ct/focus_inhalation/label",
-                f"{_CT_LABELS['focus_inhalation']} (+{focus_motion_mm:.1f} mm)",
+                f"{_CT_LABELS['focus_inhalation']} +{focus_motion_mm:.1f} mm",
             )
-            self._skin_rotation = _rotation_z_to(normal)
-            n[SKIN_NODE].wxyz = _wxyz(self._skin_rotation)
-            n[f"{ROOT}/patient/skin_marker"].position = ct["skin_marker_expiration"]
-            n[f"{ROOT}/patient/focus"].position = ct["focus_expiration"]
+            self._draw_patient(placement, normal)
+            n[f"{ROOT}/patient/skin_marker"].position = m2_start
+            n[f"{ROOT}/patient/focus"].position = focus_start
+            self._plan_points = ct
+            self._plan_start = (m2_start.copy(), focus_start.copy())
             site = 0.5 * (ct["skin_marker_expiration"] + ct["focus_expiration"])
             self._aim_camera(
                 site, np.concatenate([np.array(list(ct.values())), path]), q_robot=q_cam
             )
+            self._place_labels(None)
 
     def set_learned_path(self, tip_path: Any) -> None:
         """Draw the tip path the ILC has learned so far, shape (N, 3) [m].
@@ -486,18 +585,67 @@ class SupervisionScene:
         with self._lock, self._server.atomic():
             learned = self._nodes[f"{ROOT}/paths/learned"]
             learned.points = _segments(path)
-            learned.visible = True
+            self.layers.show(f"{ROOT}/paths/learned", True)
 
     def clear_learned_path(self) -> None:
         """Hide the learned tip path (a new run has not learned yet)."""
         with self._lock:
-            self._nodes[f"{ROOT}/paths/learned"].visible = False
+            self.layers.show(f"{ROOT}/paths/learned", False)
 
     def clear_trail(self) -> None:
         """Forget the actual tip trail (e.g. at the start of a run)."""
         with self._lock:
             self._trail.clear()
-            self._nodes[f"{ROOT}/paths/trail"].visible = False
+            self.layers.show(f"{ROOT}/paths/trail", False)
+
+    # --- camera presets ----------------------------------------------------------------------
+
+    def camera_preset(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(position, look_at, up)`` of a camera preset (:data:`CAMERA_PRESETS`):
+
+        * ``overview``: the robot and the puncture site (the initial camera);
+        * ``puncture site``: close on the skin marker and the focus, from the patient's far
+          side and above;
+        * ``along the needle``: from behind the needle guide, slightly off its axis, looking
+          at the focus (the needle's line to the lesion).
+
+        Raises:
+            InvalidInputError: An unknown preset.
+        """
+        with self._lock:
+            camera = self._server.initial_camera
+            up = np.array([0.0, 0.0, 1.0])
+            if name == "overview":
+                return np.array(camera.position), np.array(camera.look_at), up
+            frame = self.last_frame
+            if frame is not None:
+                m2, focus = frame.skin_marker, frame.focus
+            elif self._plan_start is not None:
+                m2, focus = self._plan_start
+            else:
+                m2 = focus = np.array(camera.look_at)
+            if name == "puncture site":
+                centre = 0.5 * (m2 + focus)
+                away = centre - self._data.oMf[self._link_fids[self._links[0]]].translation
+                away[2] = 0.0
+                away = away / max(float(np.linalg.norm(away)), 1e-9)
+                side = np.cross(up, away)
+                direction = 0.6 * away + 0.35 * side + 0.72 * up
+                direction /= np.linalg.norm(direction)
+                return centre + 0.38 * direction, centre, up
+            if name == "along the needle":
+                guide = self._data.oMf[self._guide_fid]
+                origin = np.array(guide.translation)
+                axis = np.array(guide.rotation[:, 2])
+                side = np.cross(axis, up)
+                if np.linalg.norm(side) < 1e-6:
+                    side = np.array([1.0, 0.0, 0.0])
+                side /= np.linalg.norm(side)
+                position = origin - 0.16 * axis + 0.045 * side + 0.03 * up
+                return position, focus.copy(), up
+            raise InvalidInputError(
+                f"no camera preset {name!r}; presets: {', '.join(CAMERA_PRESETS)}", name=name
+            )
 
     # --- building ----------------------------------------------------------------------------
 
@@ -514,6 +662,11 @@ class SupervisionScene:
     def _add(self, name: str, handle: Any) -> Any:
         self._nodes[name] = handle
         return handle
+
+    def _put(self, name: str, attr: str, value: Any) -> None:
+        """One counted node update (the per-frame budget)."""
+        setattr(self._nodes[name], attr, value)
+        self._updates += 1
 
     def _build(self) -> None:
         scene = self._server.scene
@@ -547,20 +700,12 @@ class SupervisionScene:
                 "receive_shadow": False,
             }
             self._add(name, self._add_visual(name, visual, pose))
-        self._add(
-            f"{link_node_name(_MARKER_LINK)}/label",
-            scene.add_label(
-                f"{link_node_name(_MARKER_LINK)}/label",
-                "marker M",
-                position=(0.03, 0.0, 0.06),
-                font_screen_scale=0.8,
-            ),
-        )
+        self._add_label(f"{link_node_name(_MARKER_LINK)}/label", "marker M", (0.03, 0, 0.06), 0.8)
 
         # Balls are rigidly fixed on the marker link: children with constant local offsets.
         neutral = self._model.createData()
         pin.framesForwardKinematics(self._model, neutral, pin.neutral(self._model))
-        oMmarker = neutral.oMf[self._frame_id(_MARKER_LINK)]
+        oMmarker = neutral.oMf[self._marker_fid]
         for k, fid in enumerate(self._ball_fids, start=1):
             name = ball_node_name(k)
             local = oMmarker.actInv(neutral.oMf[fid]).translation.copy()
@@ -575,47 +720,66 @@ class SupervisionScene:
                 ),
             )
 
-        self._add(
-            f"{ROOT}/needle/shaft",
-            scene.add_line_segments(
-                f"{ROOT}/needle/shaft", np.zeros((1, 2, 3)), _C_NEEDLE, thickness=0.0016
-            ),
-        )
-        self._add(
-            f"{ROOT}/needle/aim",
-            scene.add_line_segments(
-                f"{ROOT}/needle/aim", np.zeros((1, 2, 3)), _C_AIM, thickness=0.0006
-            ),
-        )
+        # The needle: the shaft out of the guide (outside the body), its depth in tissue in
+        # another colour, the tip highlighted (a bright ball in a halo), the guide axis to the
+        # focus as a faint line.
+        for name, colour, thickness in (
+            ("shaft", _C_SHAFT, 0.0022),
+            ("in_tissue", _C_IN_TISSUE, 0.0026),
+            ("aim", _C_AIM, 0.0008),
+        ):
+            node = f"{ROOT}/needle/{name}"
+            self._add(
+                node,
+                scene.add_line_segments(
+                    node,
+                    np.zeros((1, 2, 3)),
+                    colour,
+                    thickness=thickness,
+                    visible=name != "in_tissue",
+                ),
+            )
         self._add(
             f"{ROOT}/needle/tip",
-            scene.add_icosphere(f"{ROOT}/needle/tip", radius=0.0025, color=_C_TIP, subdivisions=2),
+            scene.add_icosphere(f"{ROOT}/needle/tip", radius=0.003, color=_C_TIP, subdivisions=2),
         )
-        self._add_label(f"{ROOT}/needle/tip/label", "tip", (0.004, 0.0, 0.004))
+        self._add(
+            f"{ROOT}/needle/tip/halo",
+            scene.add_icosphere(
+                f"{ROOT}/needle/tip/halo", radius=0.008, color=_C_TIP, opacity=0.3, subdivisions=2
+            ),
+        )
+        self._add_label(f"{ROOT}/needle/tip/label", "tip", (0.006, 0.0, 0.006))
 
+        # The patient: body and table (built by set_plan), the breathing skin patch around M2,
+        # M2 a small ball on the skin, the lesion a sphere at the focus.
+        self._add(
+            f"{ROOT}/patient/body",
+            scene.add_frame(f"{ROOT}/patient/body", show_axes=False, visible=False),
+        )
         self._add(
             f"{ROOT}/patient/skin_marker",
             scene.add_icosphere(
-                f"{ROOT}/patient/skin_marker", radius=0.004, color=_C_SKIN_MARKER, subdivisions=2
+                f"{ROOT}/patient/skin_marker", radius=0.005, color=_C_SKIN_MARKER, subdivisions=2
             ),
         )
-        self._add_label(f"{ROOT}/patient/skin_marker/label", "skin marker M2", (0.006, 0, 0.006))
+        self._add_label(f"{ROOT}/patient/skin_marker/label", "M2", (0.006, 0, 0.006))
         self._add(
             f"{ROOT}/patient/focus",
             scene.add_icosphere(
-                f"{ROOT}/patient/focus", radius=0.005, color=_C_FOCUS, opacity=0.85
+                f"{ROOT}/patient/focus", radius=0.009, color=_C_FOCUS, opacity=0.9, subdivisions=2
             ),
         )
-        self._add_label(f"{ROOT}/patient/focus/label", "focus", (0.007, 0.0, -0.004))
-        vertices, faces = _skin_patch()
+        self._add_label(f"{ROOT}/patient/focus/label", "lesion", (0.01, 0.0, -0.004))
+        vertices, faces = skin_patch(2.5)
         self._add(
             SKIN_NODE,
             scene.add_mesh_simple(
                 SKIN_NODE,
                 vertices,
                 faces,
-                color=_C_SKIN,
-                opacity=0.35,
+                color=_C_SKIN_PATCH,
+                opacity=0.75,
                 side="double",
                 cast_shadow=False,
                 receive_shadow=False,
@@ -626,10 +790,10 @@ class SupervisionScene:
             node = f"{ROOT}/ct/{name}"
             self._add(
                 node,
-                scene.add_icosphere(node, radius=0.002, color=_C_CT, subdivisions=1, visible=False),
+                scene.add_icosphere(node, radius=0.003, color=_C_CT, subdivisions=1, visible=False),
             )
             offset = (-0.006, 0.0, 0.004) if "expiration" in name else (-0.006, 0.0, -0.004)
-            self._add_label(f"{node}/label", _CT_LABELS[name], offset, scale=0.7)
+            self._add_label(f"{node}/label", _CT_LABELS[name], offset, scale=0.75)
 
         for name, colour, thickness in (
             ("planned", _C_PLANNED, 0.0012),
@@ -643,6 +807,52 @@ class SupervisionScene:
                     node, np.zeros((1, 2, 3)), colour, thickness=thickness, visible=False
                 ),
             )
+
+    def _draw_patient(self, placement: Any, normal: np.ndarray) -> None:
+        """The torso and its table (static, one upload per plan), the skin patch's shape and
+        orientation (its local z along the breathing normal, y across the body)."""
+        scene = self._server.scene
+        vertices, faces = torso_mesh(placement)
+        body = f"{ROOT}/patient/body"
+        self._add(
+            f"{body}/torso",
+            scene.add_mesh_simple(
+                f"{body}/torso",
+                vertices,
+                faces,
+                color=_C_SKIN,
+                opacity=0.45,
+                side="double",
+                cast_shadow=False,
+                receive_shadow=False,
+            ),
+        )
+        centre, extents = table_box(placement)
+        self._add(
+            f"{body}/table",
+            scene.add_box(
+                f"{body}/table",
+                color=_C_TABLE,
+                dimensions=extents,
+                wxyz=_wxyz(placement.rotation),
+                position=centre,
+                cast_shadow=False,
+                receive_shadow=False,
+            ),
+        )
+        self.layers.show(body, True)
+        vertices, faces = skin_patch(placement.top_curvature_per_m)
+        patch = self._nodes[SKIN_NODE]
+        patch.vertices = vertices
+        patch.faces = faces
+        lateral = placement.rotation[:, 1] - float(placement.rotation[:, 1] @ normal) * normal
+        if np.linalg.norm(lateral) < 1e-6:
+            self._skin_rotation = _rotation_z_to(normal)
+        else:
+            y = lateral / np.linalg.norm(lateral)
+            self._skin_rotation = np.stack([np.cross(y, normal), y, normal], axis=1)
+        patch.wxyz = _wxyz(self._skin_rotation)
+        self._placement = placement
 
     def _add_visual(self, name: str, visual: _Visual, pose: dict[str, Any]) -> Any:
         scene = self._server.scene
@@ -678,11 +888,72 @@ class SupervisionScene:
             ),
         )
         self._label_text[name] = text
+        self._label_scale[name] = scale
 
     def _set_label(self, name: str, text: str) -> None:
         if self._label_text.get(name) != text:
             self._nodes[name].text = text
             self._label_text[name] = text
+            self._updates += 1
+
+    # --- labels ------------------------------------------------------------------------------
+
+    def view_camera(self) -> ViewCamera:
+        """The default (initial) camera as a pinhole :class:`~server.viewer.labels.ViewCamera`
+        over a 1280 x 720 view."""
+        camera = self._server.initial_camera
+        return ViewCamera(
+            tuple(float(v) for v in camera.position),  # type: ignore[arg-type]
+            tuple(float(v) for v in camera.look_at),  # type: ignore[arg-type]
+            tuple(float(v) for v in camera.up),  # type: ignore[arg-type]
+            float(camera.fov),
+        )
+
+    def label_anchors(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Label node -> ``(anchor (3,), R (3, 3))``: the world point the label hangs on now
+        and the rotation of its parent node (offsets are in the parent's frame)."""
+        n = self._nodes
+        out: dict[str, tuple[np.ndarray, np.ndarray]] = {
+            f"{ROOT}/needle/tip/label": (np.array(n[f"{ROOT}/needle/tip"].position), np.eye(3)),
+            f"{ROOT}/patient/skin_marker/label": (
+                np.array(n[f"{ROOT}/patient/skin_marker"].position),
+                np.eye(3),
+            ),
+            f"{ROOT}/patient/focus/label": (
+                np.array(n[f"{ROOT}/patient/focus"].position),
+                np.eye(3),
+            ),
+        }
+        if self._plan_points is not None:
+            for name in CT_POINT_NAMES:
+                out[f"{ROOT}/ct/{name}/label"] = (self._plan_points[name], np.eye(3))
+        marker = self._data.oMf[self._marker_fid]
+        out[f"{link_node_name(_MARKER_LINK)}/label"] = (
+            np.array(marker.translation),
+            np.array(marker.rotation),
+        )
+        return out
+
+    def _place_labels(self, frame: SceneFrame | None) -> None:
+        """Re-place the labels for the default camera (after a plan, on a workphase change)."""
+        anchors = self.label_anchors()
+        if frame is not None:
+            anchors[f"{ROOT}/needle/tip/label"] = (frame.tip, np.eye(3))
+            anchors[f"{ROOT}/patient/skin_marker/label"] = (frame.skin_marker, np.eye(3))
+            anchors[f"{ROOT}/patient/focus/label"] = (frame.focus, np.eye(3))
+        specs = {
+            name: LabelSpec(
+                tuple(float(v) for v in anchor),  # type: ignore[arg-type]
+                # the tip's text changes every frame: place it for its longest form
+                "tip 000.0 mm to focus" if name.endswith("tip/label") else self._label_text[name],
+                self._label_scale[name],
+            )
+            for name, (anchor, _) in anchors.items()
+        }
+        offsets, boxes = place_labels(specs, self.view_camera())
+        for name, offset in offsets.items():
+            self._put(name, "position", anchors[name][1].T @ offset)
+        self.label_boxes = boxes
 
     # --- kinematics / camera -----------------------------------------------------------------
 
@@ -697,6 +968,7 @@ class SupervisionScene:
             node = n[link_node_name(link)]
             node.wxyz = _wxyz(placement.rotation)
             node.position = placement.translation
+            self._updates += 2
 
     def _robot_points(self, q: np.ndarray | None = None) -> np.ndarray:
         """Origins of the robot's link frames, shape (L, 3) [m]: at ``q`` (7,), else at the

@@ -233,6 +233,7 @@ class SessionControls:
                 hint="Cancel learning, or retract the needle to zero depth",
             )
             self.feedback = gui.add_markdown("")
+            self.run_info = gui.add_markdown("")
         self.start.on_click(self._start_clicked)
         self.abort.on_click(self._abort_clicked)
         self.selector.on_update(self._selected)
@@ -336,6 +337,71 @@ class SessionControls:
                 return
         raise InvalidInputError(f"no selector entry {value!r}", value=value)
 
+    def mirror(self, state: Any) -> dict[str, Any]:
+        """Show the options of the session's current run, whoever started it (this dashboard,
+        ``POST /supervision/start``, ...): plan, iterations, speed, breathing, seed and
+        synchronizer of ``state`` (a ``SessionState``). Values the snapshot lacks are left
+        as they are. Returns what was set (control name -> value).
+
+        Called when a new run appears in the snapshots; the assignments come from the server
+        (``client_id`` None), so they reach no session command.
+        """
+        shown: dict[str, Any] = {}
+        with self._lock:
+            total = getattr(state, "iterations_total", None)
+            if isinstance(total, int) and not isinstance(total, bool) and total > 0:
+                self.iterations.value = total
+                shown["iterations"] = total
+            speed = getattr(state, "speed", None)
+            if isinstance(speed, int | float) and math.isfinite(speed):
+                self.speed.value = float(speed)
+                shown["speed"] = float(speed)
+            synchronizer = getattr(state, "synchronizer", None)
+            if synchronizer in SYNCHRONIZERS:
+                self.synchronizer.value = synchronizer
+                shown["synchronizer"] = synchronizer
+            seed = getattr(state, "seed", None)
+            if isinstance(seed, int) and not isinstance(seed, bool):
+                self.seed.value = seed
+                shown["seed"] = seed
+            breathing = getattr(state, "breathing", None)
+            label = next(
+                (
+                    lab
+                    for lab, c in self._breathing.items()
+                    if c.breathing == breathing and c.trace_path is None
+                ),
+                None,
+            )
+            if label is not None:
+                self.breathing.value = label
+                shown["breathing"] = label
+            plan_id = getattr(state, "plan_id", None)
+            for lab, value in self._label_to_value.items():
+                if value == plan_id:
+                    self.selector.value = lab
+                    shown["plan"] = lab
+                    break
+        if breathing == "trace":
+            shown["breathing"] = "trace"
+        self._run_line(state, shown)
+        return shown
+
+    def _run_line(self, state: Any, shown: Mapping[str, Any]) -> None:
+        run_id = getattr(state, "run_id", None)
+        if not run_id:
+            return
+        parts = [f"run `{str(run_id)[:8]}`"]
+        if "iterations" in shown:
+            parts.append(f"{shown['iterations']} iterations")
+        if "speed" in shown:
+            parts.append(f"speed ×{shown['speed']:g}")
+        if getattr(state, "breathing", None):
+            parts.append(str(state.breathing))
+        if "synchronizer" in shown:
+            parts.append(str(shown["synchronizer"]))
+        self.run_info.content = "**Running:** " + " · ".join(parts)
+
     def set_workphase(self, workphase: str) -> None:
         """Enable Start / Abort as the workphase allows."""
         if workphase == self._workphase:
@@ -349,16 +415,10 @@ class SessionControls:
 
 
 def _sync_text(state: Any) -> str:
-    """``"adaptive · tracking · period 4.00 s"`` from a snapshot (what it has of these)."""
-    parts = [
-        str(v)
-        for v in (getattr(state, "synchronizer", None), getattr(state, "sync_state", None))
-        if v
-    ]
-    period = getattr(state, "period_estimate_s", None)
-    if isinstance(period, int | float) and math.isfinite(period):
-        parts.append(f"period {period:.2f} s")
-    return " · ".join(parts) or "–"
+    """``"adaptive · waiting for a normal breath · phase 0.42 · period 4.00 s"``."""
+    from .breathing_plot import sync_state_text
+
+    return sync_state_text(state)
 
 
 def _fmt(value: Any, digits: int) -> str:
@@ -384,6 +444,7 @@ class StatusPanel:
             self.tip_to_focus_mm = gui.add_text("Tip → focus [mm]", "–", disabled=True)
             self.actuator_error_mm = gui.add_text("Actuator error [mm]", "–", disabled=True)
             self.tip_error_mm = gui.add_text("Tip error [mm]", "–", disabled=True)
+            self.m2_axis_error_mm = gui.add_text("M2 axis error [mm]", "–", disabled=True)
             self.depth_mm = gui.add_text("Depth [mm]", "–", disabled=True)
             self.t_s = gui.add_text("Sim time [s]", "–", disabled=True)
             self.sync = gui.add_text("Synchronizer", "–", disabled=True)
@@ -429,6 +490,12 @@ class StatusPanel:
             _fmt(errors.get("actuator_error_mm"), 3),
         )
         self._set("tip_error", self.tip_error_mm, "value", _fmt(errors.get("tip_error_mm"), 3))
+        self._set(
+            "m2_axis_error",
+            self.m2_axis_error_mm,
+            "value",
+            _fmt(errors.get("m2_axis_error_mm"), 2),
+        )
         self._set("depth", self.depth_mm, "value", _fmt(1e3 * float(state.depth_m), 2))
         self._set("t", self.t_s, "value", _fmt(float(state.t_s), 2))
         self._set("sync", self.sync, "value", _sync_text(state))

@@ -29,7 +29,10 @@ ARM_LINKS = (
 )
 DOCUMENTED_NODES = (
     "/ppsr/needle/shaft",
+    "/ppsr/needle/in_tissue",
+    "/ppsr/needle/tip/halo",
     "/ppsr/needle/aim",
+    "/ppsr/patient/body",
     "/ppsr/needle/tip",
     "/ppsr/needle/tip/label",
     "/ppsr/patient/skin_marker",
@@ -127,14 +130,30 @@ def test_links_and_tip_follow_fk(scene, robot):
     assert np.linalg.norm(tip_2 - tip_1) > 1e-2
 
 
-def test_needle_shaft_runs_from_guide_to_tip_and_balls_match_fk(scene, robot):
+def test_needle_shaft_outside_and_depth_in_tissue_and_balls_match_fk(scene, robot):
     q = _q(robot, 0.1, 0.12)
-    scene.update(_frame(robot, q))
-    shaft = scene.nodes["/ppsr/needle/shaft"].points
-    assert shaft.shape == (1, 2, 3)
     origin, direction = robot.needle_axis(q)
+    tip = robot.tip_position(q)
+    focus = origin + 0.2 * direction
+    # The skin (M2) 50 mm down the needle: 50 mm outside, 70 mm in tissue, another colour.
+    scene.update(_frame(robot, q, skin_marker=origin + 0.05 * direction, focus=focus))
+    shaft = scene.nodes["/ppsr/needle/shaft"].points
+    inside = scene.nodes["/ppsr/needle/in_tissue"]
+    assert shaft.shape == (1, 2, 3) and inside.visible
     np.testing.assert_allclose(shaft[0, 0], origin, atol=1e-6)
+    np.testing.assert_allclose(shaft[0, 1], origin + 0.05 * direction, atol=1e-6)
+    np.testing.assert_allclose(inside.points[0, 0], origin + 0.05 * direction, atol=1e-6)
+    np.testing.assert_allclose(inside.points[0, 1], origin + 0.12 * direction, atol=1e-6)
+    np.testing.assert_allclose(tip, origin + 0.12 * direction, atol=1e-6)
+    assert not np.array_equal(np.asarray(inside.colors).reshape(-1, 3)[0], [25, 55, 110])
+    # The guide axis: a faint line from the guide exit to the focus.
+    aim = scene.nodes["/ppsr/needle/aim"].points
+    np.testing.assert_allclose(aim[0], [origin, focus], atol=1e-6)
+    # The skin beyond the tip: the whole needle is outside, nothing in tissue.
+    scene.update(_frame(robot, q, t_s=0.1, skin_marker=origin + 0.2 * direction, focus=focus))
+    shaft = scene.nodes["/ppsr/needle/shaft"].points
     np.testing.assert_allclose(shaft[0, 1], origin + 0.12 * direction, atol=1e-6)
+    assert not scene.nodes["/ppsr/needle/in_tissue"].visible
     # Balls are children of the marker link: world = T_robot_marker @ local.
     T_marker = _world_pose(scene.nodes[link_node_name("marker")])
     balls = np.array(
@@ -154,11 +173,11 @@ def test_patient_points_and_labels_move_with_the_frame(scene, robot):
     scene.update(_frame(robot, q, skin_marker=m2_a, focus=focus, errors={"tip_error_mm": 0.4}))
     np.testing.assert_allclose(scene.nodes["/ppsr/patient/skin_marker"].position, m2_a)
     np.testing.assert_allclose(scene.nodes["/ppsr/patient/focus"].position, focus)
-    assert scene.nodes["/ppsr/needle/tip/label"].text == "tip · 42.5 mm to focus · error 0.40 mm"
+    assert scene.nodes["/ppsr/needle/tip/label"].text == "tip 42.5 mm to focus"
     scene.update(_frame(robot, q, t_s=0.1, skin_marker=m2_b, focus=focus))
     # The skin patch is a child of M2: it rises with it.
     np.testing.assert_allclose(scene.nodes["/ppsr/patient/skin_marker"].position, m2_b)
-    assert scene.nodes["/ppsr/needle/tip/label"].text == "tip · 42.5 mm to focus"
+    assert scene.nodes["/ppsr/needle/tip/label"].text == "tip 42.5 mm to focus"
 
 
 def test_trail_is_bounded_and_keeps_latest_points(scene, robot):
