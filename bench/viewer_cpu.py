@@ -96,10 +96,31 @@ class PlanPlayback:
             q = plan.q_d[i]
             tip, focus = plan.tip_d[i], plan.focus[i]
             old = self._state
+            # The breathing plot's input as the controller publishes it: the laser samples of
+            # the last 0.5 s (100 Hz), the peaks, the trigger and the needle's start, on a
+            # clock that keeps running (the poses loop over the plan).
+            elapsed = time.monotonic() - t0
+            laser_t = np.arange(
+                math.floor((elapsed - 0.5) * 100) + 1, math.floor(elapsed * 100) + 1
+            )
+            laser_t = laser_t[laser_t >= 0] / 100.0
+            signal = {
+                "laser_t_s": tuple(float(x) for x in laser_t),
+                "laser_m": tuple(0.006 * math.sin(math.pi * x / 4.0) ** 4 for x in laser_t),
+                "peaks_t_s": tuple(
+                    4.0 * k for k in range(max(1, int(elapsed // 4) - 15), int(elapsed // 4) + 1)
+                ),
+                "trigger_s": 4.0 if elapsed > 4.0 else None,
+                "needle_start_s": 6.0 if elapsed > 6.0 else None,
+                "insertion_end_s": None,
+            }
             self._state = dataclasses.replace(
                 old,
                 seq=old.seq + 1,
-                t_s=float(t[i]),
+                t_s=float(elapsed),
+                breathing_signal=signal,
+                synchronizer="adaptive",
+                sync_state="inserting",
                 wall_time_s=time.time(),
                 q=tuple(float(x) for x in q),
                 tip=tuple(float(x) for x in tip),
@@ -110,6 +131,7 @@ class PlanPlayback:
                     "tip_to_focus_mm": 1e3 * float(np.linalg.norm(focus - tip)),
                     "actuator_error_mm": 0.01 * math.sin(ts),
                     "tip_error_mm": 0.05 + 0.01 * math.cos(ts),
+                    "m2_axis_error_mm": 0.3 + 0.05 * math.sin(ts),
                 },
             )
             self.published += 1

@@ -249,7 +249,7 @@ class BreathingPlot:
         self.sends = 0
         """Times the charts were sent (tests, benchmarks)."""
         gui = server.gui
-        ticks = {"stroke": "#ced4da", "width": 1}
+        ticks: Any = {"stroke": "#ced4da", "width": 1}
         with gui.add_folder(folder):
             self.sync = gui.add_markdown("**Synchronizer:** –")
             self.signal = gui.add_uplot(
@@ -322,7 +322,11 @@ class BreathingPlot:
             self._sync_text = text
             self.sync.content = f"**Synchronizer:** {text}"
         now = time.monotonic() if now_s is None else float(now_s)
-        if self.history.version == self._sent_version or now - self._sent_at < self._period_s:
+        # (5 % slack: render ticks at 30 Hz land on a 10 Hz period, not just after it)
+        if (
+            self.history.version == self._sent_version
+            or now - self._sent_at < 0.95 * self._period_s
+        ):
             return False
         self._sent_version, self._sent_at = self.history.version, now
         arrays = self.history.arrays(self._max_points)

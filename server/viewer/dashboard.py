@@ -177,6 +177,7 @@ class Dashboard:
         with server.atomic():
             self.scene = SupervisionScene(server, robot)
             self.status = StatusPanel(server)
+            self.breathing = BreathingPlot(server)
             self.controls = SessionControls(
                 server,
                 self._choices(),
@@ -185,7 +186,6 @@ class Dashboard:
                 on_select=self.preview,
                 traces=shipped_traces() if traces is None else traces,
             )
-            self.breathing = BreathingPlot(server)
             self.plots = ErrorPlots(server)
             self.view = ViewPanel(server, self.scene)
             self.layers = LayersPanel(server, self.scene)

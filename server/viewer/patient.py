@@ -6,10 +6,11 @@ breathing skin patch around M2.
   skin marker M2 at end of expiration, deep enough that both CT focus positions lie inside.
 * :func:`torso_mesh` is the phantom: an elliptic cross-section (lateral half-width ``a``,
   antero-posterior half-height ``b``) closing smoothly at both ends; it is uploaded once per
-  plan and never changes.
-* :func:`skin_patch` is the piece of skin around M2 that moves with the breathing: a small
-  mesh shaped like the torso's top (the same lateral curvature), a child of the M2 node, so it
-  rises and falls by one pose update per frame, never by re-uploading a mesh.
+  plan. It breathes by one scale update per frame: its vertical scale about its back
+  (:meth:`TorsoPlacement.breathing_scale`) keeps the top of the skin at M2's height.
+* :func:`skin_patch` is the piece of skin around M2: a small mesh shaped like the torso's top
+  (the same lateral curvature), a child of the M2 node, so it rises and falls with M2 by the
+  M2 pose update alone, never by re-uploading a mesh.
 
 Everything is in the robot frame, metres, +z up (the table is horizontal).
 """
@@ -63,6 +64,18 @@ class TorsoPlacement:
         return (local[1] / a) ** 2 + (local[2] / b) ** 2 < 1.0
 
     @property
+    def back(self) -> np.ndarray:
+        """(3,) the lowest point of the cross-section under M2 (on the table) [m]."""
+        return self.centre - self.half_height_m * self.rotation[:, 2]
+
+    def breathing_scale(self, skin_marker: np.ndarray) -> float:
+        """Vertical scale of the torso (about :attr:`back`) that puts the top of its skin at the
+        height of ``skin_marker`` (3,) [m] now: the belly rises and falls with M2 (bounded to
+        0.3 .. 2 for a marker far off the body)."""
+        height = float(np.asarray(skin_marker, float)[2] - self.back[2])
+        return min(max(height / (2.0 * self.half_height_m), 0.3), 2.0)
+
+    @property
     def top_curvature_per_m(self) -> float:
         """Lateral curvature of the skin at the top of the cross-section, b / a^2 [1/m]."""
         return self.half_height_m / self.half_width_m**2
@@ -99,7 +112,9 @@ def torso_placement(
 
 
 def torso_mesh(placement: TorsoPlacement, n_around: int = 48, n_along: int = 40):
-    """Vertices (V, 3) [m, robot frame] and faces (F, 3) of the phantom's closed surface."""
+    """Vertices (V, 3) [m] and faces (F, 3) of the phantom's closed surface, in the torso's
+    local frame with its origin at :attr:`TorsoPlacement.back` (robot frame = rotation @ v +
+    back), so that a vertical scale of the node is the breathing."""
     u = np.linspace(-1.0, 1.0, n_along)
     phi = np.linspace(0.0, 2.0 * math.pi, n_around, endpoint=False)
     uu, pp = np.meshgrid(u, phi, indexing="ij")
@@ -112,7 +127,7 @@ def torso_mesh(placement: TorsoPlacement, n_around: int = 48, n_along: int = 40)
         ],
         axis=-1,
     ).reshape(-1, 3)
-    vertices = local @ placement.rotation.T + placement.centre
+    vertices = local + np.array([0.0, 0.0, placement.half_height_m])
     i, j = np.meshgrid(np.arange(n_along - 1), np.arange(n_around), indexing="ij")
     a = (i * n_around + j).ravel()
     b = (i * n_around + (j + 1) % n_around).ravel()
@@ -146,7 +161,7 @@ def table_box(placement: TorsoPlacement) -> tuple[np.ndarray, tuple[float, float
     )
     extents = (
         2.0 * placement.half_length_m + 0.3,
-        2.0 * placement.half_width_m + 0.12,
+        2.0 * placement.half_width_m + 0.04,
         thickness,
     )
     return centre, extents

@@ -13,14 +13,15 @@ metres; labels show millimetres. Node names are stable (tests and the GUI look t
 ``/ppsr/robot/marker/ball_<k>``     k = 1..4, spheres at the marker balls (children of the
                                     marker link, local offsets from FK: rigidly attached)
 ``/ppsr/needle/shaft``              the needle outside the body: guide exit -> skin (or the tip
-                                    while it is not in yet), dark blue, 2.2 mm
+                                    while it is not in yet), dark blue, 3 mm
 ``/ppsr/needle/in_tissue``          its depth in tissue: skin -> tip, red (orange retracting);
                                     hidden while the tip is outside
 ``/ppsr/needle/aim``                the guide axis as a faint line: guide exit -> the focus
 ``/ppsr/needle/tip``                tip ball (the frame's actual tip), yellow, in a halo
                                     ``.../halo``; label ``.../label`` "tip d mm to focus"
 ``/ppsr/patient/body``              the patient (after :meth:`set_plan`): ``.../torso`` (a torso
-                                    phantom, :mod:`server.viewer.patient`) on ``.../table``
+                                    phantom, :mod:`server.viewer.patient`, whose vertical scale
+                                    follows M2's height: it breathes) on ``.../table``
 ``/ppsr/patient/skin_marker``       M2 (moving), a small ball on the skin; label "M2"
 ``/ppsr/patient/focus``             the lesion, a sphere at the moving focus; label "lesion"
 ``/ppsr/patient/skin_marker/skin``  the breathing skin patch around M2 (child of M2: it rises
@@ -40,7 +41,8 @@ Layers (:attr:`SupervisionScene.layers`, toggled in the dashboard's Layers panel
 CT positions, Planned / Learned / Actual path, Guide axis, Labels; one more is one entry of
 ``_LAYERS`` or a ``scene.layers.add(...)`` call (:mod:`server.viewer.layers`). Labels are short
 and placed so that they do not overlap at the default camera (:mod:`server.viewer.labels`),
-again on every workphase change. Camera presets: :data:`CAMERA_PRESETS`.
+again on every workphase change and whenever the tip, M2 or the focus moved 12 px there.
+Camera presets: :data:`CAMERA_PRESETS`.
 """
 
 from __future__ import annotations
@@ -141,9 +143,16 @@ _NEEDLE_COLOURS = {
 }
 
 #: Bound on the node updates one :meth:`SupervisionScene.update` sends: 2 per moving robot
-#: link (9 links), needle 5 (+2 on a colour/visibility change), patient 2, tip label 1, trail 2,
-#: and the 8 labels re-placed on a workphase change.
+#: link (9 links), needle 5 (+2 on a colour/visibility change), patient 3, tip label 1, trail 2,
+#: and the 8 labels re-placed on a workphase change or when a moving label's point moved.
 MAX_NODE_UPDATES_PER_FRAME = 40
+#: A moving label's point that went this far on screen [px] re-places the labels.
+LABEL_REPLACE_PX = 12.0
+_MOVING_LABELS = (
+    f"{ROOT}/needle/tip/label",
+    f"{ROOT}/patient/skin_marker/label",
+    f"{ROOT}/patient/focus/label",
+)
 #: The camera presets of :meth:`SupervisionScene.camera_preset`.
 CAMERA_PRESETS: tuple[str, ...] = ("overview", "puncture site", "along the needle")
 
@@ -390,6 +399,8 @@ class SupervisionScene:
         self._plan_points: dict[str, np.ndarray] | None = None
         self._plan_start: tuple[np.ndarray, np.ndarray] | None = None
         self._placement: Any = None
+        self._torso_scale = 1.0
+        self._placed_at: dict[str, tuple[float, float]] = {}
         self._last_workphase: str | None = None
         self._updates = 0
         self.updates_last_frame = 0
@@ -479,6 +490,11 @@ class SupervisionScene:
             self._put(f"{ROOT}/needle/tip", "position", frame.tip)
             self._put(f"{ROOT}/patient/skin_marker", "position", frame.skin_marker)
             self._put(f"{ROOT}/patient/focus", "position", frame.focus)
+            if self._placement is not None:  # the belly rises and falls with M2
+                scale = self._placement.breathing_scale(frame.skin_marker)
+                if abs(scale - self._torso_scale) > 1e-4:
+                    self._put(f"{ROOT}/patient/body/torso", "scale", (1.0, 1.0, scale))
+                    self._torso_scale = scale
 
             distance_mm = 1e3 * float(np.linalg.norm(frame.focus - frame.tip))
             self._set_label(f"{ROOT}/needle/tip/label", f"tip {distance_mm:.1f} mm to focus")
@@ -491,7 +507,7 @@ class SupervisionScene:
                     self._put(f"{ROOT}/paths/trail", "points", _segments(np.array(self._trail)))
                     if not self.layers.drawn(f"{ROOT}/paths/trail"):
                         self.layers.show(f"{ROOT}/paths/trail", True)
-            if frame.workphase != self._last_workphase:
+            if frame.workphase != self._last_workphase or self._labels_moved(frame):
                 self._last_workphase = frame.workphase
                 self._place_labels(frame)
             self.last_frame = frame
@@ -724,8 +740,8 @@ class SupervisionScene:
         # another colour, the tip highlighted (a bright ball in a halo), the guide axis to the
         # focus as a faint line.
         for name, colour, thickness in (
-            ("shaft", _C_SHAFT, 0.0022),
-            ("in_tissue", _C_IN_TISSUE, 0.0026),
+            ("shaft", _C_SHAFT, 0.003),
+            ("in_tissue", _C_IN_TISSUE, 0.0034),
             ("aim", _C_AIM, 0.0008),
         ):
             node = f"{ROOT}/needle/{name}"
@@ -741,12 +757,12 @@ class SupervisionScene:
             )
         self._add(
             f"{ROOT}/needle/tip",
-            scene.add_icosphere(f"{ROOT}/needle/tip", radius=0.003, color=_C_TIP, subdivisions=2),
+            scene.add_icosphere(f"{ROOT}/needle/tip", radius=0.004, color=_C_TIP, subdivisions=2),
         )
         self._add(
             f"{ROOT}/needle/tip/halo",
             scene.add_icosphere(
-                f"{ROOT}/needle/tip/halo", radius=0.008, color=_C_TIP, opacity=0.3, subdivisions=2
+                f"{ROOT}/needle/tip/halo", radius=0.011, color=_C_TIP, opacity=0.3, subdivisions=2
             ),
         )
         self._add_label(f"{ROOT}/needle/tip/label", "tip", (0.006, 0.0, 0.006))
@@ -771,7 +787,7 @@ class SupervisionScene:
             ),
         )
         self._add_label(f"{ROOT}/patient/focus/label", "lesion", (0.01, 0.0, -0.004))
-        vertices, faces = skin_patch(2.5)
+        vertices, faces = skin_patch(2.5, half_size_m=0.045)
         self._add(
             SKIN_NODE,
             scene.add_mesh_simple(
@@ -820,6 +836,8 @@ class SupervisionScene:
                 f"{body}/torso",
                 vertices,
                 faces,
+                wxyz=_wxyz(placement.rotation),
+                position=placement.back,
                 color=_C_SKIN,
                 opacity=0.45,
                 side="double",
@@ -841,7 +859,7 @@ class SupervisionScene:
             ),
         )
         self.layers.show(body, True)
-        vertices, faces = skin_patch(placement.top_curvature_per_m)
+        vertices, faces = skin_patch(placement.top_curvature_per_m, half_size_m=0.045)
         patch = self._nodes[SKIN_NODE]
         patch.vertices = vertices
         patch.faces = faces
@@ -853,6 +871,7 @@ class SupervisionScene:
             self._skin_rotation = np.stack([np.cross(y, normal), y, normal], axis=1)
         patch.wxyz = _wxyz(self._skin_rotation)
         self._placement = placement
+        self._torso_scale = 1.0
 
     def _add_visual(self, name: str, visual: _Visual, pose: dict[str, Any]) -> Any:
         scene = self._server.scene
@@ -903,9 +922,9 @@ class SupervisionScene:
         over a 1280 x 720 view."""
         camera = self._server.initial_camera
         return ViewCamera(
-            tuple(float(v) for v in camera.position),  # type: ignore[arg-type]
-            tuple(float(v) for v in camera.look_at),  # type: ignore[arg-type]
-            tuple(float(v) for v in camera.up),  # type: ignore[arg-type]
+            tuple(float(v) for v in camera.position),
+            tuple(float(v) for v in camera.look_at),
+            tuple(float(v) for v in camera.up),
             float(camera.fov),
         )
 
@@ -943,17 +962,35 @@ class SupervisionScene:
             anchors[f"{ROOT}/patient/focus/label"] = (frame.focus, np.eye(3))
         specs = {
             name: LabelSpec(
-                tuple(float(v) for v in anchor),  # type: ignore[arg-type]
+                tuple(float(v) for v in anchor),
                 # the tip's text changes every frame: place it for its longest form
                 "tip 000.0 mm to focus" if name.endswith("tip/label") else self._label_text[name],
                 self._label_scale[name],
             )
             for name, (anchor, _) in anchors.items()
         }
-        offsets, boxes = place_labels(specs, self.view_camera())
+        camera = self.view_camera()
+        offsets, boxes = place_labels(specs, camera)
         for name, offset in offsets.items():
             self._put(name, "position", anchors[name][1].T @ offset)
         self.label_boxes = boxes
+        self._placed_at = {name: camera.project(anchors[name][0])[:2] for name in _MOVING_LABELS}
+
+    def _labels_moved(self, frame: SceneFrame) -> bool:
+        """True when a moving label's point (tip, M2, focus) went more than
+        :data:`LABEL_REPLACE_PX` on screen from where the labels were last placed."""
+        placed = self._placed_at
+        if not placed:
+            return True
+        camera = self.view_camera()
+        for name, point in zip(
+            _MOVING_LABELS, (frame.tip, frame.skin_marker, frame.focus), strict=True
+        ):
+            x, y, _ = camera.project(point)
+            x0, y0 = placed[name]
+            if (x - x0) ** 2 + (y - y0) ** 2 > LABEL_REPLACE_PX**2:
+                return True
+        return False
 
     # --- kinematics / camera -----------------------------------------------------------------
 

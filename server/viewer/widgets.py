@@ -447,7 +447,7 @@ class StatusPanel:
             self.m2_axis_error_mm = gui.add_text("M2 axis error [mm]", "–", disabled=True)
             self.depth_mm = gui.add_text("Depth [mm]", "–", disabled=True)
             self.t_s = gui.add_text("Sim time [s]", "–", disabled=True)
-            self.sync = gui.add_text("Synchronizer", "–", disabled=True)
+            self.sync = gui.add_text("Sync state", "–", disabled=True)
             self.message = gui.add_markdown("")
         self._last: dict[str, Any] = {}
 

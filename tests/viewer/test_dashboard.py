@@ -908,3 +908,78 @@ def test_a_trace_file_the_core_refuses_is_shown_not_started(stack, tmp_path):
     click(d.controls.start, stack.browser("alice"))
     assert "✗" in d.controls.feedback.content and "bad.csv" in d.controls.feedback.content
     assert stack.session.state.workphase == "idle"
+
+
+# --- issue 14: the idle scene, the mirrored Session panel, the breathing plot --------------------
+
+
+def test_idle_scene_shows_m2_and_the_focus_where_the_plan_puts_them(stack):
+    """Before any run the session has no patient (zeros): the scene shows M2 and the focus at
+    the previewed plan's start, within 1 mm, not on the floor."""
+    d = stack.dashboard
+    assert stack.session.state.run_id is None
+    assert np.allclose(stack.session.state.skin_marker, 0.0)
+    stack.render()
+    selected = d.controls.selected
+    plan, _ = stack.plans.get(selected)
+    for node, expected in (
+        ("/ppsr/patient/skin_marker", plan.skin_marker[0]),
+        ("/ppsr/patient/focus", plan.focus[0]),
+    ):
+        assert np.linalg.norm(_node_position(stack, node) - expected) <= 1e-3, node
+    # Another plan previewed: its points, at once (no new snapshot needed).
+    other = next(v for v in d.controls.choices.values() if v not in (selected,) and ":" not in v)
+    assert d.preview(other)
+    stack.render()
+    other_plan, _ = stack.plans.get(other)
+    got = _node_position(stack, "/ppsr/patient/focus")
+    assert np.linalg.norm(got - other_plan.focus[0]) <= 1e-3
+
+
+def test_session_panel_mirrors_a_run_started_over_rest(stack):
+    d = stack.dashboard
+    assert d.controls.iterations.value == 20 and d.controls.speed.value == 1.0  # defaults
+    with stack.rest("bob") as rest:
+        answer = rest.post(
+            "/supervision/start",
+            json={
+                "plan_id": stack.plan_id,
+                "iterations": 4,
+                "speed": 0.5,
+                "breathing": "irregular",
+                "seed": 11,
+                "synchronizer": "fixed",
+            },
+        )
+        assert answer.status_code == 202 or answer.status_code == 200, answer.text
+        stack.settle(lambda s: s.run_id is not None)
+        c = d.controls
+        assert c.iterations.value == 4 and c.speed.value == 0.5
+        assert c.synchronizer.value == "fixed" and c.seed.value == 11
+        assert c.breathing.value == "model: irregular"
+        assert c.choices[c.selector.value] == stack.plan_id
+        assert "4 iterations" in c.run_info.content and "×0.5" in c.run_info.content
+        rest.post("/supervision/abort")
+    # Editing the panel afterwards is not overwritten by later snapshots of the same run.
+    c.iterations.value = 9
+    stack.render()
+    assert c.iterations.value == 9
+
+
+def test_the_breathing_plot_gets_the_runs_laser_trace(stack):
+    d = stack.dashboard
+    stack.session.start(stack.fast_plan_id, "rest-client", iterations=2, speed=5.0)
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline:
+        stack.render()
+        if stack.session.state.workphase in ("done", "deferred", "fault", "aborted"):
+            break
+        time.sleep(1 / 30)
+    stack.render()
+    history = d.breathing.history
+    assert history.run_id == stack.session.state.run_id
+    assert len(history.laser) > 200 and history.peaks_s
+    assert d.breathing.sends > 3
+    x, laser_mm, peaks_mm, *_ = d.breathing.signal.data
+    assert np.isfinite(laser_mm).sum() > 100 and np.isfinite(peaks_mm).sum() >= 1
+    assert "adaptive" in d.breathing.sync.content
