@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -54,6 +55,10 @@ class ViewCamera:
 
     def basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(right, up, forward)`` unit vectors of the camera."""
+        return self._basis
+
+    @cached_property
+    def _basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         forward = np.asarray(self.look_at, float) - np.asarray(self.position, float)
         forward /= np.linalg.norm(forward)
         right = np.cross(forward, np.asarray(self.up, float))

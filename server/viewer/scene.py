@@ -401,6 +401,7 @@ class SupervisionScene:
         self._placement: Any = None
         self._torso_scale = 1.0
         self._placed_at: dict[str, tuple[float, float]] = {}
+        self._placed_camera: ViewCamera | None = None
         self._last_workphase: str | None = None
         self._updates = 0
         self.updates_last_frame = 0
@@ -974,15 +975,15 @@ class SupervisionScene:
         for name, offset in offsets.items():
             self._put(name, "position", anchors[name][1].T @ offset)
         self.label_boxes = boxes
+        self._placed_camera = camera
         self._placed_at = {name: camera.project(anchors[name][0])[:2] for name in _MOVING_LABELS}
 
     def _labels_moved(self, frame: SceneFrame) -> bool:
         """True when a moving label's point (tip, M2, focus) went more than
         :data:`LABEL_REPLACE_PX` on screen from where the labels were last placed."""
-        placed = self._placed_at
-        if not placed:
+        placed, camera = self._placed_at, self._placed_camera
+        if not placed or camera is None:
             return True
-        camera = self.view_camera()
         for name, point in zip(
             _MOVING_LABELS, (frame.tip, frame.skin_marker, frame.focus), strict=True
         ):

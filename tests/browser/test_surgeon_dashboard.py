@@ -32,7 +32,10 @@ from .conftest import PPSR as PPSR_ARGV
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(420)]
 
 #: Tall enough for the Status panel and the breathing plot beside the scene.
-VIEWPORT = {"width": 1280, "height": 900}
+VIEWPORT = {"width": 1120, "height": 800}
+#: Runs stopped by the controller's dead-man on this shared 2-core machine ("server heartbeat
+#: lost", the host, not the dashboard) are recorded and run again, this many times at most.
+ATTEMPTS = 3
 REST_ITERATIONS = 4
 REST_SPEED = 0.5
 #: The learning run: long enough (~0.05 s per iteration) to be pictured while it learns.
@@ -121,8 +124,17 @@ def _phase(page: Any) -> str:
 
 
 def _wait_phase(
-    page: Any, wanted: set[str], timeout_s: float, seen: list[str], rest: Any = None
+    page: Any,
+    wanted: set[str],
+    timeout_s: float,
+    seen: list[str],
+    rest: Any = None,
+    *,
+    before: str | None = None,
 ) -> str:
+    """Wait for the badge to show one of ``wanted``; a fault (or deferral) fails at once,
+    but for ``before``: the badge of the previous run, still shown until the new run's
+    first frame."""
     deadline = time.monotonic() + timeout_s
     while True:
         phase = _phase(page)
@@ -130,7 +142,10 @@ def _wait_phase(
             seen.append(phase)
         if phase in wanted:
             return phase
-        if phase in {"fault", "deferred"} - wanted or time.monotonic() > deadline:
+        stopped = phase in {"fault", "deferred"} - wanted and phase != before
+        if phase != before:
+            before = None
+        if stopped or time.monotonic() > deadline:
             why = "" if rest is None else rest.get("/supervision").json().get("reason")
             raise AssertionError(
                 f"no workphase in {sorted(wanted)} within {timeout_s} s: {seen} ({why})"
@@ -183,6 +198,7 @@ class _HeartbeatLost(AssertionError):
 def _rest_run(
     page: Any, rest: Any, plan_id: str, seen: list[str], record: dict, shots: dict
 ) -> None:
+    before = _phase(page)
     answer = rest.post(
         "/supervision/start",
         json={
@@ -196,7 +212,7 @@ def _rest_run(
     )
     assert answer.status_code in (200, 202), answer.text
     try:
-        _wait_phase(page, {"learning", "armed", "waiting_trigger"}, 15.0, seen, rest)
+        _wait_phase(page, {"learning", "armed", "waiting_trigger"}, 15.0, seen, rest, before=before)
         record["session_panel"] = {
             label: _wait_value(page, label, wanted)
             for label, wanted in (
@@ -275,35 +291,41 @@ def test_surgeon_dashboard_idle_to_holding(browser, demo_server) -> None:
         ), "the patient's torso was never sent"
         _shoot(page, "idle", shots)
 
-        # -- learning (a long run through REST), pictured, then aborted.
-        answer = rest.post(
-            "/supervision/start",
-            json={
-                "plan_id": demo["id"],
-                "iterations": LONG_ITERATIONS,
-                "speed": 1.0,
-                "synchronizer": "fixed",
-            },
-        )
-        assert answer.status_code in (200, 202), answer.text
-        _wait_phase(page, {"learning"}, 15.0, seen, rest)
-        _wait_value(page, "Iterations K", str(LONG_ITERATIONS))
-        page.wait_for_timeout(1500)  # a few iterations on the convergence plot
-        _shoot(page, "learning", shots)
-        assert rest.post("/supervision/abort").status_code == 200
-        # (on this shared 2-core machine the controller's dead-man may beat the abort to it:
-        # "server heartbeat lost" is a fault, also a stop; it is recorded)
-        if _wait_phase(page, {"aborted", "fault"}, 30.0, seen, rest) == "fault":
+        # -- learning (a long run through REST), pictured, then aborted. (On this shared
+        # 2-core machine the controller's dead-man may stop a run first, "server heartbeat
+        # lost", a fault: recorded, and the picture taken again once.)
+        for attempt in range(ATTEMPTS):
+            before = _phase(page)
+            answer = rest.post(
+                "/supervision/start",
+                json={
+                    "plan_id": demo["id"],
+                    "iterations": LONG_ITERATIONS,
+                    "speed": 1.0,
+                    "synchronizer": "fixed",
+                },
+            )
+            assert answer.status_code in (200, 202), answer.text
+            _wait_phase(page, {"learning"}, 15.0, seen, rest, before=before)
+            _wait_value(page, "Iterations K", str(LONG_ITERATIONS))
+            page.wait_for_timeout(1500)  # a few iterations on the convergence plot
+            _shoot(page, "learning", shots)
+            assert rest.post("/supervision/abort").status_code == 200
+            if _wait_phase(page, {"aborted", "fault"}, 30.0, seen, rest) == "aborted":
+                break
             record.setdefault("faults", []).append(rest.get("/supervision").json()["reason"])
+            if shots["learning"]["badge_after"] == "learning" or attempt == ATTEMPTS - 1:
+                break
+        assert shots["learning"]["badge_before"] == "learning", shots
 
         # -- a REST run with 4 iterations at x0.5: the Session panel shows its values.
-        for attempt in range(2):
+        for attempt in range(ATTEMPTS):
             try:
                 _rest_run(page, rest, demo["id"], seen, record, shots)
                 break
-            except _HeartbeatLost as lost:  # the machine, not the dashboard: once more
-                record.setdefault("faults", []).append(str(lost))
-                assert attempt == 0, record["faults"]
+            except _HeartbeatLost as lost:  # the machine, not the dashboard: again
+                record.setdefault("faults", []).append(str(lost)[-120:])
+                assert attempt < ATTEMPTS - 1, record["faults"]
 
         # -- the breathing plot got the laser trace, the peaks and the insertion.
         updates = frames.plot_updates("Laser signal, last 30 s")

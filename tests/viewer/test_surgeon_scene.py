@@ -182,15 +182,16 @@ def test_labels_do_not_overlap_along_the_whole_plan(scene, planned):
     on screen) and, every time, none overlaps another."""
     name, plan, spec = planned
     _draw(scene, plan, spec)
-    placements = 0
+    placements = frames = 0
     for i in range(0, len(plan.t), 25):
+        frames += 1
         before = scene.label_boxes
         scene.update(_frame(plan, i))
         if scene.label_boxes is not before:
             placements += 1
             for (a, box_a), (b, box_b) in itertools.combinations(scene.label_boxes.items(), 2):
                 assert not boxes_overlap(box_a, box_b), (name, i, a, b)
-    assert placements > 3  # they did move
+    assert 3 < placements < frames / 2, (placements, frames)  # re-placed when they moved
 
 
 def test_placement_separates_labels_on_one_point():
