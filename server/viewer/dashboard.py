@@ -21,6 +21,14 @@
   run's path when a new run starts.
 * notifications (every browser): trigger (insertion starts), done, deferred, abort, fault, read from
   the workphase sequence of consecutive snapshots.
+* the Session panel mirrors the session: when a new run appears in the snapshots (started
+  here, over REST, ...), it shows that run's plan, iterations, speed, breathing, seed and
+  synchronizer (``SessionControls.mirror``).
+* before any run the session has no patient (zeros): the scene shows M2 and the focus where
+  the drawn plan starts (``SupervisionScene.plan_start_points``).
+* the breathing plot (``breathing_plot.py``) joins the snapshots' bounded laser windows into a
+  30 s trace; the View and Layers panels (``view_panels.py``) move the camera to a preset and
+  toggle the scene's layers.
 
 Everything is on the server-level GUI and scene, so every browser sees the same view.
 """
