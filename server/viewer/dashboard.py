@@ -21,6 +21,14 @@
   run's path when a new run starts.
 * notifications (every browser): trigger (insertion starts), done, deferred, abort, fault, read from
   the workphase sequence of consecutive snapshots.
+* the Session panel mirrors the session: when a new run appears in the snapshots (started
+  here, over REST, ...), it shows that run's plan, iterations, speed, breathing, seed and
+  synchronizer (``SessionControls.mirror``).
+* before any run the session has no patient (zeros): the scene shows M2 and the focus where
+  the drawn plan starts (``SupervisionScene.plan_start_points``).
+* the breathing plot (``breathing_plot.py``) joins the snapshots' bounded laser windows into a
+  30 s trace; the View and Layers panels (``view_panels.py``) move the camera to a preset and
+  toggle the scene's layers.
 
 Everything is on the server-level GUI and scene, so every browser sees the same view.
 """
@@ -41,8 +49,10 @@ from ppsr_core.control.workphase import Workphase
 from ppsr_core.errors import InvalidInputError, PPSRError
 from server.traces import load_trace_file, shipped_traces
 
+from .breathing_plot import BreathingPlot
 from .proxy import ANONYMOUS_TOKEN_NAME
 from .scene import SceneFrame, SupervisionScene
+from .view_panels import LayersPanel, ViewPanel
 from .widgets import (
     STARTABLE_WORKPHASES,
     ErrorPlots,
@@ -175,6 +185,7 @@ class Dashboard:
         with server.atomic():
             self.scene = SupervisionScene(server, robot)
             self.status = StatusPanel(server)
+            self.breathing = BreathingPlot(server)
             self.controls = SessionControls(
                 server,
                 self._choices(),
@@ -184,6 +195,8 @@ class Dashboard:
                 traces=shipped_traces() if traces is None else traces,
             )
             self.plots = ErrorPlots(server)
+            self.view = ViewPanel(server, self.scene)
+            self.layers = LayersPanel(server, self.scene)
             self.gains = GainsPanel(
                 server, Gains.limits(), state.gains, on_change=self._update_gains
             )
@@ -286,6 +299,9 @@ class Dashboard:
             if self._learned_run_id is not None:
                 self._learned_run_id = None
                 self.scene.clear_learned_path()
+            if state.run_id is not None:
+                # whoever started it (this dashboard, REST, ...): show the run's options
+                self.controls.mirror(state)
         self._show_learned(state.run_id)
         frame = self._frame(state)
         if frame is not None:
@@ -295,6 +311,7 @@ class Dashboard:
         if isinstance(state.gains, Mapping):
             self.gains.update(state.gains)
         self.plots.update(tuple(state.history or ()), state.run_id)
+        self.breathing.update(state)
 
     def _show_learned(self, run_id: str | None) -> None:
         if run_id is None or run_id == self._learned_run_id:
@@ -309,6 +326,12 @@ class Dashboard:
             _log.warning("viewer: learned path of run %s not drawn: %s", run_id, exc)
 
     def _frame(self, state: Any) -> SceneFrame | None:
+        skin_marker, focus = state.skin_marker, state.focus
+        start = self.scene.plan_start_points
+        if state.run_id is None and start is not None:
+            # No run yet: the session has no patient; show M2 and the focus where the drawn
+            # plan puts them (where the run will start), not at the origin.
+            skin_marker, focus = start
         errors = {
             k: float(v)
             for k, v in dict(state.errors or {}).items()
@@ -319,8 +342,8 @@ class Dashboard:
                 t_s=float(state.t_s),
                 q=state.q,
                 tip=state.tip,
-                skin_marker=state.skin_marker,
-                focus=state.focus,
+                skin_marker=skin_marker,
+                focus=focus,
                 workphase=str(state.workphase),
                 errors=errors,
             )
@@ -334,7 +357,7 @@ class Dashboard:
             return
         try:
             plan, spec = self._plans.get(plan_id)
-            self.scene.set_plan(plan.tip_d, spec.points, plan.q_d[0])
+            self.scene.set_plan(plan.tip_d, spec.points, plan.q_d[0], _start_points(plan))
             self.scene.ct.show_plan(self._plans, plan_id, plan)
         except (KeyError, PPSRError) as exc:
             _log.warning("viewer: plan %s not drawn: %s", plan_id, exc)
@@ -354,11 +377,13 @@ class Dashboard:
             return False
         try:
             plan, spec = self._plans.get(plan_id)
-            self.scene.set_plan(plan.tip_d, spec.points, plan.q_d[0])
+            self.scene.set_plan(plan.tip_d, spec.points, plan.q_d[0], _start_points(plan))
             self.scene.ct.show_plan(self._plans, plan_id, plan)
         except (KeyError, PPSRError) as exc:
             _log.warning("viewer: plan %s not previewed: %s", plan_id, exc)
             return False
+        # an idle scene shows the previewed plan's M2 and focus at once
+        self._last_seq = None
         return True
 
     def _notify(self, previous: Any, state: Any) -> None:
@@ -506,3 +531,11 @@ class Dashboard:
         except (KeyError, PPSRError):
             return  # an unknown plan is the session's to refuse
         check_stable(Gains.from_dict(state.gains or {}).replace(**patch), spec.control_rate_hz)
+
+
+def _start_points(plan: Any) -> tuple[Any, Any] | None:
+    """``(skin_marker, focus)`` at the plan's start (where a run waits), or None."""
+    try:
+        return plan.skin_marker[0], plan.focus[0]
+    except (AttributeError, IndexError, TypeError):
+        return None
