@@ -78,7 +78,11 @@ def _breathing(seeds: int, traces: int, workers: int, iterations: int) -> dict[s
 
 #: The benchmarks of issues 11-14, each a module with ``run(quick) -> dict`` and
 #: ``rows(result) -> [(figure, measured, target)]``: key in latest.json -> (module, title).
-SECTIONS: dict[str, tuple[str, str]] = {}
+SECTIONS: dict[str, tuple[str, str]] = {
+    "ct": ("bench.ct", "CT images in: detection accuracy and read + detect speed"),
+    "igtl": ("bench.igtl_stream", "OpenIGTLink bridge: stream rate and lag"),
+    "study": ("bench.study", "Virtual-patient studies: throughput, scaling, Ray"),
+}
 
 
 def _sections(quick: bool) -> dict[str, Any]:
