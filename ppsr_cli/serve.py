@@ -13,6 +13,7 @@ import errno
 import os
 import socket
 import sys
+from pathlib import Path
 from typing import Any
 
 from ppsr_cli import CLIError
@@ -129,6 +130,34 @@ def _raise_priority() -> None:
         os.nice(SERVER_NICE - os.nice(0))
     except OSError as exc:
         print(f"ppsr serve: ordinary priority (nice {SERVER_NICE} refused: {exc})", file=sys.stderr)
+    _raise_autogroup()
+
+
+#: Linux's autogroup scheduling: on, the CPU is shared fairly between sessions first (a
+#: terminal, a service, a browser each started with ``setsid``), and a niceness only ranks
+#: threads within their own session.
+AUTOGROUP_SWITCH = Path("/proc/sys/kernel/sched_autogroup_enabled")
+
+
+def _raise_autogroup() -> None:
+    """With autogroup scheduling on, nice :data:`SERVER_NICE` for this process's session
+    group too (``/proc/self/autogroup``), where allowed; where refused, it says so.
+
+    Without it the process niceness only counts against this session's own processes: a
+    Chromium on the same machine (its own session) took half the CPU whatever its niceness,
+    and the server's heartbeat thread, and the whole server with it, stalled 100-480 ms, past
+    the controller's 200 ms dead-man (measured with the browser tests on the 2-core machine).
+    The group holds the controller process too (a child in the same session)."""
+    try:
+        if AUTOGROUP_SWITCH.read_text().strip() != "1":
+            return
+        Path("/proc/self/autogroup").write_text(f"{SERVER_NICE}\n")
+    except OSError as exc:
+        print(
+            f"ppsr serve: the session's CPU share is the ordinary one (autogroup nice "
+            f"{SERVER_NICE} refused: {exc})",
+            file=sys.stderr,
+        )
 
 
 def run(args: argparse.Namespace) -> int:
