@@ -116,9 +116,9 @@ def create_app(
         app.state.plans = PlanProvider(opened, build=None if pool is None else pool.build)
         app.state.simulations = SimulationRunner(opened)
         app.state.studies = StudyRunner(opened)
+        if demo_scenario:  # first: the scenario's plan is then the newest, the one the
+            _demo_ct_plan(app.state.plans, settings)  # dashboard previews when idle
         demo_plan_id = _demo_plan(app.state.plans, demo_scenario) if demo_scenario else None
-        if demo_scenario:
-            _demo_ct_plan(app.state.plans, settings)
         opened.append_audit(
             actor=SYSTEM_ACTOR,
             action="server.start",
