@@ -69,6 +69,9 @@ if TYPE_CHECKING:
 REPO = Path(__file__).resolve().parents[2]
 ARTIFACTS_DIR = REPO / "tests" / "artifacts"
 TOKEN = "browser-e2e-token-0123456789"
+#: Longest wait for a started ``ppsr serve`` to answer its health check [s]: with ``--demo``
+#: the lifespan builds two plans (one from the CT phantom) on a machine the suite keeps busy.
+START_TIMEOUT_S = 90.0
 
 #: Flags for Debian's Chromium, headless, as root in a container. The first seven keep it
 #: offline and quiet (no sandbox: root; no QUIC, sync, component updates, background
@@ -144,6 +147,7 @@ def browser() -> Iterator[Browser]:
         launched = pw.chromium.launch(
             executable_path=path, args=list(CHROMIUM_ARGS), headless=True, timeout=30_000
         )
+        renice_browser()  # every page's renderer starts in the group reniced here
         try:
             yield launched
         finally:
@@ -214,6 +218,43 @@ class LiveServer:
                 self.proc.wait(timeout=timeout_s)
 
 
+def renice_browser(niceness: int = 10) -> int:
+    """Lower the priority of this test's own Chromium processes (descendants of this
+    process): software GL takes a core, and on a shared 2-core machine it competes with the
+    server whose heartbeat the controller watches. Returns how many were reniced.
+
+    Playwright starts Chromium in a session of its own; with Linux's autogroup scheduling on,
+    the CPU is shared between sessions first, so a thread's niceness alone did not lower its
+    share (the server stalled 100-480 ms, past the controller's 200 ms dead-man): the session
+    group is reniced too (``/proc/<pid>/autogroup``), which covers renderers started later."""
+    parents: dict[int, int] = {}
+    names: dict[int, str] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                stat = f.read()
+        except OSError:
+            continue
+        name = stat[stat.index("(") + 1 : stat.rindex(")")]
+        ppid = int(stat[stat.rindex(")") + 2 :].split()[1])
+        parents[int(entry)], names[int(entry)] = ppid, name
+    me, done = os.getpid(), 0
+    for pid, name in names.items():
+        ancestor = parents.get(pid)
+        while ancestor not in (None, 0, 1, me):
+            ancestor = parents.get(ancestor)
+        if ancestor == me and "chrom" in name.lower():
+            with contextlib.suppress(OSError):
+                Path(f"/proc/{pid}/autogroup").write_text(f"{niceness}\n")
+            with contextlib.suppress(OSError):
+                for tid in os.listdir(f"/proc/{pid}/task"):  # Linux: niceness is per thread
+                    os.setpriority(os.PRIO_PROCESS, int(tid), niceness)
+                done += 1
+    return done
+
+
 class _NoRedirect(urllib.request.HTTPRedirectHandler):
     def redirect_request(self, *args: Any, **kwargs: Any) -> None:
         return None
@@ -230,7 +271,7 @@ def _start(argv: list[str], log_path: Path) -> LiveServer:
             argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, cwd=REPO
         )
     server = LiveServer("", TOKEN, proc, log_path)
-    deadline = time.monotonic() + 30.0
+    deadline = time.monotonic() + START_TIMEOUT_S
     try:
         while not server.url:
             if proc.poll() is not None or time.monotonic() > deadline:
@@ -244,8 +285,8 @@ def _start(argv: list[str], log_path: Path) -> LiveServer:
                 status, body = server.get("/api/v1/health")
                 if status == 200 and json.loads(body).get("store_ok") is True:
                     return server
-            except (urllib.error.URLError, ConnectionError):
-                pass
+            except OSError:  # refused, or (URLError, TimeoutError) not answered yet: the
+                pass  # port is bound before the lifespan (the --demo plans) has finished
             if proc.poll() is not None or time.monotonic() > deadline:
                 raise RuntimeError(f"ppsr serve never became healthy:\n{server.log_text()[-3000:]}")
             time.sleep(0.05)

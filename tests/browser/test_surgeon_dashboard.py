@@ -15,9 +15,7 @@ Every wait is bounded.
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -28,7 +26,14 @@ import pytest
 
 from server.viewer.wire import decode_server_frame
 
-from .conftest import ARTIFACTS_DIR, LiveServer, _start, open_viewer, wait_for_render
+from .conftest import (
+    ARTIFACTS_DIR,
+    LiveServer,
+    _start,
+    open_viewer,
+    renice_browser,
+    wait_for_render,
+)
 from .conftest import PPSR as PPSR_ARGV
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(420)]
@@ -193,36 +198,6 @@ def _wait_value(page: Any, label: str, wanted: str, timeout_s: float = 15.0) -> 
     return value
 
 
-def _renice_browser(niceness: int = 10) -> int:
-    """Lower the priority of this test's own Chromium processes (descendants of this
-    process): software GL takes a core, and on a shared 2-core machine it competes with the
-    server whose heartbeat the controller watches. Returns how many were reniced."""
-    parents: dict[int, int] = {}
-    names: dict[int, str] = {}
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            with open(f"/proc/{entry}/stat") as f:
-                stat = f.read()
-        except OSError:
-            continue
-        name = stat[stat.index("(") + 1 : stat.rindex(")")]
-        ppid = int(stat[stat.rindex(")") + 2 :].split()[1])
-        parents[int(entry)], names[int(entry)] = ppid, name
-    me, done = os.getpid(), 0
-    for pid, name in names.items():
-        ancestor = parents.get(pid)
-        while ancestor not in (None, 0, 1, me):
-            ancestor = parents.get(ancestor)
-        if ancestor == me and "chrom" in name.lower():
-            with contextlib.suppress(OSError):
-                for tid in os.listdir(f"/proc/{pid}/task"):  # Linux: niceness is per thread
-                    os.setpriority(os.PRIO_PROCESS, int(tid), niceness)
-                done += 1
-    return done
-
-
 class _HeartbeatLost(AssertionError):
     """The run faulted because the controller missed the server's heartbeat."""
 
@@ -294,7 +269,7 @@ def test_surgeon_dashboard_idle_to_holding(browser, demo_server) -> None:
         frames = _Frames(context)
         viewer = open_viewer(context, demo_server)
         page = viewer.page
-        record["chromium_reniced"] = _renice_browser()
+        record["chromium_reniced"] = renice_browser()
         seen: list[str] = []
         assert _wait_phase(page, {"idle"}, 10.0, seen, rest) == "idle"
         wait_for_render(page)

@@ -2,7 +2,7 @@
 
 Debian's Chromium (Playwright) against its own real ``ppsr serve`` (a fresh data dir, so the
 other browser tests still find an idle session): open ``/viewer/?token=...``, keep the paper
-scenario selected, set 2 learning iterations and speed x0.4 (a screenshot of the shaded
+scenario selected, set 2 learning iterations and speed x0.2 (a screenshot of the shaded
 scene takes 5-12 s under software GL: the slow pace keeps the needle going in until Abort),
 click Start, watch the workphase badge go learning -> ... -> inserting, take a screenshot
 mid-puncture, click Abort while the needle goes in, and watch it retract (retracting ->
@@ -30,17 +30,24 @@ from .conftest import (
     gui_button,
     gui_input,
     open_viewer,
+    renice_browser,
     wait_for_gui_text,
 )
 from .conftest import PPSR as PPSR_ARGV
 
-pytestmark = [pytest.mark.browser, pytest.mark.timeout(240)]
+pytestmark = [pytest.mark.browser, pytest.mark.timeout(360)]
 
 #: Big enough for the panel (status, convergence plot) beside the robot; software GL's
 #: cost grows with the pixels, and the shadows are off, so a frame stays well under a second.
 RUN_VIEWPORT = {"width": 1100, "height": 660}
 ITERATIONS = 2
-SPEED = 0.4
+#: Slow enough that the Abort click lands inside the puncture: from inserting to done is
+#: ~2.3 s of patient time (11 s of wall time here; the Speed box steps by 0.1), and a click
+#: dispatched to a page drawing software-GL frames took up to 6 s to reach the server during
+#: the full suite.
+SPEED = 0.2
+#: The needle is at least this deep when the browser aborts [mm].
+MIN_DEPTH_AT_ABORT_MM = 5.0
 RETRACTED_MM = 0.5
 SCREENSHOT = ARTIFACTS_DIR / "dashboard_mid_puncture.png"
 
@@ -115,6 +122,8 @@ def test_start_then_abort_mid_puncture_retracts_the_needle(browser, run_server) 
     try:
         viewer = open_viewer(context, run_server)
         page = viewer.page
+        # Software GL takes a core; the server the controller's dead-man watches comes first.
+        timings["chromium_reniced"] = renice_browser()
         timings["open"] = time.monotonic() - t0
         phases = _Phases(page)
         assert phases.read() == "idle"
@@ -142,32 +151,40 @@ def test_start_then_abort_mid_puncture_retracts_the_needle(browser, run_server) 
         assert body["iterations_total"] == ITERATIONS and body["speed"] == SPEED, body
         assert body["run_id"] and body["plan_id"]
 
-        # the adaptive synchronizer first measures ~3 breaths (~12 s of patient time, 30 s at x0.4)
-        phases.wait({"inserting"}, timeout_s=90.0)
+        # Mid-puncture: the needle some way in before the abort. The adaptive synchronizer
+        # first measures ~3 breaths (~15 s of patient time, 75 s at x0.2); the insertion then
+        # lasts ~6 s of wall time, shorter than a few reads of a page drawing software-GL
+        # frames, so the moment is watched over REST (the same session). The click lands
+        # later still, inserting or holding: both retract the needle (PUNCTURE_ABORTABLE).
+        abort = gui_button(page, "Abort")  # found first: enabled from armed on
+        assert abort.count() == 1 and abort.is_enabled(timeout=5_000)
+        rest_seen: list[str] = []
+        deadline = time.monotonic() + 150.0
+        while True:
+            now = rest.get("/supervision").json()
+            if not rest_seen or rest_seen[-1] != now["workphase"]:
+                rest_seen.append(now["workphase"])
+            assert now["workphase"] not in ("done", "fault", "aborted"), (rest_seen, now["reason"])
+            depth_clicked_mm = 1e3 * now["depth_m"]
+            if now["workphase"] in ("inserting", "holding"):
+                if depth_clicked_mm >= MIN_DEPTH_AT_ABORT_MM:
+                    break
+            assert time.monotonic() < deadline, (rest_seen, depth_clicked_mm)
+            time.sleep(0.02)
         timings["inserting_seen"] = time.monotonic() - t0
-        # Mid-puncture: the needle is some way in before the picture and the abort.
-        deadline = time.monotonic() + 10.0
-        while (depth := _depth_mm(page)) < 15.0:
-            assert time.monotonic() < deadline, f"depth stuck at {depth} mm"
-            assert phases.read() == "inserting", phases.seen
-            page.wait_for_timeout(40)
-        assert phases.read() == "inserting", phases.seen
-        depth_at_abort_mm = _depth_mm(page)
 
         # A DOM click (React's handler runs at once), not a mouse click whose actionability
         # checks wait for animation frames. The adaptive synchronizer's insertion is short
         # (~1 s of patient time), so the abort comes first and the picture (seconds of
         # software GL) right after it, the needle still in.
-        abort = gui_button(page, "Abort")
-        assert abort.count() == 1 and abort.is_enabled(timeout=5_000)
         abort.dispatch_event("click")
         timings["abort_clicked"] = time.monotonic() - t0
         ARTIFACTS_DIR.mkdir(parents=True, exist_ok=True)
         page.screenshot(path=str(SCREENSHOT), timeout=20_000)
         timings["screenshot_s"] = time.monotonic() - t0 - timings["abort_clicked"]
         phases.wait({"retracting", "aborted"}, timeout_s=10.0)
-        # The safe retraction speed is simulated time: at x0.4 it takes a while of wall time.
-        phases.wait({"aborted"}, timeout_s=90.0)
+        # The safe retraction speed is simulated time: at x0.2 it takes a while of wall time.
+        phases.wait({"aborted"}, timeout_s=150.0)
         timings["aborted_seen"] = time.monotonic() - t0
         # Zero as the core ends a retraction: |carriage| < 0.5 mm (PunctureRun).
         deadline = time.monotonic() + 10.0
@@ -177,16 +194,23 @@ def test_start_then_abort_mid_puncture_retracts_the_needle(browser, run_server) 
 
         seen = phases.seen
         assert seen[0] == "idle" and seen[-1] == "aborted", seen
-        assert seen.index("inserting") < seen.index("aborted"), seen
+        assert "inserting" in rest_seen, rest_seen
         assert "done" not in seen and "fault" not in seen, seen
         body = rest.get("/supervision").json()
         assert body["workphase"] == "aborted" and abs(body["depth_m"]) < 1e-3 * RETRACTED_MM
         assert re.match(r"aborted by viewer:", body["reason"] or ""), body["reason"]
-        assert depth_at_abort_mm >= 15.0
+        # The needle's depth when the run acted on the click (its workphase audit entry).
+        entries = rest.get("/audit", params={"action": "supervision.workphase"}).json()["items"]
+        retract = [e for e in entries if e["after"] == "retracting"]
+        assert len(retract) == 1 and retract[0]["before"] in ("inserting", "holding"), entries
+        depth_at_abort_mm = 1e3 * retract[0]["details"]["depth_m"]
+        assert depth_at_abort_mm >= MIN_DEPTH_AT_ABORT_MM, depth_at_abort_mm
         (ARTIFACTS_DIR / "viewer_run.json").write_text(
             json.dumps(
                 {
                     "seen": seen,
+                    "rest_seen": rest_seen,
+                    "depth_clicked_mm": depth_clicked_mm,
                     "depth_at_abort_mm": depth_at_abort_mm,
                     "depth_end_mm": depth_end_mm,
                     **{k: round(v, 3) for k, v in timings.items()},

@@ -234,14 +234,16 @@ def test_rows_are_the_same_on_ray(reference: dict, tmp_path: Path, local_ray: An
     assert comparable(read_rows(tmp_path)) == comparable(reference["rows"])
 
 
-def _dies_on_patient_0(task: Any) -> list[dict[str, Any]]:
-    if task.patient == 0:
-        os._exit(9)  # the Ray worker process dies holding the task
-    return [{"patient": task.patient, "puncture": 0, "synchronizer": "fixed", "outcome": "done"}]
-
-
 def test_a_ray_task_whose_worker_dies_is_recorded_failed(local_ray: Any) -> None:
     from ppsr_core.study.backends import run_ray
+
+    # Defined here, not at module level: Ray's cloudpickle ships a local function by value,
+    # while a module-level one is imported by name on the worker, which cannot import tests/.
+    def _dies_on_patient_0(task: Any) -> list[dict[str, Any]]:
+        if task.patient == 0:
+            os._exit(9)  # the Ray worker process dies holding the task
+        row = {"patient": task.patient, "puncture": 0, "synchronizer": "fixed", "outcome": "done"}
+        return [row]
 
     got: dict[int, list[dict[str, Any]]] = {}
     tasks = patient_tasks(parse_spec(TINY))[:2]

@@ -220,7 +220,9 @@ def test_a_lost_controller_faults_the_run_and_a_new_run_works(store, short_plan,
 
 
 def test_deadline_misses_are_counted_and_fault_a_real_time_run(store, short_plan) -> None:
-    session = _session(store, short_plan, deadline_fault_ticks=1)
+    # The server here is the pytest process: a dead-man looser than 200 ms keeps its own
+    # pauses (not what this test is about) from ending the runs first.
+    session = _session(store, short_plan, deadline_fault_ticks=1, heartbeat_timeout_s=1.0)
     try:
         # speed 20 is beyond this machine for most ticks (how many depends on the machine and
         # its load): the late ones are counted, ticks and control steps alike
@@ -233,7 +235,8 @@ def test_deadline_misses_are_counted_and_fault_a_real_time_run(store, short_plan
         # at real time, a late tick (the controller stopped for 100 ms: less than the server's
         # silence limit) faults the run when the limit is one tick
         run2 = _start(session, speed=1.0)
-        _wait(session, _inserting(run2))
+        state = _wait(session, _inserting(run2))
+        assert state.workphase == "inserting", (state.workphase, state.reason)
         ticks0, misses0 = info["ticks"], info["deadline_misses"]
         pid = info["pid"]
         os.kill(pid, signal.SIGSTOP)
@@ -241,8 +244,8 @@ def test_deadline_misses_are_counted_and_fault_a_real_time_run(store, short_plan
         os.kill(pid, signal.SIGCONT)
         final = _wait(session, _final(run2), timeout=10.0)
         info = session.controller_info()
-        assert info["ticks"] > ticks0 and info["deadline_misses"] > misses0
         assert final.workphase == "fault" and "deadlines" in final.reason, final.reason
+        assert info["ticks"] > ticks0 and info["deadline_misses"] > misses0
         assert final.depth_m < ZERO_DEPTH_M
     finally:
         session.close()
