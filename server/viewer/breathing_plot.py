@@ -260,16 +260,16 @@ class BreathingPlot:
                     {
                         "label": "peaks",
                         "stroke": "#e03131",
-                        "width": 0,
-                        "scale": "mm",
-                        "points": {"show": True, "size": 7, "fill": "#e03131"},
+                        "width": 1,
+                        "scale": "band",
+                        "points": {"show": False},
                     },
                     {
                         "label": "trigger",
-                        "stroke": "#000000",
-                        "width": 0,
-                        "scale": "mm",
-                        "points": {"show": True, "size": 11, "fill": "#fab005"},
+                        "stroke": "#f08c00",
+                        "width": 2,
+                        "scale": "band",
+                        "points": {"show": False},
                     },
                     {"label": "depth [mm]", "stroke": "#2f9e44", "width": 2, "scale": "depth"},
                     {
@@ -336,20 +336,44 @@ class BreathingPlot:
         else:
             self.signal.data = (
                 arrays["t_s"],
-                arrays["laser_mm"],
-                arrays["peaks_mm"],
-                arrays["trigger_mm"],
-                arrays["depth_mm"],
-                arrays["delay"],
-                arrays["insertion"],
+                _line(arrays["laser_mm"]),
+                _marks_band(arrays["peaks_mm"]),
+                _marks_band(arrays["trigger_mm"]),
+                _line(arrays["depth_mm"]),
+                _marks_band(arrays["delay"]),
+                _marks_band(arrays["insertion"]),
             )
             self.errors.data = (
                 arrays["t_s"],
-                arrays["m2_axis_error_mm"],
-                arrays["tip_error_mm"],
+                _line(arrays["m2_axis_error_mm"]),
+                _line(arrays["tip_error_mm"]),
             )
         self.sends += 1
         return True
+
+
+# uPlot takes data as typed arrays, and in them it knows no missing value: its gaps are
+# ``null``, which a Float64Array cannot hold, and a NaN is drawn as a value (uPlot issues
+# #996, #1045: one NaN at the start of a series and the whole series is not drawn). In the
+# dashboard that left the laser trace, the peaks and the depth off the chart and the bands as
+# triangles. So no NaN is sent: a line bridges its gaps, and marks and intervals are 0/1 on the
+# fixed 0..1 "band" scale (a mark: a vertical line; an interval: a filled block).
+
+
+def _line(values: np.ndarray) -> np.ndarray:
+    """``values`` with every NaN replaced: interpolated inside, the nearest value at the ends;
+    a series with no value at all stays NaN (nothing of it is drawn)."""
+    out = np.asarray(values, dtype=np.float64)
+    ok = np.isfinite(out)
+    if ok.all() or not ok.any():
+        return out
+    idx = np.arange(len(out))
+    return np.interp(idx, idx[ok], out[ok])
+
+
+def _marks_band(values: np.ndarray) -> np.ndarray:
+    """1 where ``values`` has a value (a mark, or inside an interval), else 0."""
+    return np.isfinite(np.asarray(values, dtype=np.float64)).astype(np.float64)
 
 
 def _empty(n_arrays: int) -> tuple[np.ndarray, ...]:

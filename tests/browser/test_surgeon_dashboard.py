@@ -343,11 +343,12 @@ def test_surgeon_dashboard_idle_to_holding(browser, demo_server) -> None:
             "updates": len(updates),
             "points": int(len(t)),
             "laser_points": int(np.isfinite(laser).sum()),
-            "peaks": int(np.isfinite(peaks).sum()),
-            "trigger_marks": int(np.isfinite(trigger).sum()),
+            "peaks": int((peaks > 0.5).sum()),  # marks and intervals: 1, else 0 (no NaN
+            "trigger_marks": int((trigger > 0.5).sum()),  # reaches uPlot)
             "depth_max_mm": float(np.nanmax(depth)),
-            "delay_points": int(np.isfinite(delay).sum()),
-            "insertion_points": int(np.isfinite(insertion).sum()),
+            "delay_points": int((delay > 0.5).sum()),
+            "insertion_points": int((insertion > 0.5).sum()),
+            "nan_values": int(sum(np.isnan(a).sum() for a in (laser, peaks, trigger, delay))),
             "span_s": float(t[-1] - t[0]),
         }
         plot = record["plot"]
@@ -355,6 +356,7 @@ def test_surgeon_dashboard_idle_to_holding(browser, demo_server) -> None:
         assert plot["peaks"] >= 1 and plot["trigger_marks"] == 1, plot
         assert plot["delay_points"] > 0 and plot["insertion_points"] > 0, plot
         assert plot["depth_max_mm"] > 20.0, plot
+        assert plot["nan_values"] == 0 and np.isfinite(depth).all(), plot
         record["seen"] = seen
         assert seen.index("waiting_trigger") < seen.index("inserting") < seen.index("done")
     finally:

@@ -135,3 +135,35 @@ def test_plot_sends_at_most_its_rate_and_only_news(runtime):
     x, laser_mm, *_ = plot.signal.data
     assert len(x) > 100 and np.isfinite(laser_mm).sum() > 100
     assert "adaptive" in plot.sync.content
+
+
+def test_what_is_sent_to_uplot_holds_no_nan(runtime):
+    # uPlot draws a NaN as a value (one at the start and the whole series is gone): lines are
+    # bridged, marks and intervals sent as 0/1 on the band scale.
+    plot = BreathingPlot(runtime.server, max_rate_hz=10.0)
+    h = BreathingHistory()
+    for k in range(1, 500):
+        t = k * 0.033
+        marks = {"trigger_s": 8.0, "needle_start_s": 10.0} if t > 9.0 else {}
+        if t > 14.0:
+            marks["insertion_end_s"] = 14.0
+        s = snap("a", t, **marks)
+        if 5.0 < s.t_s < 7.0:  # a laser dropout
+            s.breathing_signal = MappingProxyType(
+                {**s.breathing_signal, "laser_t_s": (), "laser_m": ()}
+            )
+        h.add(s)
+        plot.update(s, now_s=k / 30.0)
+    a = h.arrays()
+    assert np.isnan(a["laser_mm"]).any()  # the history keeps its gap ...
+    x, laser, peaks, trigger, depth, delay, insertion = plot.signal.data
+    for series in (laser, peaks, trigger, depth, delay, insertion):
+        assert np.isfinite(series).all()  # ... the chart gets none
+    for series in (peaks, trigger, delay, insertion):
+        assert set(np.unique(series)) <= {0.0, 1.0}
+    assert (trigger == 1.0).sum() == 1 and (peaks == 1.0).sum() >= 1
+    assert (insertion == 1.0).any() and (delay == 1.0).any()
+    # the gap is bridged by a straight line between its two ends
+    gap = (x > 5.2) & (x < 6.2)
+    inside = laser[gap]
+    assert np.all(np.diff(inside) * np.sign(inside[-1] - inside[0]) >= -1e-9)
