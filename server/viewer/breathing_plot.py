@@ -5,7 +5,8 @@ and a second plot of the live M2-axis and tip errors.
 :class:`BreathingHistory` is the logic (no Viser): it joins the bounded
 ``SessionState.breathing_signal`` windows of the snapshots the dashboard reads (every few
 controller frames) into one 30 s trace, without duplicates, restarting with each run, and
-resamples it onto a uniform grid of at most ``max_points`` points for display.
+resamples it onto a uniform grid of at most ``max_points`` points for display (NaN where it
+has nothing: a laser dropout stays a gap there; the chart, which takes no NaN, bridges it).
 :class:`BreathingPlot` shows it in two uPlot charts (folder "Breathing"), sent at most
 ``max_rate_hz`` times a second and only when something new came in, plus a line with the
 synchronizer's state in words.
