@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
+
 from ppsr_core.control.puncture import ZERO_DEPTH_M, PunctureConfig
 from ppsr_core.control.synchronizer import SyncConfig
 from ppsr_core.planning import Plan, PlanSpec, build_plan, scenarios
@@ -54,3 +56,25 @@ def make_session(
     return SupervisionSession(
         store=store, plans=OnePlan(*short_plan), robot=default_robot(), **options
     )
+
+
+def clinical_scans_ct(T_robot_ct: np.ndarray) -> dict:
+    """The clinical scenario's robot-frame points as CT coordinates (LPS, m), through a
+    registration's ``T_robot_ct``: the ``scans`` of a ``POST /plans`` (the server e2e and
+    OpenIGTLink tests)."""
+    T_ct_robot = np.linalg.inv(T_robot_ct)
+    pts = scenarios.clinical_points()
+
+    def ct(p: Any) -> list[float]:
+        return (T_ct_robot @ np.append(p, 1.0))[:3].tolist()
+
+    return {
+        "expiration": {
+            "focus": ct(pts.focus_expiration),
+            "skin_marker": ct(pts.skin_marker_expiration),
+        },
+        "inhalation": {
+            "focus": ct(pts.focus_inhalation),
+            "skin_marker": ct(pts.skin_marker_inhalation),
+        },
+    }

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
+from supervision_support import clinical_scans_ct
 from websockets.sync.client import connect
 
 from bench._serve import ServeProcess
@@ -75,26 +76,6 @@ class StreamReader(threading.Thread):
         self.join(timeout=5)
 
 
-def _scans_ct(T_robot_ct: np.ndarray) -> dict:
-    """The clinical scenario's robot-frame points as CT coordinates, through the registration."""
-    T_ct_robot = np.linalg.inv(T_robot_ct)
-    pts = clinical_points()
-
-    def ct(p) -> list[float]:
-        return (T_ct_robot @ np.append(p, 1.0))[:3].tolist()
-
-    return {
-        "expiration": {
-            "focus": ct(pts.focus_expiration),
-            "skin_marker": ct(pts.skin_marker_expiration),
-        },
-        "inhalation": {
-            "focus": ct(pts.focus_inhalation),
-            "skin_marker": ct(pts.skin_marker_inhalation),
-        },
-    }
-
-
 def test_register_plan_simulate_supervise_abort_restart(tmp_path: Path) -> None:
     t_test = time.monotonic()
     data_dir = tmp_path / "data"
@@ -119,7 +100,7 @@ def test_register_plan_simulate_supervise_abort_restart(tmp_path: Path) -> None:
         assert status == 201, reg
         plan_doc = {
             "registration_id": reg["id"],
-            "scans": _scans_ct(np.array(reg["T_robot_ct"])),
+            "scans": clinical_scans_ct(np.array(reg["T_robot_ct"])),
             "units": "m",
             "cycles": 2,
             "breathing": {"period_s": 4.0, "heartbeat": False},

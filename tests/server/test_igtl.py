@@ -23,6 +23,7 @@ import pyigtl
 import pytest
 from pyigtl.messages import CRC64
 from scipy.spatial.transform import Rotation
+from supervision_support import clinical_scans_ct
 
 from bench._serve import PPSR, REPO, ServeProcess
 from bench.igtl_stream import SlicerClient
@@ -41,26 +42,6 @@ from server.igtl.protocol import (
 
 TOKEN = "igtl-test-token-0123456789"
 MOVING = {"learning", "armed", "waiting_trigger", "inserting", "holding", "retracting"}
-
-
-def _scans_ct(T_robot_ct: np.ndarray) -> dict:
-    """The clinical scenario's robot points as CT coordinates (LPS, m)."""
-    T_ct_robot = np.linalg.inv(T_robot_ct)
-    pts = clinical_points()
-
-    def ct(p) -> list[float]:
-        return (T_ct_robot @ np.append(p, 1.0))[:3].tolist()
-
-    return {
-        "expiration": {
-            "focus": ct(pts.focus_expiration),
-            "skin_marker": ct(pts.skin_marker_expiration),
-        },
-        "inhalation": {
-            "focus": ct(pts.focus_inhalation),
-            "skin_marker": ct(pts.skin_marker_inhalation),
-        },
-    }
 
 
 @pytest.fixture(scope="module")
@@ -91,7 +72,7 @@ def registered_plan(server: ServeProcess) -> dict:
         "/api/v1/plans",
         {
             "registration_id": reg["id"],
-            "scans": _scans_ct(np.array(reg["T_robot_ct"])),
+            "scans": clinical_scans_ct(np.array(reg["T_robot_ct"])),
             "units": "m",
             "cycles": 2,
             "breathing": {"period_s": 2.0, "heartbeat": False},
