@@ -59,8 +59,8 @@ def _load(relative: str, name: str) -> Any:
     return module
 
 
-_e2e = _load("tests/server/test_e2e.py", "_ppsr_reused_e2e")
-scans_ct = _e2e._scans_ct
+_support = _load("tests/server/supervision_support.py", "_ppsr_supervision_support")
+scans_ct = _support.clinical_scans_ct
 
 
 # --- helpers --------------------------------------------------------------------------------
