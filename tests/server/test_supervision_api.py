@@ -284,15 +284,23 @@ def _next_non_state(ws) -> dict:
 def test_run_abort_mid_insertion_over_rest_and_stream(client: TestClient, auth, plan_id) -> None:
     frames: list[dict] = []
     with client.websocket_connect(f"{SUP}/stream", headers=auth) as ws:
+        # x4: the insertion lasts ~0.3 s of wall time, a few dozen frames; at x20 (60 ms) a
+        # loaded CI machine coalesced every inserting frame away and the abort never came.
         started = client.post(
-            f"{SUP}/start", json={"plan_id": plan_id, "iterations": 2, "speed": 20}, headers=auth
+            f"{SUP}/start", json={"plan_id": plan_id, "iterations": 2, "speed": 4}, headers=auth
         )
         assert started.status_code == 202, started.text
+        run_id = started.json()["run_id"]
         deadline = time.monotonic() + 60
         while not (
             frames and frames[-1]["workphase"] == "inserting" and frames[-1]["depth_m"] > 2e-3
         ):
             assert time.monotonic() < deadline, frames[-1]
+            assert not (  # the run ended before an inserting frame with the needle out came
+                frames
+                and frames[-1]["run_id"] == run_id
+                and frames[-1]["workphase"] in ("done", "fault", "aborted", "deferred")
+            ), frames[-1]
             frames.append(ws.receive_json())
         t_abort = time.monotonic()
         aborted = client.post(f"{SUP}/abort", headers=auth)
@@ -314,8 +322,8 @@ def test_run_abort_mid_insertion_over_rest_and_stream(client: TestClient, auth, 
     assert retracting and retracting[0]["depth_m"] > 1e-3
     assert run_frames[-1]["depth_m"] < ZERO_DEPTH_M  # needle back at zero depth
     # Stream rate while the puncture ran. The session publishes ~100 Hz; in-process, with the
-    # simulation running flat out (speed 20) in the same interpreter on the shared 2-core
-    # machine, 36-88 Hz arrived. The >= 30 Hz requirement is checked on the real server in
+    # simulation running in the same interpreter on the shared 2-core machine, 36-88 Hz
+    # arrived (at speed 20). The >= 30 Hz requirement is checked on the real server in
     # test_e2e.py; here the bound leaves room for a loaded CI machine.
     puncture = [f for f in run_frames if f["workphase"] in ("waiting_trigger", "inserting")]
     span = puncture[-1]["wall_time_s"] - puncture[0]["wall_time_s"]
