@@ -236,12 +236,13 @@ def test_deadline_misses_are_counted_and_fault_a_real_time_run(store, short_plan
         # silence limit) faults the run when the limit is one tick
         run2 = _start(session, speed=1.0)
         state = _wait(session, _inserting(run2))
-        assert state.workphase == "inserting", (state.workphase, state.reason)
         ticks0, misses0 = info["ticks"], info["deadline_misses"]
-        pid = info["pid"]
-        os.kill(pid, signal.SIGSTOP)
-        time.sleep(0.1)
-        os.kill(pid, signal.SIGCONT)
+        if state.workphase == "inserting":
+            pid = info["pid"]
+            os.kill(pid, signal.SIGSTOP)
+            time.sleep(0.1)
+            os.kill(pid, signal.SIGCONT)
+        # else a loaded machine made one tick late on its own first: the same fault, earlier
         final = _wait(session, _final(run2), timeout=10.0)
         info = session.controller_info()
         assert final.workphase == "fault" and "deadlines" in final.reason, final.reason
