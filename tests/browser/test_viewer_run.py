@@ -22,6 +22,8 @@ from collections.abc import Iterator
 import httpx
 import pytest
 
+from ppsr_core.control.workphase import FINAL
+
 from .conftest import (
     ARTIFACTS_DIR,
     LiveServer,
@@ -30,7 +32,6 @@ from .conftest import (
     gui_button,
     gui_input,
     open_viewer,
-    renice_browser,
     wait_for_gui_text,
 )
 from .conftest import PPSR as PPSR_ARGV
@@ -122,8 +123,6 @@ def test_start_then_abort_mid_puncture_retracts_the_needle(browser, run_server) 
     try:
         viewer = open_viewer(context, run_server)
         page = viewer.page
-        # Software GL takes a core; the server the controller's dead-man watches comes first.
-        timings["chromium_reniced"] = renice_browser()
         timings["open"] = time.monotonic() - t0
         phases = _Phases(page)
         assert phases.read() == "idle"
@@ -164,7 +163,7 @@ def test_start_then_abort_mid_puncture_retracts_the_needle(browser, run_server) 
             now = rest.get("/supervision").json()
             if not rest_seen or rest_seen[-1] != now["workphase"]:
                 rest_seen.append(now["workphase"])
-            assert now["workphase"] not in ("done", "fault", "aborted"), (rest_seen, now["reason"])
+            assert now["workphase"] not in FINAL, (rest_seen, now["reason"])
             depth_clicked_mm = 1e3 * now["depth_m"]
             if now["workphase"] in ("inserting", "holding"):
                 if depth_clicked_mm >= MIN_DEPTH_AT_ABORT_MM:

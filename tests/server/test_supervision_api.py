@@ -12,6 +12,7 @@ from starlette.websockets import WebSocketDisconnect
 
 from ppsr_core.control.gains import Gains
 from ppsr_core.control.puncture import ZERO_DEPTH_M
+from ppsr_core.control.workphase import FINAL
 
 API = "/api/v1"
 SUP = f"{API}/supervision"
@@ -297,9 +298,7 @@ def test_run_abort_mid_insertion_over_rest_and_stream(client: TestClient, auth, 
         ):
             assert time.monotonic() < deadline, frames[-1]
             assert not (  # the run ended before an inserting frame with the needle out came
-                frames
-                and frames[-1]["run_id"] == run_id
-                and frames[-1]["workphase"] in ("done", "fault", "aborted", "deferred")
+                frames and frames[-1]["run_id"] == run_id and frames[-1]["workphase"] in FINAL
             ), frames[-1]
             frames.append(ws.receive_json())
         t_abort = time.monotonic()

@@ -144,9 +144,10 @@ class Stack:
         self.store, self.plans, self.plan_id, self.robot = store, plans, plan_id, robot
         self.fast_plan_id = plan_id
         self.audit_mark = max((e.id for e in store.list_audit(limit=1).items), default=0)
-        # The server here is the pytest process itself, whose heap and GC pauses after a
-        # thousand tests are no real-time server's: a looser dead-man than ``ppsr serve``'s
-        # 200 ms (the heartbeat has its own tests in tests/server/test_controller.py).
+        # The server here is the pytest process itself, no real-time server (its heartbeat
+        # thread once stalled 206 ms late in the full suite): a looser dead-man than
+        # ``ppsr serve``'s 200 ms (the heartbeat has its own tests in
+        # tests/server/test_controller.py).
         self.session = SupervisionSession(
             store=store, plans=plans, robot=robot, heartbeat_timeout_s=1.0
         )
