@@ -41,6 +41,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         f"{PLAN_WORKERS}, or PPSR_PLAN_WORKERS; 0: in the API process)",
     )
     parser.add_argument(
+        "--hold-s",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="dwell of the needle at the focus after a supervised insertion, before the run "
+        "is done (default 1, or PPSR_HOLD_S; 0-600)",
+    )
+    parser.add_argument(
         "--no-realtime",
         action="store_true",
         help="no SCHED_FIFO for the controller process during the puncture (niceness only)",
@@ -175,6 +183,7 @@ def run(args: argparse.Namespace) -> int:
             ("port", args.port),
             ("data_dir", args.data_dir),
             ("plan_workers", args.plan_workers),
+            ("hold_s", getattr(args, "hold_s", None)),
             ("igtl_port", getattr(args, "igtl_port", None)),
             ("igtl_host", getattr(args, "igtl_host", None)),
             ("igtl_allow_remote", getattr(args, "igtl_allow_remote", False) or None),

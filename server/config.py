@@ -122,6 +122,10 @@ class Settings(BaseSettings):
     realtime: bool = True
     """Ask the OS for ``SCHED_FIFO`` for the controller process during the puncture, where it
     allows it (``PPSR_REALTIME=0`` / ``ppsr serve --no-realtime``: raised niceness only)."""
+    hold_s: float = Field(default=1.0, ge=0.0, le=600.0, allow_inf_nan=False)
+    """Dwell of the needle at the focus once a supervised insertion ends, before the run is
+    done (the "holding" workphase) [s] (``PPSR_HOLD_S`` / ``ppsr serve --hold-s``): the time a
+    biopsy or an ablation needs there."""
     plan_workers: int = Field(default=0, ge=0, le=16)
     """Background processes that build plans (:class:`~server.plans.PlanBuildPool`); 0: in the
     API process's request threads. ``ppsr serve`` uses 2 (``--plan-workers``)."""

@@ -245,6 +245,7 @@ def _open_supervision(app: FastAPI, store: Store) -> None:
     The viewer is an extra face: if it cannot start, the API and the session still run (the
     error is logged and ``/viewer/`` answers 502).
     """
+    from ppsr_core.control.puncture import PunctureConfig
     from ppsr_core.robot import default_robot
     from server.supervision import SupervisionSession
 
@@ -254,7 +255,11 @@ def _open_supervision(app: FastAPI, store: Store) -> None:
     robot = default_robot()
     settings: Settings = app.state.settings
     app.state.session = SupervisionSession(
-        store=store, plans=plans, robot=robot, realtime=settings.realtime
+        store=store,
+        plans=plans,
+        robot=robot,
+        puncture_config=PunctureConfig(hold_s=settings.hold_s),
+        realtime=settings.realtime,
     )
     runtime = app.state.viewer
     if runtime is None:

@@ -5,8 +5,11 @@ page received); the Session panel showing a run started through the REST API; th
 plot receiving the laser trace.
 
 Runs are started through REST (the other face of the one session), with the paper's fixed
-synchronizer: its phases last long enough at x0.5 (waiting ~2 breaths, inserting 6 s of patient
-time) for a software-GL screenshot (5-12 s) to show them.
+synchronizer: its phases last long enough at x0.2 (waiting ~2 breaths, inserting 6 s of patient
+time: 30 s of wall time) for a software-GL screenshot (5-12 s) to show them. The workphases the
+badge showed are recorded by the page itself (a MutationObserver), so a phase shown while the
+test was busy taking a picture is not missed; a picture taken after its phase had passed (a
+stalled machine) runs the puncture again, at most :data:`ATTEMPTS` times.
 
 Artifacts in ``tests/artifacts/``: ``surgeon_<workphase>.png`` and ``surgeon_dashboard.json``
 (the workphase the badge showed just before and after each picture, the checks' numbers).
@@ -24,6 +27,7 @@ import httpx
 import numpy as np
 import pytest
 
+from ppsr_core.control.workphase import FINAL
 from server.viewer.wire import decode_server_frame
 
 from .conftest import (
@@ -36,20 +40,44 @@ from .conftest import (
 )
 from .conftest import PPSR as PPSR_ARGV
 
-pytestmark = [pytest.mark.browser, pytest.mark.timeout(420)]
+pytestmark = [pytest.mark.browser, pytest.mark.timeout(720)]
 
 #: Tall enough for the Status panel and the breathing plot beside the scene.
 VIEWPORT = {"width": 1120, "height": 800}
 #: Runs stopped by the controller's dead-man on this shared 2-core machine ("server heartbeat
-#: lost", the host, not the dashboard) are recorded and run again, this many times at most.
+#: lost", the host, not the dashboard), or whose phase had passed before its picture was taken
+#: (a stalled machine), are recorded and run again, this many times at most.
 ATTEMPTS = 3
 REST_ITERATIONS = 4
-REST_SPEED = 0.5
-#: The learning run: long enough (~0.05 s per iteration) to be pictured while it learns.
-LONG_ITERATIONS = 200
+#: A step of the Session panel's speed box (0.1), slow enough that inserting lasts 30 s.
+REST_SPEED = 0.2
+#: The dwell at the focus (``ppsr serve --hold-s``): holding lasts 20 s of wall time at x0.2
+#: (the default 1 s, 5 s of wall time, passed during a slow picture before its own).
+HOLD_S = 4.0
+#: The learning run: long enough (~0.05 s per iteration, 30 s) to be pictured (8-16 s) while
+#: it learns.
+LONG_ITERATIONS = 600
 TOLERANCE_M = 1e-3
+#: The badge's values of the workphases that end a run.
+ENDED = frozenset(str(w.value) for w in FINAL)
 
 _WORKPHASE_JS = "() => document.querySelector('[data-workphase]')?.dataset.workphase ?? ''"
+#: Installed before the page's own scripts: every workphase the badge shows, in order, in
+#: ``window.__ppsrPhases`` (the DOM changes as React renders each received badge).
+_PHASE_HISTORY_JS = """
+(() => {
+  const history = [];
+  window.__ppsrPhases = history;
+  const note = () => {
+    const phase = document.querySelector('[data-workphase]')?.dataset.workphase ?? '';
+    if (phase && history[history.length - 1] !== phase) history.push(phase);
+  };
+  new MutationObserver(note).observe(document, {
+    subtree: true, childList: true, attributes: true, attributeFilter: ['data-workphase'],
+  });
+})();
+"""
+_HISTORY_JS = "() => window.__ppsrPhases ?? []"
 #: The shown value of the GUI control labelled ``arg`` (one evaluate: locator round trips
 #: wait on animation frames, seconds each under software GL).
 _VALUE_JS = (
@@ -63,9 +91,10 @@ _VALUE_JS = (
 @pytest.fixture(scope="module")
 def demo_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
     """``ppsr serve --demo`` of this module's own: the demo plan is stored before the
-    dashboard starts, so the idle dashboard previews it."""
+    dashboard starts, so the idle dashboard previews it; the needle holds :data:`HOLD_S`."""
     root = tmp_path_factory.mktemp("browser-surgeon")
     argv = [*PPSR_ARGV, "serve", "--port", "0", "--data-dir", str(root / "data"), "--demo"]
+    argv += ["--hold-s", str(HOLD_S)]
     server = _start([*argv, "--log-level", "warning"], root / "serve.log")
     try:
         yield server
@@ -130,34 +159,44 @@ def _phase(page: Any) -> str:
     return page.evaluate(_WORKPHASE_JS)
 
 
-def _wait_phase(
-    page: Any,
-    wanted: set[str],
-    timeout_s: float,
-    seen: list[str],
-    rest: Any = None,
-    *,
-    before: str | None = None,
-) -> str:
-    """Wait for the badge to show one of ``wanted``; a fault (or deferral) fails at once,
-    but for ``before``: the badge of the previous run, still shown until the new run's
-    first frame."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        phase = _phase(page)
-        if not seen or seen[-1] != phase:
-            seen.append(phase)
-        if phase in wanted:
-            return phase
-        stopped = phase in {"fault", "deferred"} - wanted and phase != before
-        if phase != before:
-            before = None
-        if stopped or time.monotonic() > deadline:
-            why = "" if rest is None else rest.get("/supervision").json().get("reason")
-            raise AssertionError(
-                f"no workphase in {sorted(wanted)} within {timeout_s} s: {seen} ({why})"
-            )
-        page.wait_for_timeout(40)
+class _Badge:
+    """The workphases the page's badge has shown (its own record), read with a cursor: each
+    :meth:`wait` looks from the phase the previous wait found onwards."""
+
+    def __init__(self, page: Any) -> None:
+        self.page = page
+        self.cursor = 0
+
+    def history(self) -> list[str]:
+        return list(self.page.evaluate(_HISTORY_JS))
+
+    def mark(self) -> None:
+        """Before starting a run: only phases shown from now on count (the previous run's
+        badge stays shown until the new run's first frame)."""
+        self.cursor = len(self.history())
+
+    def wait(self, wanted: set[str], timeout_s: float, rest: Any = None) -> str:
+        """Wait until the badge has shown one of ``wanted`` since the cursor, which then
+        points at it; the run ending otherwise on the way fails at once."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            history = self.history()
+            for i in range(self.cursor, len(history)):
+                if history[i] in wanted:
+                    self.cursor = i
+                    return history[i]
+                if history[i] in ENDED:  # ended otherwise
+                    return self._fail(wanted, timeout_s, rest, history)
+            if time.monotonic() > deadline:
+                return self._fail(wanted, timeout_s, rest, history)
+            self.page.wait_for_timeout(40)
+
+    @staticmethod
+    def _fail(wanted: set[str], timeout_s: float, rest: Any, history: list[str]) -> str:
+        why = "" if rest is None else rest.get("/supervision").json().get("reason")
+        raise AssertionError(
+            f"no workphase in {sorted(wanted)} within {timeout_s} s: {history} ({why})"
+        )
 
 
 #: Close Viser's "Software WebGL rendering detected" notice (it covers the scene's corner).
@@ -198,14 +237,21 @@ def _wait_value(page: Any, label: str, wanted: str, timeout_s: float = 15.0) -> 
     return value
 
 
-class _HeartbeatLost(AssertionError):
-    """The run faulted because the controller missed the server's heartbeat."""
+class _Again(AssertionError):
+    """The run could not be pictured, for the machine's sake, not the dashboard's: the
+    controller missed the server's heartbeat (a fault), or a phase had passed before its
+    picture was taken."""
 
 
-def _rest_run(
-    page: Any, rest: Any, plan_id: str, seen: list[str], record: dict, shots: dict
-) -> None:
-    before = _phase(page)
+def _shoot_phase(page: Any, badge: _Badge, phase: str, shots: dict) -> None:
+    """Picture ``phase``, which the badge must still show when the picture is taken."""
+    _shoot(page, phase, shots)
+    if shots[phase]["badge_before"] != phase:
+        raise _Again(f"{phase} had passed before its picture: {badge.history()}")
+
+
+def _rest_run(page: Any, badge: _Badge, rest: Any, plan_id: str, record: dict, shots: dict) -> None:
+    badge.mark()
     answer = rest.post(
         "/supervision/start",
         json={
@@ -219,7 +265,7 @@ def _rest_run(
     )
     assert answer.status_code in (200, 202), answer.text
     try:
-        _wait_phase(page, {"learning", "armed", "waiting_trigger"}, 15.0, seen, rest, before=before)
+        badge.wait({"learning", "armed", "waiting_trigger"}, 15.0, rest)
         record["session_panel"] = {
             label: _wait_value(page, label, wanted)
             for label, wanted in (
@@ -231,19 +277,21 @@ def _rest_run(
             )
         }
         _preset(page, "Overview")
-        _wait_phase(page, {"waiting_trigger"}, 30.0, seen, rest)
+        badge.wait({"waiting_trigger"}, 60.0, rest)
         page.wait_for_timeout(2500)  # some breathing on the plot
-        _shoot(page, "waiting_trigger", shots)
-        _wait_phase(page, {"inserting"}, 60.0, seen, rest)
+        _shoot_phase(page, badge, "waiting_trigger", shots)
+        badge.wait({"inserting"}, 90.0, rest)
         _preset(page, "Puncture site")
         page.wait_for_timeout(2500)  # the needle some way in
-        _shoot(page, "inserting", shots)
-        _wait_phase(page, {"holding", "done"}, 60.0, seen, rest)
-        _shoot(page, "holding", shots)
-        _wait_phase(page, {"done"}, 60.0, seen, rest)
+        _shoot_phase(page, badge, "inserting", shots)
+        badge.wait({"holding"}, 90.0, rest)
+        _shoot_phase(page, badge, "holding", shots)
+        badge.wait({"done"}, 60.0, rest)
     except AssertionError as exc:
+        if isinstance(exc, _Again):
+            raise
         if "heartbeat lost" in str(exc):
-            raise _HeartbeatLost(str(exc)) from exc
+            raise _Again(str(exc)) from exc
         raise
 
 
@@ -267,11 +315,12 @@ def test_surgeon_dashboard_idle_to_holding(browser, demo_server) -> None:
         focus_plan = np.asarray(trajectory["focus"][0], dtype=float)
 
         frames = _Frames(context)
+        context.add_init_script(_PHASE_HISTORY_JS)
         viewer = open_viewer(context, demo_server)
         page = viewer.page
+        badge = _Badge(page)
         record["chromium_reniced"] = renice_browser()
-        seen: list[str] = []
-        assert _wait_phase(page, {"idle"}, 10.0, seen, rest) == "idle"
+        assert badge.wait({"idle"}, 10.0, rest) == "idle"
         wait_for_render(page)
         page.wait_for_timeout(1500)  # the preview's frame and the label placement
 
@@ -303,7 +352,7 @@ def test_surgeon_dashboard_idle_to_holding(browser, demo_server) -> None:
         # 2-core machine the controller's dead-man may stop a run first, "server heartbeat
         # lost", a fault: recorded, and the picture taken again once.)
         for attempt in range(ATTEMPTS):
-            before = _phase(page)
+            badge.mark()
             answer = rest.post(
                 "/supervision/start",
                 json={
@@ -314,26 +363,29 @@ def test_surgeon_dashboard_idle_to_holding(browser, demo_server) -> None:
                 },
             )
             assert answer.status_code in (200, 202), answer.text
-            _wait_phase(page, {"learning"}, 15.0, seen, rest, before=before)
+            badge.wait({"learning"}, 15.0, rest)
             _wait_value(page, "Iterations K", str(LONG_ITERATIONS))
             page.wait_for_timeout(1500)  # a few iterations on the convergence plot
             _shoot(page, "learning", shots)
             assert rest.post("/supervision/abort").status_code == 200
-            if _wait_phase(page, {"aborted", "fault"}, 30.0, seen, rest) == "aborted":
+            if badge.wait({"aborted", "fault"}, 30.0, rest) == "aborted":
                 break
             record.setdefault("faults", []).append(rest.get("/supervision").json()["reason"])
             if shots["learning"]["badge_after"] == "learning" or attempt == ATTEMPTS - 1:
                 break
         assert shots["learning"]["badge_before"] == "learning", shots
 
-        # -- a REST run with 4 iterations at x0.5: the Session panel shows its values.
+        # -- a REST run with 4 iterations at x0.2: the Session panel shows its values.
         for attempt in range(ATTEMPTS):
             try:
-                _rest_run(page, rest, demo["id"], seen, record, shots)
+                _rest_run(page, badge, rest, demo["id"], record, shots)
                 break
-            except _HeartbeatLost as lost:  # the machine, not the dashboard: again
-                record.setdefault("faults", []).append(str(lost)[-120:])
-                assert attempt < ATTEMPTS - 1, record["faults"]
+            except _Again as again:  # the machine, not the dashboard: again
+                record.setdefault("again", []).append(str(again)[-160:])
+                assert attempt < ATTEMPTS - 1, record["again"]
+                if _phase(page) not in ENDED:
+                    assert rest.post("/supervision/abort").status_code == 200
+                    badge.wait(set(ENDED), 60.0, rest)
 
         # -- the breathing plot got the laser trace, the peaks and the insertion.
         updates = frames.plot_updates("Laser signal, last 30 s")
@@ -357,8 +409,9 @@ def test_surgeon_dashboard_idle_to_holding(browser, demo_server) -> None:
         assert plot["delay_points"] > 0 and plot["insertion_points"] > 0, plot
         assert plot["depth_max_mm"] > 20.0, plot
         assert plot["nan_values"] == 0 and np.isfinite(depth).all(), plot
-        record["seen"] = seen
-        assert seen.index("waiting_trigger") < seen.index("inserting") < seen.index("done")
+        seen = record["seen"] = badge.history()
+        run = seen[badge.cursor - 3 : badge.cursor + 1]  # the cursor is at the run's "done"
+        assert run == ["waiting_trigger", "inserting", "holding", "done"], seen
     finally:
         ARTIFACTS_DIR.mkdir(parents=True, exist_ok=True)
         (ARTIFACTS_DIR / "surgeon_dashboard.json").write_text(

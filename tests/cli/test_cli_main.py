@@ -30,3 +30,18 @@ def test_unknown_subcommand_is_a_usage_error() -> None:
     assert res.returncode == 2
     assert "Traceback" not in res.stderr
     assert "invalid choice" in res.stderr
+
+
+def test_serve_refuses_a_dwell_out_of_range(tmp_path) -> None:
+    """``ppsr serve --hold-s`` out of 0-600 s: one line naming the setting, exit 2, before
+    anything binds."""
+    for bad in ("-1", "601", "nan"):
+        res = subprocess.run(
+            _ppsr("serve", "--port", "0", "--data-dir", str(tmp_path / "d"), "--hold-s", bad),
+            capture_output=True,
+            text=True,
+            timeout=60,
+            env={"PATH": "/usr/bin:/bin", "PPSR_TOKEN": "cli-test-token-0123456789"},
+        )
+        assert res.returncode == 2, (bad, res.stderr)
+        assert "Traceback" not in res.stderr and "hold_s" in res.stderr, (bad, res.stderr)

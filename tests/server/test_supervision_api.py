@@ -394,3 +394,41 @@ def test_gain_patch_refused_at_the_running_plans_rate(client, auth, plan_250_hz)
         assert ok.status_code == 200, ok.text
     finally:
         client.post(f"{SUP}/abort", headers=auth)
+
+
+# --- the dwell at the focus (``hold_s``) ----------------------------------------------------
+
+
+@pytest.mark.parametrize("hold_s", [0.0, 2.5])
+def test_the_needle_holds_at_the_focus_for_the_set_dwell(tmp_path, token, hold_s: float) -> None:
+    """``Settings.hold_s`` (``ppsr serve --hold-s``) is how long a run stays in "holding",
+    on the planning clock, before it is done."""
+    from server.config import Settings
+    from server.main import create_app
+
+    settings = Settings(data_dir=tmp_path / "data", token=token, viewer=False, hold_s=hold_s)
+    auth = {"Authorization": f"Bearer {token}"}
+    with TestClient(create_app(settings)) as client:
+        plan = client.post(f"{API}/plans", json=SHORT_PLAN, headers=auth)
+        assert plan.status_code == 201, plan.text
+        started = client.post(
+            f"{SUP}/start",
+            json={"plan_id": plan.json()["id"], "iterations": 1, "speed": 20},
+            headers=auth,
+        )
+        assert started.status_code == 202, started.text
+        frames: list[dict] = []
+        with client.websocket_connect(f"{SUP}/stream", headers=auth) as ws:
+            deadline = time.monotonic() + 120
+            while not (frames and frames[-1]["workphase"] in FINAL):
+                assert time.monotonic() < deadline, frames[-1] if frames else None
+                frames.append(ws.receive_json())
+    assert frames[-1]["workphase"] == "done", frames[-1]
+    run = [f for f in frames if f["run_id"] == started.json()["run_id"]]
+    holding = [f["t_s"] for f in run if f["workphase"] == "holding"]
+    inserting_end = max(f["t_s"] for f in run if f["workphase"] == "inserting")
+    held = run[-1]["t_s"] - inserting_end  # from the last inserting frame to done
+    # Frames are ~10 ms of planning time apart at x20 (100 Hz ticks, coalesced when slow).
+    assert hold_s - 1e-6 <= held <= hold_s + 0.5, (held, holding[:1], holding[-1:])
+    if hold_s > 0:
+        assert holding and holding[-1] - holding[0] >= hold_s - 0.5, holding
