@@ -211,7 +211,14 @@ STAGES = (
 def _stages(client: Any, t0: float, t_frame: float) -> dict[str, float]:
     """One abort's timeline in ms since the client sent the request (one clock on both sides:
     ``time.monotonic`` is system-wide on Linux)."""
-    last = client.get("/api/v1/supervision").json()["controller"].get("last_abort") or {}
+    return stages_from(client.get("/api/v1/supervision").json(), t0, t_frame)
+
+
+def stages_from(supervision: dict[str, Any], t0: float, t_frame: float) -> dict[str, float]:
+    """:func:`_stages` from a ``GET /supervision`` body (``controller.last_abort``); ``t0``
+    and ``t_frame`` on the ``time.monotonic`` clock (``time.perf_counter`` is the same clock
+    on Linux). Empty when the body has no complete timeline."""
+    last = (supervision.get("controller") or {}).get("last_abort") or {}
     if "handler_at" not in last or "ws_sent" not in last:
         return {}
     offset_ms = 1e3 * (float(last["handler_at"]) - t0)

@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from bench._serve import SHORT_PLAN, ServeProcess, raise_client_priority
+from bench.abort_latency import stage_summary, stages_from
 
 _TOKEN = "bench-load-operator-token-0123456"
 REST_CLIENTS = 20
@@ -82,6 +83,19 @@ class _Tally:
     runs: list[str] = field(default_factory=list)  # final workphase of each supervised run
     fault_reasons: list[str] = field(default_factory=list)  # why the faulted ones did
     abort_ms: list[float] = field(default_factory=list)  # abort request -> retracting frame
+    #: per timed abort, its way through the server (``bench.abort_latency.stages_from``)
+    abort_stages: list[dict[str, float]] = field(default_factory=list)
+
+
+def _split(st: dict[str, float]) -> dict[str, float] | None:
+    """An abort's time in three parts [ms] (None without a server timeline)."""
+    if not st or "ws_sent" not in st:
+        return None
+    return {
+        "to_handler": round(st["handler"], 1),
+        "server": round(st["ws_sent"] - st["handler"], 1),
+        "to_client": round(st["client_received"] - st["ws_sent"], 1),
+    }
 
 
 def _weights(plan_fraction: float) -> tuple[list[str], Any]:
@@ -233,6 +247,9 @@ async def _operator(
             tally.errors.append(f"no retracting frame after the abort of run {rid}")
         else:
             tally.abort_ms.append(1e3 * (frames[j][0] - t0))
+            r = await client.get("/api/v1/supervision")
+            if r.status_code == 200:
+                tally.abort_stages.append(stages_from(r.json(), t0, frames[j][0]))
         k = await first(lambda f: f[4] == rid and f[3] in _FINAL, i, until)
         tally.runs.append(frames[k][3] if k is not None else "no_end")
         await fault_reason(client, tally.runs[-1])
@@ -465,6 +482,11 @@ def run(
         "stream_errors": tally.stream_errors[:5],
         "supervised_runs": runs,
         "abort_to_retracting_ms": [round(x, 1) for x in tally.abort_ms],
+        # where each abort's time went: client -> handler (the request's way in, the
+        # clients' own event loop included), handler -> ws_sent (the server and the
+        # controller), ws_sent -> the stream client's stamp (its event loop included)
+        "abort_split_ms": [_split(st) for st in tally.abort_stages],
+        "abort_stages_ms": stage_summary([st for st in tally.abort_stages if st]),
         "client_nice": client_nice,
         "server_errors": server_errors[:5],
         # CPU seconds per second of load: the server process, this (client) process, and the

@@ -54,9 +54,9 @@ REST_SPEED = 0.2
 #: The dwell at the focus (``ppsr serve --hold-s``): holding lasts 20 s of wall time at x0.2
 #: (the default 1 s, 5 s of wall time, passed during a slow picture before its own).
 HOLD_S = 4.0
-#: The learning run: long enough (~0.05 s per iteration, 30 s) to be pictured (8-16 s) while
-#: it learns.
-LONG_ITERATIONS = 600
+#: The learning run: the most iterations a start accepts (~0.05 s each, ~10 s), to be
+#: pictured (8-16 s) while it learns (the picture counts if it began while learning).
+LONG_ITERATIONS = 200
 TOLERANCE_M = 1e-3
 #: The badge's values of the workphases that end a run.
 ENDED = frozenset(str(w.value) for w in FINAL)
