@@ -3,13 +3,17 @@ plan of a 1,000-patient study on a Ray cluster.
 
 One study (``clinical``, ``iterations`` ILC iterations and ``punctures`` punctures per patient,
 adaptive synchronizer, the sampled population of ``ui_assets/examples/study_small.json``) is
-run three times, one after the other in this one process: local backend with 1 worker, local
-with 2 workers, Ray (local, 2 CPUs) with 2 workers. Measured:
+run five times, one after the other in this one process, in the order local backend with 1
+worker, local with 2 workers, Ray (local, 2 CPUs) with 2 workers, local with 2, local with 1.
+The order is symmetric because this shared machine drifts: the same study took 60 s and 85 s
+within ten minutes. A drift that is linear in time then cancels from the ratios below, each a
+ratio of summed (or, for Ray, centred) walls. Measured:
 
 * patients per minute on this machine (2 workers);
-* speed-up 2 workers vs 1 (wall of the same study; target >= 1.8x);
-* Ray overhead vs local on the same study with 2 workers (target <= 10 %), the study's wall
-  time apart from ``ray.init()`` (timed on its own and reported beside it);
+* speed-up 2 workers vs 1 (both local-1 walls over both local-2 walls; target >= 1.8x);
+* Ray overhead vs local on the same study with 2 workers (target <= 10 %): the Ray wall over
+  the mean of the two local-2 walls around it, apart from ``ray.init()`` (timed on its own
+  and reported beside it);
 * memory per worker: peak RSS (``VmHWM``) of each local worker process;
 * the per-patient cost (CPU seconds: the 1-worker wall divided by the patients), and from it
   the wall time of a 1,000-patient study on a Ray cluster of ``CLUSTER_CPUS`` CPUs.
@@ -98,6 +102,13 @@ def _run(spec: Any, out: Path, backend: str, workers: int) -> dict[str, Any]:
         "rows": [{k: v for k, v in r.items() if k not in drop} for r in rows],
         "learn_wall_s": [r["learn_wall_s"] for r in rows if r["puncture"] == 0],
         "puncture_wall_s": [r["wall_s"] for r in rows if r["wall_s"] is not None],
+        # the workers' busy share of the study's wall: the units' own walls (learning once
+        # per patient, every puncture) over workers x wall; 1.0 = no worker ever idle
+        "busy_fraction": (
+            sum(r["learn_wall_s"] or 0.0 for r in rows if r["puncture"] == 0)
+            + sum(r["wall_s"] or 0.0 for r in rows)
+        )
+        / (workers * wall),
         "worker_peak_rss_mb": sorted(peaks.values()),
         "summary": res["summary"]["all"],
     }
@@ -122,9 +133,13 @@ def run(quick: bool = False) -> dict[str, Any]:
             on_ray = _run(spec, tmp / "ray2", "ray", 2)
         finally:
             ray.shutdown()
+        two_b = _run(spec, tmp / "local2b", "local", 2)
+        one_b = _run(spec, tmp / "local1b", "local", 1)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    per_patient_s = one["wall_s"] / patients
+    one_s = (one["wall_s"] + one_b["wall_s"]) / 2.0
+    two_s = (two["wall_s"] + two_b["wall_s"]) / 2.0
+    per_patient_s = one_s / patients
     cluster_h = PLANNED_PATIENTS * per_patient_s / CLUSTER_CPUS / 3600.0
     out = {
         "quick": quick,
@@ -133,14 +148,26 @@ def run(quick: bool = False) -> dict[str, Any]:
         "iterations": iterations,
         "scenario": spec.scenario,
         "synchronizers": list(spec.synchronizers),
-        "wall_s": {"local_1": one["wall_s"], "local_2": two["wall_s"], "ray_2": on_ray["wall_s"]},
+        # the mean of each pair of local runs; ``runs_s`` in the order they ran
+        "wall_s": {"local_1": one_s, "local_2": two_s, "ray_2": on_ray["wall_s"]},
+        "runs_s": [
+            ["local_1", one["wall_s"]],
+            ["local_2", two["wall_s"]],
+            ["ray_2", on_ray["wall_s"]],
+            ["local_2", two_b["wall_s"]],
+            ["local_1", one_b["wall_s"]],
+        ],
         "ray_init_s": ray_init_s,
-        "patients_per_min_2_workers": 60.0 * patients / two["wall_s"],
-        "patients_per_min_1_worker": 60.0 * patients / one["wall_s"],
-        "speedup_2_vs_1": one["wall_s"] / two["wall_s"],
-        "ray_overhead": on_ray["wall_s"] / two["wall_s"] - 1.0,
-        "ray_overhead_with_init": (on_ray["wall_s"] + ray_init_s) / two["wall_s"] - 1.0,
+        "patients_per_min_2_workers": 60.0 * patients / two_s,
+        "patients_per_min_1_worker": 60.0 * patients / one_s,
+        "speedup_2_vs_1": one_s / two_s,
+        "ray_overhead": on_ray["wall_s"] / two_s - 1.0,
+        "ray_overhead_with_init": (on_ray["wall_s"] + ray_init_s) / two_s - 1.0,
         "worker_peak_rss_mb": two["worker_peak_rss_mb"],
+        # how evenly the units kept the 2 workers busy, a figure the machine's drift does
+        # not move (each run's own walls): the ideal speed-up on idle cores is 2 x this
+        "busy_fraction_2_workers": [two["busy_fraction"], two_b["busy_fraction"]],
+        "busy_fraction_ray_2": on_ray["busy_fraction"],
         "learn_wall_s_1_worker": one["learn_wall_s"],
         "puncture_wall_s_median_1_worker": sorted(one["puncture_wall_s"])[
             len(one["puncture_wall_s"]) // 2
@@ -152,8 +179,8 @@ def run(quick: bool = False) -> dict[str, Any]:
             "hours": cluster_h,
             "cpu_hours": PLANNED_PATIENTS * per_patient_s / 3600.0,
         },
-        "same_rows": one["rows"] == two["rows"] == on_ray["rows"],
-        "states": [one["state"], two["state"], on_ray["state"]],
+        "same_rows": all(r["rows"] == one["rows"] for r in (two, on_ray, two_b, one_b)),
+        "states": [r["state"] for r in (one, two, on_ray, two_b, one_b)],
         "summary_local_1": one["summary"],
     }
     from ppsr_core.jsonable import json_safe
@@ -182,9 +209,12 @@ def rows(res: dict[str, Any]) -> list[tuple[str, str, str]]:
             "reported",
         ),
         (
-            "study speed-up, 2 workers vs 1 (same study, side by side)",
-            f"{res['speedup_2_vs_1']:.2f}x ({w['local_1']:.0f} s -> {w['local_2']:.0f} s), "
-            f"{verdict_s}",
+            "study speed-up, 2 workers vs 1 (same study, runs 1-2-Ray-2-1, mean walls)",
+            f"{res['speedup_2_vs_1']:.2f}x ({w['local_1']:.0f} s -> {w['local_2']:.0f} s; "
+            + ", ".join(f"{n} {x:.0f}" for n, x in res.get("runs_s", ()))
+            + " s; workers busy "
+            + ", ".join(f"{100 * x:.0f} %" for x in res.get("busy_fraction_2_workers", ()))
+            + f" of the wall), {verdict_s}",
             f">= {SPEEDUP_TARGET}x",
         ),
         (
@@ -207,7 +237,7 @@ def rows(res: dict[str, Any]) -> list[tuple[str, str, str]]:
             "in the README",
         ),
         (
-            "same rows on local 1, local 2 and Ray 2",
+            "same rows on local 1, local 2 and Ray 2 (all five runs)",
             "yes" if res["same_rows"] else "NO",
             "identical",
         ),

@@ -1,25 +1,35 @@
 """Where the patients run: ``local`` (a pool of worker processes, nothing to start) or ``ray``.
 
-Both take the same :class:`~ppsr_core.study.spec.PatientTask` objects and call
-:func:`~ppsr_core.study.patient.run_patient`, so the rows do not depend on the backend.
+Both run the same units of work, so the rows do not depend on the backend: per patient one
+*learn* unit (:func:`~ppsr_core.study.patient.learn_patient`: plan and learn), then one
+*puncture* unit per puncture and synchronizer
+(:func:`~ppsr_core.study.patient.puncture_row`), fed the learned patient. Units this small
+keep every worker busy to the end: with whole patients as tasks, 4 patients of unequal cost
+on 2 workers left one worker idle for a tenth of the study. A patient's rows are handed back
+(``on_rows``) once all its punctures are in, in row order.
 
 ``local``: ``workers`` processes (forked where the platform can: a forked child starts in
-milliseconds and inherits the compiled kernels), each fed one patient at a time over a pipe.
-The pool is the project's own rather than ``concurrent.futures``: a ``ProcessPoolExecutor``
-whose worker dies breaks for every task in flight, and ``multiprocessing.Pool`` waits forever
-for a task whose worker was killed; here the parent knows which patient each worker holds, so a
-worker that dies has its patient retried once on a fresh worker and then recorded as ``failed``
-(``fault_reason`` ``worker_died``) — never dropped. Cancel terminates the workers; rows already
-handed back are kept, the patients in flight are run again by ``--resume``.
+milliseconds and inherits the compiled kernels), each fed one unit at a time over a pipe; the
+punctures of a patient just learned go to the front of the queue, so patients finish in turn
+and few learned patients (a few MB each) are held at once. The pool is the project's own
+rather than ``concurrent.futures``: a ``ProcessPoolExecutor`` whose worker dies breaks for
+every task in flight, and ``multiprocessing.Pool`` waits forever for a task whose worker was
+killed; here the parent knows which unit each worker holds, so a worker that dies has its
+unit retried once on a fresh worker and then recorded as ``failed`` (``fault_reason``
+``worker_died``: the whole patient for a learn unit, the one row for a puncture) — never
+dropped. Cancel terminates the workers; rows already handed back are kept, the patients in
+flight are run again by ``--resume``.
 
 ``ray``: ``ray`` is imported only here. ``ray.init()`` starts a local Ray with ``workers`` CPUs,
-or joins ``address`` / ``RAY_ADDRESS``; each patient is one task (``max_retries=1``: Ray retries
-a task whose worker died once), a task that still fails is recorded as ``failed``.
+or joins ``address`` / ``RAY_ADDRESS``; each unit is one task (``max_retries=1``: Ray retries a
+task whose worker died once; the learned patient reaches its punctures through the object
+store), a task that still fails is recorded as ``failed``.
 """
 
 from __future__ import annotations
 
 import collections
+import dataclasses
 import multiprocessing
 import os
 import signal
@@ -30,7 +40,14 @@ from multiprocessing.connection import Connection, wait
 from typing import Any
 
 from ppsr_core._process import start_parent_watch
-from ppsr_core.study.patient import failed_rows, run_patient
+from ppsr_core.study.patient import (
+    LearnedPatient,
+    failed_row,
+    failed_rows,
+    learn_patient,
+    puncture_row,
+    units,
+)
 
 BACKENDS: tuple[str, ...] = ("local", "ray")
 #: Attempts of a patient whose worker died (the first and one retry).
@@ -38,7 +55,9 @@ MAX_ATTEMPTS: int = 2
 
 #: ``on_rows(task, rows)``: a patient finished (its rows, ok or failed).
 RowsCallback = Callable[[Any, list[dict[str, Any]]], None]
-#: ``on_event(kind, details)``: ``started`` / ``worker_died`` / ``retry`` (local backend).
+#: ``on_event(kind, details)``: ``started`` / ``worker_died`` (local backend); details:
+#: ``patient``, ``attempt``, ``unit`` (``learn`` / ``puncture``), ``puncture`` (its index or
+#: None), and ``pid`` (started) or ``exitcode`` (worker_died).
 EventCallback = Callable[[str, dict[str, Any]], None]
 
 
@@ -47,19 +66,71 @@ def _worker_main(conn: Connection, parent_pid: int) -> None:
     start_parent_watch(parent_pid)
     while True:
         try:
-            task = conn.recv()
+            job = conn.recv()
         except (EOFError, OSError):
             return
-        if task is None:
+        if job is None:
             return
-        conn.send(("started", task.patient, os.getpid()))
+        conn.send(("started", os.getpid()))
         try:
-            rows = run_patient(task)
-        except Exception as exc:  # noqa: BLE001 - reported as the patient's failed rows
+            if job.kind == "learn":
+                out: Any = learn_patient(job.task)
+            else:
+                out = puncture_row(job.task, job.learned, job.puncture, job.synchronizer)
+        except Exception as exc:  # noqa: BLE001 - reported as the unit's failed rows
             msg = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=3)}"
-            conn.send(("error", task.patient, msg))
+            conn.send(("error", msg))
         else:
-            conn.send(("rows", task.patient, rows))
+            conn.send(("done", out))
+
+
+@dataclasses.dataclass
+class _Job:
+    """One unit of work and its attempt (1, then 2 after a worker died on it)."""
+
+    kind: str  # "learn" or "puncture"
+    task: Any
+    attempt: int = 1
+    learned: LearnedPatient | None = None
+    puncture: int = 0
+    synchronizer: str = ""
+
+    def details(self) -> dict[str, Any]:
+        return {
+            "patient": self.task.patient,
+            "attempt": self.attempt,
+            "unit": self.kind,
+            "puncture": self.puncture if self.kind == "puncture" else None,
+        }
+
+
+class _Patients:
+    """The rows of the patients in flight, handed to ``on_rows`` once complete."""
+
+    def __init__(self, on_rows: RowsCallback) -> None:
+        self.on_rows = on_rows
+        self.rows: dict[int, dict[tuple[int, str], dict[str, Any]]] = {}
+        self.learn_attempt: dict[int, int] = {}
+
+    def learned(self, task: Any, attempt: int) -> list[tuple[int, str]]:
+        """The patient learned on ``attempt``: the punctures to run."""
+        self.rows[task.patient] = {}
+        self.learn_attempt[task.patient] = attempt
+        return units(task)
+
+    def refused(self, task: Any, rows: list[dict[str, Any]], attempt: int) -> None:
+        """The patient's rows without punctures (learning refused, or the unit failed)."""
+        for r in rows:
+            r["attempts"] = attempt
+        self.on_rows(task, rows)
+
+    def row(self, task: Any, key: tuple[int, str], row: dict[str, Any], attempt: int) -> None:
+        rows = self.rows[task.patient]
+        row["attempts"] = max(attempt, self.learn_attempt[task.patient])
+        rows[key] = row
+        if len(rows) == len(units(task)):
+            del self.rows[task.patient], self.learn_attempt[task.patient]
+            self.on_rows(task, [rows[u] for u in units(task)])
 
 
 class _Worker:
@@ -69,7 +140,7 @@ class _Worker:
         self.proc = ctx.Process(target=_worker_main, args=(child, os.getpid()), daemon=True)
         self.proc.start()
         child.close()
-        self.job: tuple[Any, int] | None = None
+        self.job: _Job | None = None
 
     def stop(self, timeout_s: float = 2.0) -> None:
         if self.proc.is_alive():
@@ -96,65 +167,84 @@ def run_local(
     ctx = multiprocessing.get_context(start_method)
     cancel = cancel or threading.Event()
     emit = on_event or (lambda kind, details: None)
-    queue: collections.deque[tuple[Any, int]] = collections.deque((t, 1) for t in tasks)
+    queue: collections.deque[_Job] = collections.deque(_Job("learn", t) for t in tasks)
+    patients = _Patients(on_rows)
     pool = [_Worker(ctx) for _ in range(max(1, min(workers, len(queue) or 1)))]
+
+    def finished(job: _Job, kind: str, payload: Any) -> None:
+        """A worker handed back ``job``: ``done`` (its result), ``error`` (an exception's
+        text) or ``died`` (the worker's exit code, after the last attempt)."""
+        task = job.task
+        if kind == "done" and job.kind == "learn" and isinstance(payload, LearnedPatient):
+            punctures = [
+                _Job("puncture", task, 1, payload, k, sync)
+                for k, sync in patients.learned(task, job.attempt)
+            ]
+            queue.extendleft(reversed(punctures))  # this patient's punctures next
+            return
+        if kind == "done" and job.kind == "learn":  # the domain refused the patient
+            patients.refused(task, payload, job.attempt)
+            return
+        if kind == "done":
+            patients.row(task, (job.puncture, job.synchronizer), payload, job.attempt)
+            return
+        if kind == "error":
+            reason, msg = "internal_error", str(payload)
+        else:
+            reason = "worker_died"
+            msg = f"the worker process died (exit code {payload}) on each of {job.attempt} attempts"
+        if job.kind == "learn":
+            patients.refused(task, failed_rows(task, reason, msg, job.attempt), job.attempt)
+        else:
+            row = failed_row(task, job.puncture, job.synchronizer, reason, msg, job.attempt)
+            patients.row(task, (job.puncture, job.synchronizer), row, job.attempt)
+
     try:
         while queue or any(w.job is not None for w in pool):
             if cancel.is_set():
                 return False
             for i, w in enumerate(pool):
                 if w.job is None and queue:
-                    job = queue.popleft()
+                    nxt = queue.popleft()
                     try:
-                        w.conn.send(job[0])
-                    except OSError:  # it died idle: a fresh one, the patient not yet tried
-                        queue.appendleft(job)
+                        w.conn.send(nxt)
+                    except OSError:  # it died idle: a fresh one, the unit not yet tried
+                        queue.appendleft(nxt)
                         w.stop()
                         pool[i] = _Worker(ctx)
                         continue
-                    w.job = job
+                    w.job = nxt
             busy = [w for w in pool if w.job is not None]
             ready = wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], timeout=0.2)
             for i, w in enumerate(pool):
                 if w.job is None:
                     continue
-                task, attempt = w.job
+                job = w.job
                 if w.conn in ready:
                     try:
-                        kind, _patient, payload = w.conn.recv()
+                        kind, payload = w.conn.recv()
                     except (EOFError, OSError):
                         kind, payload = "died", None
                     if kind == "started":
-                        emit(
-                            "started", {"patient": task.patient, "attempt": attempt, "pid": payload}
-                        )
+                        emit("started", {**job.details(), "pid": payload})
                         continue
-                    if kind in ("rows", "error"):
+                    if kind in ("done", "error"):
                         w.job = None
-                        if kind == "rows":
-                            rows = payload
-                            for r in rows:
-                                r["attempts"] = attempt
-                        else:
-                            rows = failed_rows(task, "internal_error", str(payload), attempt)
-                        on_rows(task, rows)
+                        finished(job, kind, payload)
                         continue
                 elif w.proc.is_alive():
                     continue
-                # the worker died holding this patient
+                # the worker died holding this unit
                 w.proc.join(1.0)
                 code = w.proc.exitcode
                 w.job = None
                 w.stop()
                 pool[i] = _Worker(ctx)
-                emit("worker_died", {"patient": task.patient, "attempt": attempt, "exitcode": code})
-                if attempt < MAX_ATTEMPTS:
-                    queue.appendleft((task, attempt + 1))
+                emit("worker_died", {**job.details(), "exitcode": code})
+                if job.attempt < MAX_ATTEMPTS:
+                    queue.appendleft(dataclasses.replace(job, attempt=job.attempt + 1))
                 else:
-                    msg = (
-                        f"the worker process died (exit code {code}) on each of {attempt} attempts"
-                    )
-                    on_rows(task, failed_rows(task, "worker_died", msg, attempt))
+                    finished(job, "died", code)
         return True
     finally:
         for w in pool:
@@ -169,10 +259,6 @@ def run_local(
             w.stop()
 
 
-def _ray_patient(task: Any) -> list[dict[str, Any]]:
-    return run_patient(task)
-
-
 def run_ray(
     tasks: Iterable[Any],
     workers: int,
@@ -180,12 +266,13 @@ def run_ray(
     *,
     cancel: threading.Event | None = None,
     address: str | None = None,
-    task_fn: Callable[[Any], list[dict[str, Any]]] | None = None,
+    learn_fn: Callable[[Any], Any] | None = None,
 ) -> bool:
     """Run ``tasks`` as Ray tasks (module docstring); False when cancelled first.
 
-    ``task_fn`` replaces :func:`run_patient` (Ray ships it by value): for a test of what a
-    worker that dies does to the rows.
+    ``learn_fn`` replaces :func:`~ppsr_core.study.patient.learn_patient` (Ray ships it by
+    value; a list it returns is the patient's rows): for a test of what a worker that dies
+    does to the rows.
     """
     import ray
 
@@ -206,8 +293,15 @@ def run_ray(
             kwargs["num_cpus"] = max(1, int(workers))
         ray.init(**kwargs)
     try:
-        remote = ray.remote(num_cpus=1, max_retries=MAX_ATTEMPTS - 1)(task_fn or _ray_patient)
-        refs = {remote.remote(t): t for t in tasks}
+        learn_remote = ray.remote(num_cpus=1, max_retries=MAX_ATTEMPTS - 1)(
+            learn_fn or learn_patient
+        )
+        puncture_remote = ray.remote(num_cpus=1, max_retries=MAX_ATTEMPTS - 1)(puncture_row)
+        patients = _Patients(on_rows)
+        #: ref -> (task, None) for a learn task, (task, (k, synchronizer)) for a puncture
+        refs: dict[Any, tuple[Any, tuple[int, str] | None]] = {
+            learn_remote.remote(t): (t, None) for t in tasks
+        }
         while refs:
             if cancel.is_set():
                 for ref in refs:
@@ -215,14 +309,28 @@ def run_ray(
                 return False
             ready, _ = ray.wait(list(refs), num_returns=1, timeout=0.2)
             for ref in ready:
-                task = refs.pop(ref)
+                task, key = refs.pop(ref)
+                failure: tuple[str, str, int] | None = None
                 try:
-                    rows = ray.get(ref)
+                    out = ray.get(ref)
                 except ray.exceptions.WorkerCrashedError as exc:
-                    rows = failed_rows(task, "worker_died", str(exc), MAX_ATTEMPTS)
+                    failure = ("worker_died", str(exc), MAX_ATTEMPTS)
                 except ray.exceptions.RayError as exc:
-                    rows = failed_rows(task, "internal_error", str(exc), 1)
-                on_rows(task, rows)
+                    failure = ("internal_error", str(exc), 1)
+                if key is None and failure is not None:
+                    patients.refused(task, failed_rows(task, *failure), failure[2])
+                elif key is None and isinstance(out, LearnedPatient):
+                    for k, sync in patients.learned(task, 1):
+                        # the ref, not the value: the workers read it from the object store
+                        refs[puncture_remote.remote(task, ref, k, sync)] = (task, (k, sync))
+                elif key is None:  # the domain refused the patient
+                    patients.refused(task, out, 1)
+                elif failure is not None:
+                    reason, msg, attempts = failure
+                    row = failed_row(task, key[0], key[1], reason, msg, attempts)
+                    patients.row(task, key, row, attempts)
+                else:
+                    patients.row(task, key, out, 1)
         return True
     finally:
         if started_here:

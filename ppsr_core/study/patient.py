@@ -11,6 +11,12 @@ anatomy and ``tip_to_focus_mm`` is measured to the true focus. The controllers' 
 ``model_error_pct`` of mass and inertia error (``PlantConfig``, seeded by the patient).
 Learning (phase 1) does not depend on the synchronizer nor on the breathing realisation, so it
 runs once per patient and every puncture reuses the learned paths (as ``bench/breathing.py``).
+
+A patient is two kinds of work, so a pool can spread one patient's punctures over its workers
+(4 patients of unequal cost on 2 workers left one worker idle for a tenth of the study):
+:func:`learn_patient` (plan and learn, once) gives a :class:`LearnedPatient`, and
+:func:`puncture_row` runs one puncture with one synchronizer from it. :func:`run_patient` does
+both in one process. The rows are the same either way (every puncture is seeded by itself).
 """
 
 from __future__ import annotations
@@ -127,16 +133,51 @@ def failed_rows(task: Any, reason: str, message: str, attempts: int = 1) -> list
     return rows
 
 
-def run_patient(task: Any) -> list[dict[str, Any]]:
-    """Plan, learn and puncture one patient (module docstring); one row per puncture and
-    synchronizer. A patient the domain refuses (unreachable plan, divergent learning, ...)
-    gives ``failed`` rows saying why, not an exception."""
+def failed_row(task: Any, k: int, sync: str, reason: str, message: str, attempts: int = 1):
+    """The row of one puncture that could not be run (as :func:`failed_rows`)."""
+    row = _base_row(task, k, sync)
+    row.update(outcome="failed", fault_reason=reason, error=message[:500], attempts=attempts)
+    return row
+
+
+def units(task: Any) -> list[tuple[int, str]]:
+    """The ``(puncture, synchronizer)`` pairs of a patient, in row order."""
+    return [
+        (k, sync) for k in range(len(task.puncture_seeds)) for sync in task.study["synchronizers"]
+    ]
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnedPatient:
+    """What every puncture of a patient reuses (picklable: a few MB of arrays).
+
+    Attributes:
+        patient: The patient's index.
+        plan: The plan on the perturbed registration.
+        learned: The learned paths (phase 1).
+        physiology: The true anatomy's ``Physiology`` (each puncture replaces its breathing).
+        breathing: The patient's ``BreathingModel``.
+        focus_shift_mm: How far the registration error moved the planned focus [mm].
+        learn_wall_s: Wall time of planning and learning [s].
+    """
+
+    patient: int
+    plan: Any
+    learned: Any
+    physiology: Any
+    breathing: Any
+    focus_shift_mm: float
+    learn_wall_s: float
+
+
+def learn_patient(task: Any) -> LearnedPatient | list[dict[str, Any]]:
+    """Plan and learn one patient (module docstring); a patient the domain refuses
+    (unreachable plan, divergent learning, ...) gives its ``failed`` rows saying why."""
     from ppsr_core.control.gains import Gains
     from ppsr_core.control.ilc import learn
     from ppsr_core.control.plant import Plant, PlantConfig
-    from ppsr_core.control.puncture import PunctureRun
     from ppsr_core.errors import PPSRError
-    from ppsr_core.physiology import BreathingModel, LaserSensor
+    from ppsr_core.physiology import BreathingModel
     from ppsr_core.planning import PlanSpec, build_plan, transform_points
 
     t0 = time.perf_counter()
@@ -173,53 +214,81 @@ def run_patient(task: Any) -> list[dict[str, Any]]:
         )
     except PPSRError as exc:
         return failed_rows(task, exc.code, exc.message)
-    learn_s = time.perf_counter() - t0
-    last = learned.records[-1]
     focus_shift_mm = 1e3 * float(
         np.linalg.norm(
             np.asarray(planned_spec.points.focus_expiration) - true_spec.points.focus_expiration
         )
     )
-    phys0 = true_spec.physiology()
-    rows = []
-    for k, seed in enumerate(task.puncture_seeds):
-        physiology = dataclasses.replace(phys0, breathing=_breathing(task, k, breathing))
-        for sync in task.study["synchronizers"]:
-            t1 = time.perf_counter()
-            row = _base_row(task, k, sync)
-            row.update(
-                registration_error_mm=focus_shift_mm,
-                learning_tip_error_mm=float(last.tip_error_max_mm),
-                learning_actuator_error_mm=float(last.actuator_error_max_mm),
-                learn_wall_s=learn_s,
-                attempts=1,
-            )
-            try:
-                sensor = LaserSensor(
-                    seed=int(seed), noise_std_mm=p["laser_noise_mm"], latency_s=p["laser_latency_s"]
-                )
-                res = PunctureRun(
-                    plan,
-                    learned,
-                    robot=robot,
-                    plant=Plant(robot, learned.plant_config, plan.dt_s),
-                    physiology=physiology,
-                    sensor=sensor,
-                    gains=learned.gains,
-                    synchronizer=sync,
-                ).run()
-            except PPSRError as exc:
-                row.update(outcome="failed", fault_reason=exc.code, error=exc.message[:500])
-            else:
-                row.update(
-                    outcome=res.outcome,
-                    fault_reason=res.fault_reason or "",
-                    error="",
-                    tip_to_focus_mm=res.tip_to_focus_mm,
-                    m2_axis_error_max_mm=res.m2_axis_error_max_mm,
-                    tip_path_error_max_mm=res.tip_path_error_max_mm,
-                    wait_s=res.wait_s,
-                )
-            row["wall_s"] = time.perf_counter() - t1
-            rows.append(row)
-    return rows
+    return LearnedPatient(
+        patient=task.patient,
+        plan=plan,
+        learned=learned,
+        physiology=true_spec.physiology(),
+        breathing=breathing,
+        focus_shift_mm=focus_shift_mm,
+        learn_wall_s=time.perf_counter() - t0,
+    )
+
+
+def puncture_row(task: Any, prepared: LearnedPatient, k: int, sync: str) -> dict[str, Any]:
+    """Puncture ``k`` of a learned patient with synchronizer ``sync``: its row."""
+    from ppsr_core.control.plant import Plant
+    from ppsr_core.control.puncture import PunctureRun
+    from ppsr_core.errors import PPSRError
+    from ppsr_core.physiology import LaserSensor
+
+    t1 = time.perf_counter()
+    robot = _robot()
+    p = task.params
+    learned = prepared.learned
+    last = learned.records[-1]
+    physiology = dataclasses.replace(
+        prepared.physiology, breathing=_breathing(task, k, prepared.breathing)
+    )
+    row = _base_row(task, k, sync)
+    row.update(
+        registration_error_mm=prepared.focus_shift_mm,
+        learning_tip_error_mm=float(last.tip_error_max_mm),
+        learning_actuator_error_mm=float(last.actuator_error_max_mm),
+        learn_wall_s=prepared.learn_wall_s,
+        attempts=1,
+    )
+    try:
+        sensor = LaserSensor(
+            seed=int(task.puncture_seeds[k]),
+            noise_std_mm=p["laser_noise_mm"],
+            latency_s=p["laser_latency_s"],
+        )
+        res = PunctureRun(
+            prepared.plan,
+            learned,
+            robot=robot,
+            plant=Plant(robot, learned.plant_config, prepared.plan.dt_s),
+            physiology=physiology,
+            sensor=sensor,
+            gains=learned.gains,
+            synchronizer=sync,
+        ).run()
+    except PPSRError as exc:
+        row.update(outcome="failed", fault_reason=exc.code, error=exc.message[:500])
+    else:
+        row.update(
+            outcome=res.outcome,
+            fault_reason=res.fault_reason or "",
+            error="",
+            tip_to_focus_mm=res.tip_to_focus_mm,
+            m2_axis_error_max_mm=res.m2_axis_error_max_mm,
+            tip_path_error_max_mm=res.tip_path_error_max_mm,
+            wait_s=res.wait_s,
+        )
+    row["wall_s"] = time.perf_counter() - t1
+    return row
+
+
+def run_patient(task: Any) -> list[dict[str, Any]]:
+    """Plan, learn and puncture one patient in this process (module docstring); one row per
+    puncture and synchronizer, or its ``failed`` rows when the domain refuses the patient."""
+    prepared = learn_patient(task)
+    if isinstance(prepared, list):
+        return prepared
+    return [puncture_row(task, prepared, k, sync) for k, sync in units(task)]

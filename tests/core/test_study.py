@@ -248,7 +248,7 @@ def test_a_ray_task_whose_worker_dies_is_recorded_failed(local_ray: Any) -> None
     got: dict[int, list[dict[str, Any]]] = {}
     tasks = patient_tasks(parse_spec(TINY))[:2]
     done = run_ray(
-        tasks, 2, lambda t, rows: got.update({t.patient: rows}), task_fn=_dies_on_patient_0
+        tasks, 2, lambda t, rows: got.update({t.patient: rows}), learn_fn=_dies_on_patient_0
     )
     assert done and sorted(got) == [0, 1]  # nothing dropped
     assert [r["outcome"] for r in got[0]] == ["failed", "failed"]  # both punctures
@@ -256,22 +256,32 @@ def test_a_ray_task_whose_worker_dies_is_recorded_failed(local_ray: Any) -> None
     assert got[1][0]["outcome"] == "done"
 
 
-def test_a_killed_worker_is_retried_once_then_its_patient_is_recorded_failed(
+def test_a_killed_worker_is_retried_once_then_its_unit_is_recorded_failed(
     reference: dict, tmp_path: Path
 ) -> None:
-    kills: list[tuple[int, int]] = []
+    """A worker killed holding a unit: the unit runs again once, then is recorded failed --
+    the whole patient for its learning, the one row for a puncture; nothing else changes."""
+    kills: list[tuple[int, str, int | None, int]] = []
 
     def on_event(kind: str, details: dict[str, Any]) -> None:
-        # patient 0 dies on both attempts, patient 1 on its first only, patient 2 never
+        # patient 0 dies learning on both attempts, patient 1 on its first only; patient 2's
+        # second puncture dies on both attempts, its first never
+        unit = (details["patient"], details["unit"], details["puncture"], details["attempt"])
         if kind == "started" and (
-            details["patient"] == 0 or (details["patient"], details["attempt"]) == (1, 1)
+            unit[:2] == (0, "learn")
+            or unit == (1, "learn", None, 1)
+            or unit[:3] == (2, "puncture", 1)
         ):
-            kills.append((details["patient"], details["attempt"]))
+            kills.append(unit)
             os.kill(details["pid"], signal.SIGKILL)
 
     res = run_study(parse_spec(TINY), tmp_path, workers=2, on_event=on_event)
     assert res["state"] == "done"
-    assert sorted(kills) == [(0, 1), (0, 2), (1, 1)]
+    assert sorted(kills, key=str) == sorted(
+        [(0, "learn", None, 1), (0, "learn", None, 2), (1, "learn", None, 1)]
+        + [(2, "puncture", 1, 1), (2, "puncture", 1, 2)],
+        key=str,
+    )
     rows = read_rows(tmp_path)
     assert len(rows) == 6  # nothing dropped
     lost = [r for r in rows if r["patient"] == 0]
@@ -281,10 +291,15 @@ def test_a_killed_worker_is_retried_once_then_its_patient_is_recorded_failed(
     retried = [r for r in rows if r["patient"] == 1]
     assert all(r["attempts"] == 2 for r in retried)
     ref = reference["rows"]
-    assert comparable([r for r in rows if r["patient"] > 0]) == comparable(
-        [r for r in ref if r["patient"] > 0]
+    assert comparable(retried) == comparable([r for r in ref if r["patient"] == 1])
+    third = {r["puncture"]: r for r in rows if r["patient"] == 2}
+    assert third[1]["outcome"] == "failed" and third[1]["fault_reason"] == "worker_died"
+    assert third[1]["attempts"] == 2 and third[1]["tip_to_focus_mm"] is None
+    assert third[0]["attempts"] == 1
+    assert comparable([third[0]]) == comparable(
+        [r for r in ref if (r["patient"], r["puncture"]) == (2, 0)]
     )
-    assert res["summary"]["all"]["failed"] == 2
+    assert res["summary"]["all"]["failed"] == 3
 
 
 def test_an_interrupted_study_resumes_and_loses_nothing(reference: dict, tmp_path: Path) -> None:
