@@ -114,9 +114,13 @@ class _Patients:
 
     def learned(self, task: Any, attempt: int) -> list[tuple[int, str]]:
         """The patient learned on ``attempt``: the punctures to run."""
+        todo = units(task)
+        if not todo:  # nothing to puncture (a spec refuses it; never left pending)
+            self.on_rows(task, [])
+            return []
         self.rows[task.patient] = {}
         self.learn_attempt[task.patient] = attempt
-        return units(task)
+        return todo
 
     def refused(self, task: Any, rows: list[dict[str, Any]], attempt: int) -> None:
         """The patient's rows without punctures (learning refused, or the unit failed)."""
