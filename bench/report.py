@@ -100,11 +100,16 @@ def rows(d: dict[str, Any]) -> list[tuple[str, str, str]]:
                     "0 errors, streams >= 30 /s",
                 )
             )
-        from bench.run import _aborts, _late, _pace, _priority
+        from bench.run import _abort_split, _aborts, _late, _pace, _priority
 
         sat = _part(srv, "saturated")
         out += [
             ("load: abort -> first retracting frame, p99", _aborts(ld, "p99"), "<= 20 ms"),
+            (
+                "load: the slowest abort, client -> handler / server / -> client",
+                _abort_split(ld),
+                "",
+            ),
             ("load: 1 kHz control steps in late ticks", _late(ld), "<= 0.1 %"),
             (
                 "saturated (2 CPU hogs, 4 clients building plans): abort -> retracting p50 / max",

@@ -183,6 +183,11 @@ def _server_rows(srv: dict[str, Any]) -> list[tuple[str, str, str]]:
         ("load: stream rate per client (min)", _load_stream(srv.get("load", {})), ">= 30 /s"),
         ("load: abort -> retracting p99", _aborts(srv.get("load", {}), "p99"), "<= 20 ms"),
         (
+            "load: slowest abort's way (client -> handler / server / -> client)",
+            _abort_split(srv.get("load", {})),
+            "",
+        ),
+        (
             "load: 1 kHz steps in late ticks",
             _late(srv.get("load", {})),
             "<= 0.1 %",
@@ -195,6 +200,20 @@ def _server_rows(srv: dict[str, Any]) -> list[tuple[str, str, str]]:
         ("saturated: puncture pace", _pace(srv.get("saturated", {})), ">= 0.98"),
         ("controller priority", _priority(srv.get("load", {})), ""),
     ]
+
+
+def _abort_split(d: dict[str, Any]) -> str:
+    """Where the slowest timed abort of a load run spent its time (``abort_split_ms``)."""
+    xs, splits = d.get("abort_to_retracting_ms") or [], d.get("abort_split_ms") or []
+    if not xs or len(splits) != len(xs):
+        return "n/a"
+    i = max(range(len(xs)), key=xs.__getitem__)
+    sp = splits[i]
+    if not sp:
+        return f"{xs[i]:.1f} ms (no server timeline)"
+    return (
+        f"{xs[i]:.1f} ms = {sp['to_handler']:.1f} / {sp['server']:.1f} / {sp['to_client']:.1f} ms"
+    )
 
 
 def _aborts(d: dict[str, Any], *stats: str) -> str:

@@ -54,6 +54,10 @@ def _spec(patients: int, punctures: int, iterations: int) -> dict[str, Any]:
     return spec
 
 
+def _median(xs: list[float]) -> float | None:
+    return sorted(xs)[len(xs) // 2] if xs else None
+
+
 def _hwm_mb(pid: int) -> float | None:
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
@@ -172,6 +176,14 @@ def run(quick: bool = False) -> dict[str, Any]:
         "puncture_wall_s_median_1_worker": sorted(one["puncture_wall_s"])[
             len(one["puncture_wall_s"]) // 2
         ],
+        # the same units' median wall in the other runs: a ratio above 2 comes from the units
+        # themselves running faster in that run (the machine), not from the pool
+        "puncture_wall_s_median_2_workers": _median(
+            two["puncture_wall_s"] + two_b["puncture_wall_s"]
+        ),
+        "puncture_wall_s_median_1_worker_both": _median(
+            one["puncture_wall_s"] + one_b["puncture_wall_s"]
+        ),
         "per_patient_cpu_s": per_patient_s,
         "cluster_estimate": {
             "patients": PLANNED_PATIENTS,
