@@ -71,19 +71,22 @@ def _hwm_mb(pid: int) -> float | None:
 def _run(spec: Any, out: Path, backend: str, workers: int) -> dict[str, Any]:
     from ppsr_core.study import TIMING_COLUMNS, read_rows, run_study
 
-    pids: dict[int, int] = {}
+    pids: set[int] = set()
     peaks: dict[int, float] = {}
 
+    def sample() -> None:
+        for pid in pids:
+            mb = _hwm_mb(pid)  # the high-water mark: sampling now and then misses no peak
+            if mb is not None:
+                peaks[pid] = max(peaks.get(pid, 0.0), mb)
+
     def on_event(kind: str, d: dict[str, Any]) -> None:
-        if kind == "started":
-            pids[d["patient"]] = d["pid"]
+        if kind == "started":  # every unit: each worker's pid, replaced ones included
+            pids.add(d["pid"])
+            sample()
 
     def on_progress(p: Any) -> None:
-        for row in p.last_rows[:1]:
-            pid = pids.get(row["patient"])
-            mb = _hwm_mb(pid) if pid else None
-            if pid and mb is not None:
-                peaks[pid] = max(peaks.get(pid, 0.0), mb)
+        sample()
 
     t0 = time.perf_counter()
     res = run_study(
