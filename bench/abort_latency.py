@@ -217,11 +217,14 @@ def _stages(client: Any, t0: float, t_frame: float) -> dict[str, float]:
 def stages_from(supervision: dict[str, Any], t0: float, t_frame: float) -> dict[str, float]:
     """:func:`_stages` from a ``GET /supervision`` body (``controller.last_abort``); ``t0``
     and ``t_frame`` on the ``time.monotonic`` clock (``time.perf_counter`` is the same clock
-    on Linux). Empty when the body has no complete timeline."""
+    on Linux). Empty when the body has no complete timeline of this abort (none yet, or the
+    previous abort's)."""
     last = (supervision.get("controller") or {}).get("last_abort") or {}
     if "handler_at" not in last or "ws_sent" not in last:
         return {}
     offset_ms = 1e3 * (float(last["handler_at"]) - t0)
+    if offset_ms < 0.0:  # handled before this request was sent: an earlier abort's timeline
+        return {}
     out = {"client_sent": 0.0}
     for key in STAGES[1:-1]:
         if key in last:

@@ -247,9 +247,14 @@ async def _operator(
             tally.errors.append(f"no retracting frame after the abort of run {rid}")
         else:
             tally.abort_ms.append(1e3 * (frames[j][0] - t0))
-            r = await client.get("/api/v1/supervision")
-            if r.status_code == 200:
-                tally.abort_stages.append(stages_from(r.json(), t0, frames[j][0]))
+            stages: dict[str, float] = {}
+            for _ in range(3):  # the server notes the send just after it: a moment later
+                r = await client.get("/api/v1/supervision")
+                stages = stages_from(r.json(), t0, frames[j][0]) if r.status_code == 200 else {}
+                if stages:
+                    break
+                await asyncio.sleep(0.02)
+            tally.abort_stages.append(stages)
         k = await first(lambda f: f[4] == rid and f[3] in _FINAL, i, until)
         tally.runs.append(frames[k][3] if k is not None else "no_end")
         await fault_reason(client, tally.runs[-1])

@@ -25,6 +25,8 @@ def _result(speedup: float, overhead: float, same: bool = True) -> dict:
         "per_patient_cpu_s": 50.0,
         "cluster_estimate": {"patients": 1000, "cpus": 64, "hours": 0.22, "cpu_hours": 13.9},
         "same_rows": same,
+        "runs_s": [["local_1", 190.0], ["local_2", 100.0], ["ray_2", 110.0], ["local_1", 210.0]],
+        "busy_fraction_2_workers": [0.97, 0.95],
     }
 
 
@@ -39,10 +41,12 @@ def test_rows_hold_the_figures_against_their_targets() -> None:
     assert len(good) == 6
     speed = next(v for k, v in good.items() if k.startswith("study speed-up"))
     assert speed[0].startswith("1.90x") and "meets" in speed[0] and speed[1] == ">= 1.8x"
+    assert "local_1 190, local_2 100, ray_2 110, local_1 210 s" in speed[0]
+    assert "workers busy 97 %, 95 % of the wall" in speed[0]
     ray = next(v for k, v in good.items() if k.startswith("Ray backend"))
     assert ray[0].startswith("+5.0 %") and "meets" in ray[0]
     bad = {f: m for f, m, _ in study.rows(_result(1.2, 0.3, same=False))}
     assert "FALLS SHORT" in next(v for k, v in bad.items() if k.startswith("study speed-up"))
     assert "FALLS SHORT" in next(v for k, v in bad.items() if k.startswith("Ray backend"))
-    assert bad["same rows on local 1, local 2 and Ray 2"] == "NO"
+    assert next(v for k, v in bad.items() if k.startswith("same rows on local 1")) == "NO"
     assert study.rows({"error": "boom"})[0][1].startswith("error: boom")

@@ -37,3 +37,12 @@ def test_20_rest_clients_and_2_streams_without_errors() -> None:
     for stream in report["streams"]:
         assert stream["frames_per_s"] >= MIN_STREAM_HZ, stream
         assert stream["seq_nondecreasing"], stream
+    # each timed abort carries the server's own timeline of that abort (handled after the
+    # request was sent, the frame sent before the client stamped it, give or take the other
+    # stream client's send), on the clock the client uses
+    splits = report["abort_split_ms"]
+    assert len(splits) == len(report["abort_to_retracting_ms"])
+    for total, split in zip(report["abort_to_retracting_ms"], splits, strict=True):
+        assert split is not None, report["abort_stages_ms"]
+        assert 0.0 <= split["to_handler"] <= total and split["server"] > 0.0, (total, split)
+        assert split["to_client"] > -10.0, (total, split)

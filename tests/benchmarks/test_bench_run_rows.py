@@ -1,0 +1,24 @@
+"""bench.run's row helpers: the load run's slowest abort, split where its time went."""
+
+from __future__ import annotations
+
+from bench.run import _abort_split
+
+
+def test_the_slowest_abort_is_split_into_its_three_parts() -> None:
+    load = {
+        "abort_to_retracting_ms": [9.0, 62.7, 12.0],
+        "abort_split_ms": [
+            {"to_handler": 2.0, "server": 5.0, "to_client": 2.0},
+            {"to_handler": 14.9, "server": 5.2, "to_client": 42.6},
+            None,
+        ],
+    }
+    assert _abort_split(load) == "62.7 ms = 14.9 / 5.2 / 42.6 ms"
+    load["abort_split_ms"][1] = None
+    assert _abort_split(load) == "62.7 ms (no server timeline)"
+
+
+def test_no_aborts_or_an_older_result_is_not_available() -> None:
+    assert _abort_split({}) == "n/a"
+    assert _abort_split({"abort_to_retracting_ms": [5.0]}) == "n/a"  # before the splits
