@@ -176,9 +176,7 @@ def run(quick: bool = False) -> dict[str, Any]:
         "busy_fraction_2_workers": [two["busy_fraction"], two_b["busy_fraction"]],
         "busy_fraction_ray_2": on_ray["busy_fraction"],
         "learn_wall_s_1_worker": one["learn_wall_s"],
-        "puncture_wall_s_median_1_worker": sorted(one["puncture_wall_s"])[
-            len(one["puncture_wall_s"]) // 2
-        ],
+        "puncture_wall_s_median_1_worker": _median(one["puncture_wall_s"]),
         # the same units' median wall in the other runs: a ratio above 2 comes from the units
         # themselves running faster in that run (the machine), not from the pool
         "puncture_wall_s_median_2_workers": _median(

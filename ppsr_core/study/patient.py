@@ -119,21 +119,12 @@ def _base_row(task: Any, k: int, sync: str) -> dict[str, Any]:
 
 def failed_rows(task: Any, reason: str, message: str, attempts: int = 1) -> list[dict[str, Any]]:
     """The rows of a patient that could not be run: outcome ``failed``, the reason said."""
-    rows = []
-    for k in range(len(task.puncture_seeds)):
-        for sync in task.study["synchronizers"]:
-            row = _base_row(task, k, sync)
-            row.update(
-                outcome="failed",
-                fault_reason=reason,
-                error=message[:500],
-                attempts=attempts,
-            )
-            rows.append(row)
-    return rows
+    return [failed_row(task, k, sync, reason, message, attempts) for k, sync in units(task)]
 
 
-def failed_row(task: Any, k: int, sync: str, reason: str, message: str, attempts: int = 1):
+def failed_row(
+    task: Any, k: int, sync: str, reason: str, message: str, attempts: int = 1
+) -> dict[str, Any]:
     """The row of one puncture that could not be run (as :func:`failed_rows`)."""
     row = _base_row(task, k, sync)
     row.update(outcome="failed", fault_reason=reason, error=message[:500], attempts=attempts)
@@ -152,7 +143,6 @@ class LearnedPatient:
     """What every puncture of a patient reuses (picklable: a few MB of arrays).
 
     Attributes:
-        patient: The patient's index.
         plan: The plan on the perturbed registration.
         learned: The learned paths (phase 1).
         physiology: The true anatomy's ``Physiology`` (each puncture replaces its breathing).
@@ -161,7 +151,6 @@ class LearnedPatient:
         learn_wall_s: Wall time of planning and learning [s].
     """
 
-    patient: int
     plan: Any
     learned: Any
     physiology: Any
@@ -220,7 +209,6 @@ def learn_patient(task: Any) -> LearnedPatient | list[dict[str, Any]]:
         )
     )
     return LearnedPatient(
-        patient=task.patient,
         plan=plan,
         learned=learned,
         physiology=true_spec.physiology(),
