@@ -188,13 +188,15 @@ def create_app(
         app.state.viewer = ViewerRuntime(host="127.0.0.1", port=0, label="PPSR supervision")
         mount_viewer(app, app.state.viewer, tokens.resolve)
 
-    # Added last = outermost: CORS, then the token check, then the size limit, then routing.
-    # Both checks run before any body is read; CORS headers also go on 401 and 413 answers.
+    # Added last = outermost: CORS, then the token check, then the size limit, then the
+    # abort's fast path, then routing. Both checks run before any body is read; CORS headers
+    # also go on 401 and 413 answers.
     trace_routes = [
         ("POST", rf"{API_PREFIX}/plans/[^/]+/simulations", settings.max_trace_body_bytes),
         ("POST", rf"{API_PREFIX}/supervision/start", settings.max_trace_body_bytes),
         ("POST", rf"{API_PREFIX}/ct-series", settings.max_ct_body_bytes),
     ]
+    app.add_middleware(supervision.AbortFastPath, path=f"{API_PREFIX}/supervision/abort")
     app.add_middleware(
         BodySizeLimitMiddleware,
         max_body_bytes=settings.max_body_bytes,

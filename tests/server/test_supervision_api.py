@@ -165,6 +165,53 @@ def test_abort_when_idle_is_harmless(client: TestClient, auth) -> None:
     assert len(_audit(client, auth, "supervision.abort")) == 2
 
 
+def test_the_abort_is_signalled_before_routing_and_only_when_allowed(
+    client: TestClient, auth, monkeypatch
+) -> None:
+    """``AbortFastPath`` signals an authenticated abort from in front of the router, once; the
+    route hands that very signal to ``session.abort``. A refused request never signals."""
+    import sys
+
+    session = client.app.state.session
+    signals, aborts = [], []
+    real_signal, real_abort = session.signal_abort, session.abort
+
+    def signal_abort(actor: str):
+        callers = []
+        frame = sys._getframe(1)
+        while frame is not None:
+            callers.append(frame.f_code.co_qualname)
+            frame = frame.f_back
+        signals.append((actor, callers, real_signal(actor)))
+        return signals[-1][2]
+
+    def abort(actor: str, *, signal=None):
+        aborts.append(signal)
+        return real_abort(actor, signal=signal)
+
+    monkeypatch.setattr(session, "signal_abort", signal_abort)
+    monkeypatch.setattr(session, "abort", abort)
+
+    response = client.post(f"{SUP}/abort", headers=auth)
+    assert response.status_code == 200 and response.json()["action"] == "none"
+    assert len(signals) == 1
+    actor, callers, signal = signals[0]
+    assert actor == "operator"
+    assert "AbortFastPath.__call__" in callers
+    assert not any("abort_supervision" in name for name in callers)  # not from the route
+    assert aborts == [signal]  # the route used the signal sent in front of it
+
+    for headers in ({}, {"Authorization": "Bearer wrong-token-123456"}):
+        assert client.post(f"{SUP}/abort", headers=headers).status_code == 401
+    too_big = "x" * (client.app.state.settings.max_body_bytes + 1)
+    response = client.post(
+        f"{SUP}/abort", content=too_big, headers={**auth, "Content-Type": "text/plain"}
+    )
+    assert response.status_code == 413
+    assert client.get(f"{SUP}/abort", headers=auth).status_code == 405
+    assert len(signals) == 1 and len(aborts) == 1
+
+
 # --- gains ----------------------------------------------------------------------------------
 
 

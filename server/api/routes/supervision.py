@@ -38,10 +38,11 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Depends, Query, Request, WebSocket, status
 from fastapi.concurrency import run_in_threadpool
 from fastapi.security import HTTPAuthorizationCredentials
+from starlette.types import ASGIApp, Receive, Scope, Send
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from server.api.deps import ActorDep, bearer_scheme, get_actor
-from server.auth import authenticate, bearer_token
+from server.auth import ACTOR_STATE_KEY, authenticate, bearer_token, route_path
 from server.schemas import (
     AUTH_RESPONSES,
     CONFLICT_RESPONSES,
@@ -74,6 +75,41 @@ STREAM_BACKLOG = 64
 COALESCE_ABOVE = 8
 #: The workphase whose first frame closes an abort's timeline (``SupervisionSession.note_sent``).
 RETRACTING = Workphase.RETRACTING.value
+
+
+#: Key in ``scope["state"]`` of the :class:`~server.supervision.AbortSignal` that
+#: :class:`AbortFastPath` sent for this request.
+ABORT_SIGNAL_STATE_KEY = "ppsr_abort_signal"
+
+
+class AbortFastPath:
+    """Pure ASGI middleware: an authenticated ``POST <prefix>/supervision/abort`` tells the run
+    to abort as soon as the request's headers are in, before routing, dependency resolution and
+    the route itself (together 1-2 ms of the API event loop on the 2-core bench machine, up to
+    20 ms when it is busy). The route then does the rest with the signal sent here (waiting
+    for the run to act, the audit entry, the answer), so the answer is the same.
+
+    Sits inside :class:`~server.auth.BearerAuthMiddleware` (the actor it resolved, in
+    ``scope["state"]``, is required: without it the request passes on untouched and the route
+    signals itself) and inside the body-size limit (a refused request never aborts).
+
+    Args:
+        app: The wrapped application.
+        path: The abort route's path (``/api/v1/supervision/abort``).
+    """
+
+    def __init__(self, app: ASGIApp, *, path: str) -> None:
+        self.app = app
+        self.path = path
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http" and scope["method"] == "POST" and route_path(scope) == self.path:
+            state = scope.get("state") or {}
+            actor = state.get(ACTOR_STATE_KEY)
+            session = getattr(getattr(scope.get("app"), "state", None), "session", None)
+            if actor is not None and session is not None:
+                scope["state"] = {**state, ABORT_SIGNAL_STATE_KEY: session.signal_abort(actor)}
+        await self.app(scope, receive, send)
 
 
 async def get_session(request: Request) -> SupervisionSession:
@@ -152,14 +188,16 @@ def start_supervision(
     responses=AUTH_RESPONSES,
 )
 async def abort_supervision(
-    session: SessionDep, actor: Annotated[str, Depends(get_actor_now)]
+    request: Request, session: SessionDep, actor: Annotated[str, Depends(get_actor_now)]
 ) -> dict[str, Any]:
     """Abort from any workphase. Learning is cancelled (-> aborted); from armed to holding the
     needle retracts to zero depth at a safe speed while the arm keeps tracking the skin marker
     (-> retracting, then aborted, the arm holding). Anywhere else it changes nothing and says
     so (``action: none``): a second abort is harmless. The answer comes once the run acted on
     it (``to``: ``retracting`` or ``aborted``)."""
-    signal = session.signal_abort(actor)  # on the event loop: the run is told at once
+    signal = (request.scope.get("state") or {}).get(ABORT_SIGNAL_STATE_KEY)
+    if signal is None:  # no AbortFastPath in front (an app assembled differently)
+        signal = session.signal_abort(actor)  # on the event loop: the run is told at once
     return await run_in_threadpool(session.abort, actor, signal=signal)
 
 
