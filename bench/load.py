@@ -2,7 +2,7 @@
 supervision-stream clients, for ``duration_s`` seconds on loopback.
 
 What runs: ``ppsr serve`` in its own process (viewer on, as users run it) on a temporary data
-dir, and, in this process, one asyncio loop with
+dir, and, in this process, one asyncio loop with (except the operator, below)
 
 * 20 REST clients, each its own keep-alive connection, each looping: a request, then
   ``think_s`` of think time (a dashboard polling). The mix, drawn per request from a seeded
@@ -14,6 +14,9 @@ dir, and, in this process, one asyncio loop with
 * 2 websocket clients on ``/api/v1/supervision/stream``, stamping every frame on arrival;
 * one operator that keeps a supervised run going at speed 1 (start, wait for its end, start
   again), so the streams carry a live puncture (~100 Hz) as well as learning/idle (~33 Hz).
+  The operator and the first stream client, whose frames time its aborts, run in a process of
+  their own (``_operator_main``): on the loop of the 20 REST clients a frame waited up to
+  42 ms for its stamp, a delay of the measuring client, not of the server.
 
 An error is any response with an unexpected status, any exception or timeout, a stream that
 ends early, or a ``Traceback`` / ``ERROR`` line in the server's stderr. Latencies are what the
@@ -28,6 +31,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import multiprocessing
 import os
 import subprocess
 import sys
@@ -59,14 +63,27 @@ _FINAL = ("done", "aborted", "fault")
 SATURATED: dict[str, Any] = {"hogs": 2, "rest_clients": 4, "plan_fraction": 1.0}
 
 
-@dataclass
 class _Window:
     """The load phase's end (``perf_counter``), moved on by the operator while it has fewer
-    than ``min_aborts`` abort timings (up to ``latest``)."""
+    than ``min_aborts`` abort timings (up to ``latest``).
 
-    end: float
-    latest: float
-    min_aborts: int = 0
+    The end lives in shared memory (a ``multiprocessing`` ``RawValue("d")``, or anything with
+    a ``value``): the operator runs in a process of its own and moves it for every client.
+    ``perf_counter`` is ``CLOCK_MONOTONIC`` on Linux, one clock for both processes.
+    """
+
+    def __init__(self, end: Any, latest: float, min_aborts: int = 0) -> None:
+        self._end = end
+        self.latest = latest
+        self.min_aborts = min_aborts
+
+    @property
+    def end(self) -> float:
+        return float(self._end.value)
+
+    @end.setter
+    def end(self, value: float) -> None:
+        self._end.value = value
 
 
 @dataclass
@@ -280,6 +297,43 @@ async def _operator(
                 await asyncio.sleep(0.5)
 
 
+#: What the operator's process sends back (``_Tally`` fields).
+_OPERATOR_FIELDS = ("errors", "stream_errors", "runs", "fault_reasons", "abort_ms", "abort_stages")
+
+
+def _operator_main(
+    base: str, plan_id: str, end: Any, latest: float, min_aborts: int, conn: Any
+) -> None:
+    """The operator and the stream client it watches, in a process of their own (started by
+    :func:`_drive`): its own interpreter and event loop, so the abort is sent, and its frame
+    stamped, the moment they happen, not after the 20 REST clients' turn on a shared loop (the
+    last bench run lost up to 42 ms there). Sends back its ``_Tally`` fields, the stream's
+    frames and its CPU time."""
+    raise_client_priority()
+    window = _Window(end, latest, min_aborts)
+    tally = _Tally()
+    frames: list[tuple] = []
+    cpu0 = time.process_time()
+
+    async def main() -> None:
+        ws_url = base.replace("http://", "ws://") + "/api/v1/supervision/stream"
+        stop = asyncio.Event()
+        stream = asyncio.create_task(_stream_client(ws_url, window, stop, frames, tally))
+        try:
+            await _operator(base, plan_id, window, tally, frames)
+        finally:
+            stop.set()
+            await stream
+
+    try:
+        asyncio.run(main())
+    except Exception as exc:  # reported as an error of the run, never lost
+        tally.errors.append(f"operator process: {type(exc).__name__}: {exc}")
+    out = {name: getattr(tally, name) for name in _OPERATOR_FIELDS}
+    conn.send({**out, "frames": frames, "cpu_s": time.process_time() - cpu0})
+    conn.close()
+
+
 async def _drive(
     base: str,
     plan_id: str,
@@ -290,25 +344,63 @@ async def _drive(
     rest_clients: int = REST_CLIENTS,
     min_aborts: int = 0,
 ) -> Any:
+    """The load phase: the REST clients and the second stream client on this loop, the
+    operator and the first stream client in their own process (:func:`_operator_main`).
+
+    Returns:
+        ``(tally, start, end, operator_cpu_s)``.
+    """
+    ctx = multiprocessing.get_context("spawn")
     tally = _Tally(plan_ids=[plan_id])
     ws_url = base.replace("http://", "ws://") + "/api/v1/supervision/stream"
     start = time.perf_counter()
-    window = _Window(start + duration_s, start + 4.0 * duration_s, min_aborts)
+    window = _Window(ctx.RawValue("d", start + duration_s), start + 4.0 * duration_s, min_aborts)
+    receive, send = ctx.Pipe(duplex=False)
+    operator = ctx.Process(
+        target=_operator_main,
+        args=(base, plan_id, window._end, window.latest, min_aborts, send),
+        name="bench-load-operator",
+        daemon=True,
+    )
+    operator.start()
+    send.close()
     tally.streams = [[] for _ in range(STREAM_CLIENTS)]
     stop = asyncio.Event()
     streams = [
         asyncio.create_task(_stream_client(ws_url, window, stop, frames, tally))
-        for frames in tally.streams
+        for frames in tally.streams[1:]
     ]
-    others = [_operator(base, plan_id, window, tally, tally.streams[0])]
-    others += [
-        _rest_client(i, base, window, think_s, tally, seed, plan_fraction)
-        for i in range(rest_clients)
-    ]
-    await asyncio.gather(*others)
+    await asyncio.gather(
+        *(
+            _rest_client(i, base, window, think_s, tally, seed, plan_fraction)
+            for i in range(rest_clients)
+        )
+    )
+    loop = asyncio.get_running_loop()
+    # the operator ends its last cycle (at most 45 s after the window) and then reports
+    report = await loop.run_in_executor(None, _receive, receive, window)
+    operator.join(timeout=10)
     stop.set()
     await asyncio.gather(*streams)
-    return tally, start, window.end
+    if report is None:
+        tally.errors.append(f"operator process sent nothing (exit code {operator.exitcode})")
+        return tally, start, window.end, 0.0
+    for name in _OPERATOR_FIELDS:
+        getattr(tally, name).extend(report[name])
+    tally.streams[0] = report["frames"]
+    return tally, start, window.end, float(report["cpu_s"])
+
+
+def _receive(conn: Any, window: _Window) -> dict[str, Any] | None:
+    """The operator's report, waiting up to a minute past the window's end (which it may still
+    move); None when it died or never answered."""
+    try:
+        while time.perf_counter() < window.end + 60.0:
+            if conn.poll(0.5):
+                return conn.recv()
+    except (EOFError, OSError):
+        pass
+    return None
 
 
 def _stream_figures(frames: list[tuple], start: float, end: float) -> dict:
@@ -425,7 +517,7 @@ def run(
             try:
                 cpu0 = (_proc_cpu_s(server.proc.pid), time.process_time(), _machine_busy())
                 t_drive = time.perf_counter()
-                tally, start, end = asyncio.run(
+                tally, start, end, operator_cpu_s = asyncio.run(
                     _drive(
                         server.url,
                         plan_id,
@@ -488,17 +580,17 @@ def run(
         "supervised_runs": runs,
         "abort_to_retracting_ms": [round(x, 1) for x in tally.abort_ms],
         # where each abort's time went: client -> handler (the request's way in, the
-        # clients' own event loop included), handler -> ws_sent (the server and the
+        # operator's own event loop included), handler -> ws_sent (the server and the
         # controller), ws_sent -> the stream client's stamp (its event loop included)
         "abort_split_ms": [_split(st) for st in tally.abort_stages],
         "abort_stages_ms": stage_summary([st for st in tally.abort_stages if st]),
         "client_nice": client_nice,
         "server_errors": server_errors[:5],
-        # CPU seconds per second of load: the server process, this (client) process, and the
-        # whole machine (all cores; 2.0 = both of 2 cores busy), to tell a saturated server
-        # from one starved by other processes
+        # CPU seconds per second of load: the server process, the client processes (REST
+        # clients and operator), and the whole machine (all cores; 2.0 = both of 2 cores
+        # busy), to tell a saturated server from one starved by other processes
         "server_cpu_per_s": (cpu1[0] - cpu0[0]) / t_drive,
-        "client_cpu_per_s": (cpu1[1] - cpu0[1]) / t_drive,
+        "client_cpu_per_s": (cpu1[1] - cpu0[1] + operator_cpu_s) / t_drive,
         "machine_busy_cores": (cpu1[2] - cpu0[2]) / t_drive,
         "machine_cores": os.cpu_count(),
         "viewer": viewer,
