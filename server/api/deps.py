@@ -2,6 +2,10 @@
 
 The objects live on ``app.state`` (set by :func:`server.main.create_app` and its lifespan), so
 tests build an app on a temporary data dir instead of patching module globals.
+
+Every dependency here is ``async`` (none waits on anything): FastAPI runs a plain ``def``
+dependency in its thread pool, one hop there and back per dependency and request, which on a
+loaded 2-core machine costs each request, and the event loop, far more than the work itself.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ from server.store import Store
 bearer_scheme = HTTPBearer(auto_error=False, description="Authorization: Bearer <token>")
 
 
-def get_store(request: Request) -> Store:
+async def get_store(request: Request) -> Store:
     """The app's open :class:`Store` (opened by the lifespan or handed to ``create_app``)."""
     store = getattr(request.app.state, "store", None)
     if store is None:
@@ -27,17 +31,17 @@ def get_store(request: Request) -> Store:
     return store
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     """The app's :class:`Settings`."""
     return request.app.state.settings
 
 
-def get_tokens(request: Request) -> TokenRegistry:
+async def get_tokens(request: Request) -> TokenRegistry:
     """The app's :class:`TokenRegistry`."""
     return request.app.state.tokens
 
 
-def get_actor(
+async def get_actor(
     request: Request,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)],
 ) -> str:
@@ -51,7 +55,7 @@ def get_actor(
     if isinstance(actor, str) and actor:
         return actor
     header = None if credentials is None else f"Bearer {credentials.credentials}"
-    return authenticate(get_tokens(request), header)
+    return authenticate(request.app.state.tokens, header)
 
 
 StoreDep = Annotated[Store, Depends(get_store)]

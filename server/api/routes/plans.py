@@ -38,7 +38,7 @@ router = APIRouter(
 PlanId = Annotated[str, Path(min_length=1, max_length=64, description="uuid4 hex id")]
 
 
-def get_plans(request: Request) -> PlanProvider:
+async def get_plans(request: Request) -> PlanProvider:
     """The app's :class:`PlanProvider` (created by the lifespan with the store)."""
     plans = getattr(request.app.state, "plans", None)
     if plans is None:

@@ -46,7 +46,7 @@ class StudyCreate(BaseModel):
     workers: int = Field(default=1, ge=1, le=64, description="worker processes / Ray CPUs")
 
 
-def get_studies(request: Request) -> StudyRunner:
+async def get_studies(request: Request) -> StudyRunner:
     """The app's :class:`StudyRunner` (created by the lifespan)."""
     runner = getattr(request.app.state, "studies", None)
     if runner is None:

@@ -37,12 +37,11 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Query, Request, WebSocket, status
 from fastapi.concurrency import run_in_threadpool
-from fastapi.security import HTTPAuthorizationCredentials
 from starlette.types import ASGIApp, Receive, Scope, Send
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
-from server.api.deps import ActorDep, bearer_scheme, get_actor
-from server.auth import ACTOR_STATE_KEY, authenticate, bearer_token, route_path
+from server.api.deps import ActorDep, get_actor
+from server.auth import ACTOR_STATE_KEY, bearer_token, route_path
 from server.schemas import (
     AUTH_RESPONSES,
     CONFLICT_RESPONSES,
@@ -124,16 +123,6 @@ SessionDep = Annotated[SupervisionSession, Depends(get_session)]
 _AUTH = [Depends(get_actor)]
 
 
-async def get_actor_now(
-    request: Request,
-    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)],
-) -> str:
-    """:func:`~server.api.deps.get_actor` on the event loop itself (a sync dependency would
-    first hop to the thread pool): the abort path does not queue behind anything."""
-    header = None if credentials is None else f"Bearer {credentials.credentials}"
-    return authenticate(request.app.state.tokens, header)
-
-
 @router.get(
     "",
     response_model=SupervisionStatePublic,
@@ -141,12 +130,13 @@ async def get_actor_now(
     dependencies=_AUTH,
     responses={**AUTH_RESPONSES, **VALIDATION_RESPONSES},
 )
-def get_supervision(
+async def get_supervision(
     session: SessionDep,
     history: Annotated[bool, Query(description="include the per-iteration records")] = False,
 ) -> dict[str, Any]:
     """The session now: workphase, plan and run ids, learning iteration, live errors, gains,
-    and the controller process (pid, priority, deadline misses)."""
+    and the controller process (pid, priority, deadline misses). Lock-free reads, so on the
+    event loop itself: the most polled route skips the hop to the thread pool and back."""
     return {**session.state.to_dict(history=history), "controller": session.controller_info()}
 
 
@@ -188,7 +178,7 @@ def start_supervision(
     responses=AUTH_RESPONSES,
 )
 async def abort_supervision(
-    request: Request, session: SessionDep, actor: Annotated[str, Depends(get_actor_now)]
+    request: Request, session: SessionDep, actor: ActorDep
 ) -> dict[str, Any]:
     """Abort from any workphase. Learning is cancelled (-> aborted); from armed to holding the
     needle retracts to zero depth at a safe speed while the arm keeps tracking the skin marker
@@ -202,7 +192,7 @@ async def abort_supervision(
 
 
 @router.get("/gains", response_model=GainsPublic, dependencies=_AUTH, responses=AUTH_RESPONSES)
-def get_gains(session: SessionDep) -> dict[str, Any]:
+async def get_gains(session: SessionDep) -> dict[str, Any]:
     """The current gains and the accepted range of each."""
     from ppsr_core.control.gains import Gains
 
