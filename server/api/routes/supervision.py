@@ -130,13 +130,12 @@ _AUTH = [Depends(get_actor)]
     dependencies=_AUTH,
     responses={**AUTH_RESPONSES, **VALIDATION_RESPONSES},
 )
-async def get_supervision(
+def get_supervision(
     session: SessionDep,
     history: Annotated[bool, Query(description="include the per-iteration records")] = False,
 ) -> dict[str, Any]:
     """The session now: workphase, plan and run ids, learning iteration, live errors, gains,
-    and the controller process (pid, priority, deadline misses). Lock-free reads, so on the
-    event loop itself: the most polled route skips the hop to the thread pool and back."""
+    and the controller process (pid, priority, deadline misses)."""
     return {**session.state.to_dict(history=history), "controller": session.controller_info()}
 
 
@@ -192,7 +191,7 @@ async def abort_supervision(
 
 
 @router.get("/gains", response_model=GainsPublic, dependencies=_AUTH, responses=AUTH_RESPONSES)
-async def get_gains(session: SessionDep) -> dict[str, Any]:
+def get_gains(session: SessionDep) -> dict[str, Any]:
     """The current gains and the accepted range of each."""
     from ppsr_core.control.gains import Gains
 
