@@ -85,7 +85,7 @@ class AbortFastPath:
     """Pure ASGI middleware: an authenticated ``POST <prefix>/supervision/abort`` tells the run
     to abort as soon as the request's headers are in, before routing, dependency resolution and
     the route itself (together 1-2 ms of the API event loop on the 2-core bench machine, up to
-    20 ms when it is busy). The route then does the rest with the signal sent here (waiting
+    24 ms when it is busy). The route then does the rest with the signal sent here (waiting
     for the run to act, the audit entry, the answer), so the answer is the same.
 
     Sits inside :class:`~server.auth.BearerAuthMiddleware` (the actor it resolved, in
