@@ -302,7 +302,7 @@ _OPERATOR_FIELDS = ("errors", "stream_errors", "runs", "fault_reasons", "abort_m
 
 
 def _operator_main(
-    base: str, plan_id: str, end: Any, latest: float, min_aborts: int, conn: Any
+    base: str, ws_url: str, plan_id: str, end: Any, latest: float, min_aborts: int, conn: Any
 ) -> None:
     """The operator and the stream client it watches, in a process of their own (started by
     :func:`_drive`): its own interpreter and event loop, so the abort is sent, and its frame
@@ -316,7 +316,6 @@ def _operator_main(
     cpu0 = time.process_time()
 
     async def main() -> None:
-        ws_url = base.replace("http://", "ws://") + "/api/v1/supervision/stream"
         stop = asyncio.Event()
         stream = asyncio.create_task(_stream_client(ws_url, window, stop, frames, tally))
         try:
@@ -354,11 +353,12 @@ async def _drive(
     tally = _Tally(plan_ids=[plan_id])
     ws_url = base.replace("http://", "ws://") + "/api/v1/supervision/stream"
     start = time.perf_counter()
-    window = _Window(ctx.RawValue("d", start + duration_s), start + 4.0 * duration_s, min_aborts)
+    end = ctx.RawValue("d", start + duration_s)  # shared with the operator's process
+    window = _Window(end, start + 4.0 * duration_s, min_aborts)
     receive, send = ctx.Pipe(duplex=False)
     operator = ctx.Process(
         target=_operator_main,
-        args=(base, plan_id, window._end, window.latest, min_aborts, send),
+        args=(base, ws_url, plan_id, end, window.latest, min_aborts, send),
         name="bench-load-operator",
         daemon=True,
     )
