@@ -7,6 +7,7 @@ Tests import it as ``bench._serve`` (the repository root is on pytest's ``python
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -16,6 +17,7 @@ import sys
 import time
 import urllib.error
 import urllib.request
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -52,11 +54,37 @@ def raise_client_priority() -> int:
     return os.nice(0)
 
 
+@contextlib.contextmanager
+def kept_off(controller_cpu: int | None) -> Iterator[list[int] | None]:
+    """Within the block, keep the calling thread (and the threads it starts) off the
+    controller's CPU (``GET /supervision``'s ``controller.cpu``), as an operator's console on
+    another machine is: a client woken on that CPU waits behind the controller's real-time
+    loop, and would time its own wait. Yields the CPUs it keeps to, or None (no such CPU, or
+    no CPU affinity here); the thread's CPUs are given back afterwards (the benches after
+    this one run in the same process)."""
+    if controller_cpu is None or not hasattr(os, "sched_setaffinity"):
+        yield None
+        return
+    before = set(os.sched_getaffinity(0))
+    others = before - {int(controller_cpu)}
+    if others:
+        try:
+            os.sched_setaffinity(0, others)
+        except OSError:
+            others = set()
+    try:
+        yield sorted(others) if others else None
+    finally:
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(0, before)
+
+
 class ServeProcess:
     """``ppsr serve --port 0`` in a subprocess, healthy when the constructor returns.
 
     ``url`` comes from its stdout, and ``token`` too when none is given (the generated one it
-    prints); ``viewer_line`` is the line that says where the viewer is (or that it is off).
+    prints); ``viewer_line`` is the line that says where the viewer is (or that it is off),
+    ``cpu_line`` the one that says where the controller process runs (``server/cpus.py``).
     stderr goes to a file (:meth:`stderr_text`; :attr:`stderr` once stopped).
 
     Args:
@@ -97,7 +125,7 @@ class ServeProcess:
             env=env,
             cwd=REPO,
         )
-        self.url = self.viewer_line = ""
+        self.url = self.viewer_line = self.cpu_line = ""
         #: Port of the OpenIGTLink bridge when started with ``--igtl-port``, else None.
         self.igtl_port: int | None = None
         deadline = time.monotonic() + start_timeout_s
@@ -122,6 +150,8 @@ class ServeProcess:
                 self.token = m.group(1)
             if m := re.search(r"OpenIGTLink \(3D Slicer\) on 127\.0\.0\.1:(\d+)", line):
                 self.igtl_port = int(m.group(1))
+            if "controller process on CPU" in line or "no CPU of its own" in line:
+                self.cpu_line = line.strip()
             if "viewer" in line:
                 self.viewer_line = line.strip()
 

@@ -54,6 +54,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="no SCHED_FIFO for the controller process during the puncture (niceness only)",
     )
     parser.add_argument(
+        "--controller-cpu",
+        default=None,
+        metavar="CPU",
+        help="the controller process's own CPU, this server's threads kept off it: a CPU "
+        "number, auto (the last CPU, with two or more and the real-time policy on) or none "
+        "(default auto, or PPSR_CONTROLLER_CPU)",
+    )
+    parser.add_argument(
         "--igtl-port",
         type=int,
         default=None,
@@ -109,6 +117,10 @@ def bind_socket(host: str, port: int) -> socket.socket:
         raise CLIError(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
     sock.set_inheritable(True)
     return sock
+
+
+def _cpu_list(cpus: frozenset[int]) -> str:
+    return ", ".join(str(c) for c in sorted(cpus))
 
 
 def _url_host(host: str) -> str:
@@ -172,7 +184,9 @@ def run(args: argparse.Namespace) -> int:
     import uvicorn
     from pydantic import ValidationError
 
+    from ppsr_core.errors import InvalidInputError
     from server.config import Settings, is_loopback_host
+    from server.cpus import partition
     from server.main import create_app
     from server.store import Store, StoreError
 
@@ -183,6 +197,7 @@ def run(args: argparse.Namespace) -> int:
             ("port", args.port),
             ("data_dir", args.data_dir),
             ("plan_workers", args.plan_workers),
+            ("controller_cpu", getattr(args, "controller_cpu", None)),
             ("hold_s", getattr(args, "hold_s", None)),
             ("igtl_port", getattr(args, "igtl_port", None)),
             ("igtl_host", getattr(args, "igtl_host", None)),
@@ -198,6 +213,10 @@ def run(args: argparse.Namespace) -> int:
         settings = Settings(**overrides)
     except ValidationError as exc:
         raise CLIError(_settings_error(exc)) from None
+    try:
+        cpus = partition(settings.controller_cpu, realtime=settings.realtime)
+    except InvalidInputError as exc:
+        raise CLIError(str(exc)) from None
     sock = bind_socket(settings.host, settings.port)
     igtl_sock = None
     if settings.igtl_port is not None:
@@ -220,6 +239,7 @@ def run(args: argparse.Namespace) -> int:
         demo_scenario=DEMO_SCENARIO if args.demo else None,
         freeze_heap=True,
         igtl_socket=igtl_sock,
+        cpus=cpus,
     )
 
     url = f"http://{_url_host(settings.host)}:{port}"
@@ -241,6 +261,14 @@ def run(args: argparse.Namespace) -> int:
                 "has no authentication: anyone who reaches it can start and abort runs",
                 file=sys.stderr,
             )
+    if cpus.controller is not None:
+        print(
+            f"ppsr serve: controller process on CPU {cpus.controller}, this server on CPU(s) "
+            f"{_cpu_list(cpus.server)}",
+            file=out,
+        )
+    else:
+        print(f"ppsr serve: no CPU of its own for the controller: {cpus.reason}", file=out)
     if not settings.viewer:
         print("ppsr serve: viewer off (PPSR_VIEWER=0)", file=out)
     elif settings.token_generated:
@@ -274,6 +302,9 @@ def run(args: argparse.Namespace) -> int:
     server = uvicorn.Server(config)
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     _raise_priority()
+    refused = cpus.keep_server_off()  # before uvicorn starts a thread: they all inherit it
+    if refused is not None:
+        print(f"ppsr serve: the server's threads run on every CPU ({refused})", file=sys.stderr)
     try:
         server.run(sockets=[sock])
     finally:

@@ -122,6 +122,10 @@ class Settings(BaseSettings):
     realtime: bool = True
     """Ask the OS for ``SCHED_FIFO`` for the controller process during the puncture, where it
     allows it (``PPSR_REALTIME=0`` / ``ppsr serve --no-realtime``: raised niceness only)."""
+    controller_cpu: int | Literal["auto", "none"] = "auto"
+    """The controller process's own CPU, the server's threads kept off it (``server/cpus.py``;
+    ``PPSR_CONTROLLER_CPU`` / ``ppsr serve --controller-cpu``): a CPU number, ``auto`` (the
+    last CPU, with two or more and ``realtime`` on) or ``none``. Applied by ``ppsr serve``."""
     hold_s: float = Field(default=1.0, ge=0.0, le=600.0, allow_inf_nan=False)
     """Dwell of the needle at the focus once a supervised insertion ends, before the run is
     done (the "holding" workphase) [s] (``PPSR_HOLD_S`` / ``ppsr serve --hold-s``): the time a
@@ -162,6 +166,20 @@ class Settings(BaseSettings):
             if origin != "*" and not re.fullmatch(r"https?://[^\s/]+", origin):
                 raise ValueError(f"CORS origin {origin!r} must look like http(s)://host[:port]")
         return value
+
+    @field_validator("controller_cpu", mode="before")
+    @classmethod
+    def _parse_controller_cpu(cls, value: object) -> object:
+        text = value.strip().lower() if isinstance(value, str) else value
+        if text in ("auto", "none"):
+            return text
+        if isinstance(text, str) and text.isdigit():
+            return int(text)
+        if isinstance(text, int) and not isinstance(text, bool) and text >= 0:
+            return text
+        raise ValueError(
+            f"controller_cpu must be a CPU number >= 0, 'auto' or 'none', got {value!r}"
+        )
 
     @field_validator("token")
     @classmethod

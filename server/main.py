@@ -41,6 +41,7 @@ from server.api.routes import (
 )
 from server.auth import BearerAuthMiddleware, TokenRegistry
 from server.config import Settings
+from server.cpus import CpuPartition
 from server.errors import BodySizeLimitMiddleware, install_exception_handlers
 from server.plans import PlanBuildPool, PlanProvider, ensure_demo_plan
 from server.store import SYSTEM_ACTOR, Store, utc_now
@@ -79,6 +80,7 @@ def create_app(
     demo_scenario: str | None = None,
     freeze_heap: bool = False,
     igtl_socket: socket.socket | None = None,
+    cpus: CpuPartition | None = None,
 ) -> FastAPI:
     """Build the application.
 
@@ -95,6 +97,9 @@ def create_app(
             frozen, a full collection only walks what was allocated since.
         igtl_socket: The listening socket of the OpenIGTLink bridge (the CLI binds it); None:
             with ``settings.igtl_port`` set the lifespan binds one itself, else no bridge.
+        cpus: The CPU partition (``server/cpus.py``) the caller keeps its own threads to, as
+            ``ppsr serve`` does: the controller process goes to ``cpus.controller``; plan
+            builds, simulations and studies back to ``cpus.everywhere``. None: no partition.
 
     Returns:
         The app. Run it with its lifespan (uvicorn does; ``with TestClient(app)`` in tests).
@@ -109,13 +114,14 @@ def create_app(
             app.state.store = Store.open(settings.data_dir)
         opened: Store = app.state.store
         app.state.started_at = utc_now()
-        pool = PlanBuildPool(settings.plan_workers) if settings.plan_workers else None
+        batch = None if cpus is None or cpus.controller is None else cpus.everywhere
+        pool = PlanBuildPool(settings.plan_workers, cpus=batch) if settings.plan_workers else None
         app.state.plan_pool = pool
         if pool is not None:
             pool.warm()
         app.state.plans = PlanProvider(opened, build=None if pool is None else pool.build)
-        app.state.simulations = SimulationRunner(opened)
-        app.state.studies = StudyRunner(opened)
+        app.state.simulations = SimulationRunner(opened, cpus=batch)
+        app.state.studies = StudyRunner(opened, cpus=batch)
         if demo_scenario:  # first: the scenario's plan is then the newest, the one the
             _demo_ct_plan(app.state.plans, settings)  # dashboard previews when idle
         demo_plan_id = _demo_plan(app.state.plans, demo_scenario) if demo_scenario else None
@@ -158,6 +164,7 @@ def create_app(
         redoc_url=None,
     )
     app.state.settings = settings
+    app.state.cpus = cpus
     app.state.tokens = tokens
     app.state.store = store
     app.state.demo_scenario = demo_scenario
@@ -262,6 +269,7 @@ def _open_supervision(app: FastAPI, store: Store) -> None:
         robot=robot,
         puncture_config=PunctureConfig(hold_s=settings.hold_s),
         realtime=settings.realtime,
+        controller_cpu=None if app.state.cpus is None else app.state.cpus.controller,
     )
     runtime = app.state.viewer
     if runtime is None:

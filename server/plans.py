@@ -227,12 +227,15 @@ def build_from_source(source: Mapping[str, Any]) -> tuple[Plan, PlanSpec]:
 BUILD_NICE = 10
 
 
-def _build_worker_init(parent_pid: int) -> None:
-    """Initializer of a plan-building process: its priority, Ctrl-C left to the parent, and an
-    exit as soon as the parent is gone (a killed server leaves no builder behind)."""
+def _build_worker_init(parent_pid: int, cpus: frozenset[int] | None = None) -> None:
+    """Initializer of a plan-building process: its priority and CPUs (``cpus``, None: those
+    it inherited), Ctrl-C left to the parent, and an exit as soon as the parent is gone (a
+    killed server leaves no builder behind)."""
     from ppsr_core._process import start_parent_watch
+    from server.cpus import widen
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    widen(cpus)
     try:
         os.nice(BUILD_NICE - os.nice(0))
     except OSError:  # pragma: no cover - a raised priority could not be lowered
@@ -262,12 +265,15 @@ class PlanBuildPool:
     Args:
         workers: Number of processes (>= 1), started with ``spawn`` on the first build (or
             :meth:`warm`).
+        cpus: The CPUs of the building processes (``CpuPartition.everywhere``: batch work,
+            never confined with the server's threads); None: those they inherit.
     """
 
-    def __init__(self, workers: int = 2) -> None:
+    def __init__(self, workers: int = 2, *, cpus: frozenset[int] | None = None) -> None:
         if int(workers) < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         self.workers = int(workers)
+        self._cpus = cpus
         self._lock = threading.Lock()
         self._pool: ProcessPoolExecutor | None = None
         self._closed = False
@@ -283,7 +289,7 @@ class PlanBuildPool:
                     max_workers=self.workers,
                     mp_context=multiprocessing.get_context("spawn"),
                     initializer=_build_worker_init,
-                    initargs=(os.getpid(),),
+                    initargs=(os.getpid(), self._cpus),
                 )
             return self._pool
 

@@ -821,9 +821,13 @@ class ControllerPublic(ResponseModel):
     priority: str | None
     """What the OS granted, e.g. ``SCHED_FIFO 10 during the puncture, nice -10 otherwise``."""
     realtime: bool
-    """True when the puncture runs under ``SCHED_FIFO``."""
+    """True when a puncture paced at speed <= 1 runs under ``SCHED_FIFO`` (faster than real
+    time it stays at the ordinary policy: no deadline to keep)."""
     rt_priority: int | None
     nice: int | None
+    cpu: int | None
+    """The CPU the controller process keeps to, the server's threads kept off it
+    (``server/cpus.py``); None: any CPU."""
     deadline_misses: int
     """Ticks of the paced puncture that finished after their deadline (since it started)."""
     ticks: int

@@ -34,6 +34,7 @@ from typing import Any
 from ppsr_core.study import results as study_results
 from ppsr_core.study.runner import TERMINAL_STATES, check_run_options, read_status, write_status
 from ppsr_core.study.spec import StudySpec, parse_spec
+from server.cpus import widen
 from server.store import NotFoundError, StateConflictError, Store
 
 logger = logging.getLogger("ppsr.server")
@@ -57,10 +58,16 @@ class StudyRunner:
         store: The app's store (its folder holds ``studies/``; an in-memory store gets a
             temporary folder that lives as long as the runner).
         root: Where the study folders go (default ``<data_dir>/studies``).
+        cpus: The CPUs a study's process may use (``CpuPartition.everywhere``, from the
+            ``ppsr-studies`` thread: batch work, never confined with the server's threads);
+            None: those of the thread that made the runner.
     """
 
-    def __init__(self, store: Store, *, root: Path | None = None) -> None:
+    def __init__(
+        self, store: Store, *, root: Path | None = None, cpus: frozenset[int] | None = None
+    ) -> None:
         self._store = store
+        self._cpus = cpus
         self._tmp: tempfile.TemporaryDirectory[str] | None = None
         if root is None:
             if store.path is not None:
@@ -261,6 +268,7 @@ class StudyRunner:
             log.close()
 
     def _loop(self) -> None:
+        widen(self._cpus)  # inherited by every study process started from here
         while not self._closing.is_set():
             with self._lock:
                 current = self._current

@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from ppsr_core._process import start_parent_watch
+from server.cpus import widen
 from server.store import (
     TERMINAL_STATUSES,
     NotFoundError,
@@ -240,12 +241,23 @@ class SimulationRunner:
         store: The open store (the only writer of run state is this object's thread and
             :meth:`cancel`).
         cancel_wait_s: How long :meth:`cancel` waits for a running run to stop.
+        figures_root: Where each run's figure data goes (default: ``simulations/`` beside the
+            store's database file).
+        cpus: The CPUs a worker process may use (``CpuPartition.everywhere``, from the
+            dispatcher thread: batch work, never confined with the server's threads); None:
+            those of the thread that submits the first run.
     """
 
     def __init__(
-        self, store: Store, *, cancel_wait_s: float = 10.0, figures_root: Path | None = None
+        self,
+        store: Store,
+        *,
+        cancel_wait_s: float = 10.0,
+        figures_root: Path | None = None,
+        cpus: frozenset[int] | None = None,
     ) -> None:
         self._store = store
+        self._cpus = cpus
         if figures_root is None:
             if store.path is not None:
                 figures_root = store.path.parent / "simulations"
@@ -407,6 +419,7 @@ class SimulationRunner:
             return sim_id
 
     def _dispatch(self) -> None:
+        widen(self._cpus)  # inherited by every worker process started from here
         while True:
             sim_id = self._next()
             if sim_id is None:

@@ -345,6 +345,7 @@ class PunctureRun:
         }
         self._wall = 0.0
         self._focus_cache: tuple[int, np.ndarray] | None = None
+        self._marker_cache: tuple[int, np.ndarray] | None = None
 
     # --- public ---------------------------------------------------------------------------
 
@@ -359,6 +360,12 @@ class PunctureRun:
             if not self.done and self._abort_requested is None:
                 self._abort_requested = str(reason)
 
+    def anatomy_now(self) -> tuple[np.ndarray, np.ndarray]:
+        """(skin marker M2, focus) now, robot frame, (3,) each [m]: read from values evaluated
+        ahead in chunks of steps, as the loop reads the focus (a supervision snapshot a tick
+        costs no physiology evaluation of its own)."""
+        return self._marker(self.t_s).copy(), self._focus(self.t_s).copy()
+
     def status(self) -> dict[str, Any]:
         """JSON-ready snapshot of the run."""
         tr = self.sync.t_robot(self.t_s)
@@ -370,7 +377,7 @@ class PunctureRun:
             "t_robot_s": tr,
             "depth_m": float(self.q[6]),
             "tip_m": tip.tolist(),
-            "tip_to_focus_now_mm": float(1e3 * np.linalg.norm(tip - self._focus_now(self.t_s))),
+            "tip_to_focus_now_mm": float(1e3 * np.linalg.norm(tip - self._focus(self.t_s))),
             "tip_to_focus_mm": self.tip_to_focus_mm,
             "trigger_s": self.sync.trigger_s,
             "lock_peak_s": self.sync.lock_peak_s,
@@ -444,12 +451,15 @@ class PunctureRun:
 
     def _focus(self, t: float) -> np.ndarray:
         """The actual focus at a step instant (evaluated ahead in chunks of steps)."""
-        k = int(round(t / self.dt_s))
-        cache = self._focus_cache
-        if cache is None or not cache[0] <= k < cache[0] + len(cache[1]):
-            ks = np.arange(k, k + 2000)
-            cache = self._focus_cache = (k, np.asarray(self.physiology.focus(ks * self.dt_s)))
-        return cache[1][k - cache[0]]
+        self._focus_cache, value = _chunked(self._focus_cache, self.physiology.focus, t, self.dt_s)
+        return value
+
+    def _marker(self, t: float) -> np.ndarray:
+        """The actual skin marker M2 at a step instant (evaluated ahead in chunks of steps)."""
+        self._marker_cache, value = _chunked(
+            self._marker_cache, self.physiology.skin_marker, t, self.dt_s
+        )
+        return value
 
     def _tip(self) -> np.ndarray:
         pin.framesForwardKinematics(self.robot.model, self._fk_data, self.q)
@@ -462,7 +472,7 @@ class PunctureRun:
         guide = self._fk_data.oMf[self._guide_fid]
         origin = np.asarray(guide.translation)
         axis = np.asarray(guide.rotation)[:, 2]
-        m2 = np.asarray(self.physiology.skin_marker(np.array([t]))[0])
+        m2 = self._marker(t)
         focus = self._focus(t)
         r = m2 - origin
         axis_mm = 1e3 * float(np.linalg.norm(r - float(r @ axis) * axis))
@@ -637,3 +647,23 @@ class PunctureRun:
         rec["depth_ref_m"].append(float(depth_ref))
         rec["tip_m"].append(tip)
         rec["focus_m"].append(focus)
+
+
+#: Step instants evaluated at once by :func:`_chunked` (2 s at 1 kHz).
+_CHUNK_STEPS = 2000
+
+
+def _chunked(
+    cache: tuple[int, np.ndarray] | None,
+    evaluate: Callable[[np.ndarray], np.ndarray],
+    t: float,
+    dt: float,
+) -> tuple[tuple[int, np.ndarray], np.ndarray]:
+    """The value of ``evaluate`` (times (N,) -> points (N, 3)) at the step instant nearest
+    ``t``, from ``cache`` (first step index, values) or a new chunk of :data:`_CHUNK_STEPS`
+    instants from there; returns (the cache, the value)."""
+    k = int(round(t / dt))
+    if cache is None or not cache[0] <= k < cache[0] + len(cache[1]):
+        ks = np.arange(k, k + _CHUNK_STEPS)
+        cache = (k, np.asarray(evaluate(ks * dt)))
+    return cache, cache[1][k - cache[0]]

@@ -18,7 +18,14 @@ In the controller (:func:`controller_main`):
   sleeps until the next deadline (waiting on the command pipe, so a command wakes it). It never
   spins: a tick that runs behind still sleeps :data:`MIN_IDLE_FRACTION` of a period. The
   command counter is read at every control step, so an abort is acted on within one step.
-  Raised priority during the puncture (``SCHED_FIFO`` :data:`RT_PRIORITY` where allowed);
+  Raised priority during a puncture paced in real time, at speed <= 1 (``SCHED_FIFO``
+  :data:`RT_PRIORITY` where allowed). Faster than real time there is no deadline to keep (no
+  deadline fault either) and the loop runs flat out: it stays at the ordinary policy, niced,
+  for under ``SCHED_FIFO`` it held its CPU for all but :data:`MIN_IDLE_FRACTION` of every
+  tick, and any ordinary thread woken there (the server's, a client's) waited up to a tick
+  (abort -> first retracting frame at speed 20, 30 aborts a run, side by side: p99 17.9 and
+  59.0 ms under ``SCHED_FIFO``, 12.4 and 14.6 ms without). On its own CPU where there are
+  two or more (``ControllerConfig.cpu``, ``server/cpus.py``);
 * deadlines: a tick is LATE when it finishes (steps done, frame published) after its deadline;
   late ticks and the steps done in them are counted and sent with every frame. At speed <= 1
   (real time is expected) :data:`DEADLINE_FAULT_TICKS` late ticks in a row fault the run;
@@ -50,6 +57,7 @@ import numpy as np
 
 from ppsr_core.control.gains import Gains
 from ppsr_core.errors import CancelledError, PPSRError
+from server.cpus import widen
 from server.supervision.audit import RECORD_PREFIX
 from server.supervision.channel import (
     ALIVE_PERIOD_S,
@@ -108,7 +116,8 @@ class ControllerConfig:
             ``heartbeat_timeout_s``) [s].
         record_dir: Where dead-man records go (None: not written).
         deadline_fault_ticks: Late ticks in a row that fault a run at speed <= 1 (0: never).
-        realtime: Ask for ``SCHED_FIFO`` during the puncture.
+        realtime: Ask for ``SCHED_FIFO`` during a puncture paced at speed <= 1.
+        cpu: The CPU the process keeps to (``server/cpus.py``), or None (any).
     """
 
     robot: Any
@@ -122,6 +131,7 @@ class ControllerConfig:
     record_dir: str | None = None
     deadline_fault_ticks: int = DEADLINE_FAULT_TICKS
     realtime: bool = True
+    cpu: int | None = None
 
 
 @dataclass(frozen=True)
@@ -164,12 +174,13 @@ class TickStats:
         }
 
 
-def priority_info(realtime: bool) -> dict[str, Any]:
-    """Raise this process's priority where the OS allows it; what it got.
+def priority_info(realtime: bool, cpu: int | None = None) -> dict[str, Any]:
+    """Raise this process's priority where the OS allows it, and keep it to ``cpu`` (None:
+    any CPU); what it got.
 
     ``SCHED_FIFO`` is only tried here (and dropped again at once): the controller switches to
-    it for each paced puncture (:class:`_Priority`), never while learning flat out. The niceness
-    (:data:`NICE`) is kept for the process's life.
+    it for each puncture paced at speed <= 1 (:class:`_Priority`), never while learning flat
+    out. The niceness (:data:`NICE`) and the CPU are kept for the process's life.
     """
     info: dict[str, Any] = {"pid": os.getpid(), "realtime": False, "rt_priority": None}
     try:
@@ -184,10 +195,24 @@ def priority_info(realtime: bool) -> dict[str, Any]:
             info.update(realtime=True, rt_priority=RT_PRIORITY)
         except (PermissionError, OSError) as exc:
             info["realtime_refused"] = str(exc)
+    info["cpu"] = None
+    if cpu is not None:
+        refused = widen({int(cpu)})
+        if refused is None:
+            info["cpu"] = int(cpu)
+        else:
+            info["cpu_refused"] = refused
+    where = (
+        f", on CPU {info['cpu']}"
+        if info["cpu"] is not None
+        else (f" (CPU {cpu} refused: {info['cpu_refused']})" if cpu is not None else "")
+    )
     info["priority"] = (
-        f"SCHED_FIFO {RT_PRIORITY} during the puncture, nice {info['nice']} otherwise"
+        f"SCHED_FIFO {RT_PRIORITY} during a puncture paced at speed <= 1, nice {info['nice']} "
+        f"otherwise{where}"
         if info["realtime"]
         else f"nice {info['nice']} (no real-time policy: {info.get('realtime_refused', 'off')})"
+        f"{where}"
     )
     return info
 
@@ -235,7 +260,7 @@ class _Controller:
         self.seen = self.flags.commands()
         self.gains = Gains()
         self.stats = TickStats()
-        self.info = priority_info(config.realtime)
+        self.info = priority_info(config.realtime, config.cpu)
         self.order: RunOrder | None = None
         self.pending: RunOrder | None = None
         self.abort_actor: str | None = None
@@ -559,7 +584,8 @@ class _Controller:
         )
         gc.disable()
         try:
-            with _Priority(bool(self.info.get("realtime"))):
+            # real time only where there is a deadline: speed <= 1 (module docstring)
+            with _Priority(bool(self.info.get("realtime")) and float(order.speed) <= 1.0):
                 self.paced_loop(order, puncture, tracker)
         finally:
             gc.enable()
@@ -755,7 +781,7 @@ class _PunctureView:
         run = self._run
         status = run.status()
         t = float(run.t_s)
-        ts = np.array([t])
+        skin_marker, focus = run.anatomy_now()
         q = np.asarray(run.q, dtype=float)
         tip = np.asarray(status["tip_m"], dtype=float)
         errors: dict[str, Any] = {"tip_to_focus_mm": status["tip_to_focus_now_mm"]}
@@ -773,8 +799,8 @@ class _PunctureView:
             "t_s": t,
             "q": _vec(q, 7),
             "tip": _vec(tip, 3),
-            "skin_marker": _vec(run.physiology.skin_marker(ts)[0], 3),
-            "focus": _vec(run.physiology.focus(ts)[0], 3),
+            "skin_marker": _vec(skin_marker, 3),
+            "focus": _vec(focus, 3),
             "depth_m": float(q[6]),
             "errors": _finite_errors(errors),
         }
@@ -849,6 +875,7 @@ class ControllerInfo:
             "realtime": bool(p.get("realtime", False)),
             "rt_priority": p.get("rt_priority"),
             "nice": p.get("nice"),
+            "cpu": p.get("cpu"),
             "deadline_misses": int(self.stats.get("deadline_misses", 0)),
             "ticks": int(self.stats.get("ticks", 0)),
             "steps": int(self.stats.get("steps", 0)),

@@ -143,7 +143,9 @@ class SupervisionSession:
             the run and kills the controller [s].
         deadline_fault_ticks: Late ticks in a row that fault a run paced at speed <= 1
             (0: never).
-        realtime: Let the controller ask for ``SCHED_FIFO`` during the puncture.
+        realtime: Let the controller ask for ``SCHED_FIFO`` during a puncture paced at
+            speed <= 1.
+        controller_cpu: The CPU the controller process keeps to (``server/cpus.py``), or None.
         record_dir: Where the controller leaves its dead-man records (None: ``controller/``
             beside the store's database file; no records for an in-memory store).
         start_timeout_s: How long a start waits for a controller that is still starting [s].
@@ -169,6 +171,7 @@ class SupervisionSession:
         controller_timeout_s: float = CONTROLLER_TIMEOUT_S,
         deadline_fault_ticks: int = DEADLINE_FAULT_TICKS,
         realtime: bool = True,
+        controller_cpu: int | None = None,
         record_dir: str | Path | None = None,
         start_timeout_s: float = 60.0,
     ) -> None:
@@ -216,6 +219,7 @@ class SupervisionSession:
             record_dir=None if self._record_dir is None else str(self._record_dir),
             deadline_fault_ticks=int(deadline_fault_ticks),
             realtime=bool(realtime),
+            cpu=None if controller_cpu is None else int(controller_cpu),
         )
         try:
             pickle.dumps(self._controller_config)

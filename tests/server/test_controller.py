@@ -250,3 +250,36 @@ def test_deadline_misses_are_counted_and_fault_a_real_time_run(store, short_plan
         assert final.depth_m < ZERO_DEPTH_M
     finally:
         session.close()
+
+
+@pytest.mark.skipif(
+    not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
+    reason="needs CPU affinity and two CPUs",
+)
+def test_the_controller_keeps_to_its_cpu_and_is_real_time_only_at_real_time_pace(
+    store, short_plan
+) -> None:
+    cpu = max(os.sched_getaffinity(0))
+    session = _session(store, short_plan, controller_cpu=cpu)
+    try:
+        run_id = _start(session, speed=1.0)
+        _wait(session, _inserting(run_id))
+        info = session.controller_info()
+        pid = info["pid"]
+        assert info["cpu"] == cpu and os.sched_getaffinity(pid) == {cpu}
+        assert f"on CPU {cpu}" in info["priority"]
+        # paced in real time: SCHED_FIFO where the OS grants it (the hello says whether it did)
+        expected = os.SCHED_FIFO if info["realtime"] else os.SCHED_OTHER
+        assert os.sched_getscheduler(pid) == expected
+        session.signal_abort("operator")
+        _wait(session, _final(run_id))
+        assert os.sched_getscheduler(pid) == os.SCHED_OTHER  # dropped once the puncture ends
+        # faster than real time there is no deadline: the ordinary policy, flat out
+        run2 = _start(session, speed=20.0)
+        state = _wait(session, _inserting(run2))
+        if state.workphase == "inserting":
+            assert os.sched_getscheduler(pid) == os.SCHED_OTHER
+        _wait(session, _final(run2))
+        assert session.controller_info()["pid"] == pid  # the same process served both runs
+    finally:
+        session.close()

@@ -3,9 +3,11 @@ start, register, SIGKILL, restart on the same data dir, find the registration ag
 
 from __future__ import annotations
 
+import os
 import re
 import signal
 import socket
+import time
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +56,18 @@ def test_unsafe_or_invalid_settings_are_one_line_errors(
     assert "shorter than 8" in line and "tiny" not in line  # secrets are not echoed
 
 
+def test_an_unusable_controller_cpu_is_a_one_line_error(capsys, tmp_path: Path) -> None:
+    line = _one_line_error(
+        capsys, ["serve", "--controller-cpu", "4096", "--data-dir", str(tmp_path / "d")]
+    )
+    assert "controller_cpu 4096 is not a CPU this process may use" in line
+    line = _one_line_error(
+        capsys, ["serve", "--controller-cpu", "fast", "--data-dir", str(tmp_path / "d")]
+    )
+    assert "controller_cpu must be a CPU number >= 0, 'auto' or 'none'" in line
+    assert not (tmp_path / "d").exists()
+
+
 def test_unusable_data_dir_is_a_one_line_error(capsys, tmp_path: Path) -> None:
     bad = tmp_path / "d"
     bad.mkdir()
@@ -95,6 +109,58 @@ def test_serve_register_kill_restart_keeps_the_registration(tmp_path: Path) -> N
         np.testing.assert_allclose(again["T_robot_ct"], reg["T_robot_ct"], atol=0)
     finally:
         second.kill()
+
+
+def _children(pid: int) -> list[int]:
+    """Every descendant process of ``pid`` (Linux ``/proc``)."""
+    out: list[int] = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        for child in (task / "children").read_text().split():
+            out += [int(child), *_children(int(child))]
+    return out
+
+
+@pytest.mark.skipif(
+    not Path("/proc/self/task").is_dir()
+    or not hasattr(os, "sched_setaffinity")
+    or len(os.sched_getaffinity(0)) < 2,
+    reason="needs Linux CPU affinity and two CPUs",
+)
+def test_serve_keeps_its_threads_off_the_controllers_cpu_and_batch_work_on_all(
+    tmp_path: Path,
+) -> None:
+    every = os.sched_getaffinity(0)
+    cpu = max(every)
+    server = ServeProcess(tmp_path / "data", "cpu-partition-token-123456", viewer=False)
+    try:
+        assert server.cpu_line.endswith(
+            f"controller process on CPU {cpu}, this server on CPU(s) "
+            + ", ".join(str(c) for c in sorted(every - {cpu}))
+        ), server.cpu_line
+        controller = server.get("/api/v1/supervision")["controller"]
+        assert controller["cpu"] == cpu and os.sched_getaffinity(controller["pid"]) == {cpu}
+        pid = server.proc.pid
+        threads = {int(t): os.sched_getaffinity(int(t)) for t in os.listdir(f"/proc/{pid}/task")}
+        # every thread keeps off it (those a library started at import too), but for the one
+        # that starts study processes (batch work)
+        assert len(threads) > 3
+        assert sorted(map(sorted, threads.values())) == sorted(
+            [sorted(every)] + [sorted(every - {cpu})] * (len(threads) - 1)
+        ), threads
+        # the plan builders (2 by default, started at once) are batch work: every CPU
+        builders: list[int] = []
+        deadline = time.monotonic() + 60
+        while len(builders) < 2 and time.monotonic() < deadline:
+            builders = [
+                c
+                for c in _children(pid)
+                if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()
+            ]
+            time.sleep(0.1)
+        assert len(builders) == 2
+        assert all(os.sched_getaffinity(b) == every for b in builders)
+    finally:
+        server.stop()
 
 
 # --- the container recipe (no Docker engine here: check what it promises) -------------------

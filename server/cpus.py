@@ -1,0 +1,149 @@
+"""The CPU partition of a supervised server: the controller process on a CPU of its own, the
+server's threads on the others, batch work (plan builds, simulations, studies) everywhere.
+
+Why (measured on the 2-core bench machine, ``bench/abort_latency.py``, 25-30 aborts a run,
+side by side): the controller runs the paced puncture under ``SCHED_FIFO``. Linux puts a
+woken real-time task back on the CPU it last ran on and preempts whatever ordinary thread runs
+there, the server thread that just wrote the abort command included; and an ordinary thread
+woken on the controller's CPU (a timer, a socket) waits there until the controller sleeps
+again. With the controller on one CPU and the server's threads kept off it, neither happens:
+abort -> first retracting frame at speed 1, p50 8.8 / 8.0 ms and p99 16.8 / 48.1 ms unpinned,
+6.4 ms and 10.9 ms pinned. The design note is ``docs/timing.md``.
+
+Linux only (``os.sched_setaffinity``); elsewhere, with fewer than two CPUs, or with
+``--no-realtime`` (no real-time policy, so nothing to keep apart) there is no partition, and
+:attr:`CpuPartition.reason` says why. Affinity is per thread on Linux and inherited by the
+threads and processes a thread starts: :meth:`CpuPartition.keep_server_off` narrows the
+process's threads (``ppsr serve`` calls it on its event loop's thread before uvicorn starts
+any); batch threads and processes call :func:`widen` with :attr:`CpuPartition.everywhere`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from ppsr_core.errors import InvalidInputError
+
+logger = logging.getLogger("ppsr.cpus")
+
+#: ``Settings.controller_cpu``: a CPU number, ``"auto"`` (the last CPU this process may use,
+#: with at least two of them and the real-time policy on) or ``"none"`` (no partition).
+ControllerCpu = int | Literal["auto", "none"]
+
+
+def allowed_cpus() -> frozenset[int]:
+    """The CPUs the calling thread may run on (all of them where the OS cannot say)."""
+    getter = getattr(os, "sched_getaffinity", None)
+    if getter is not None:
+        try:
+            return frozenset(getter(0))
+        except OSError:
+            pass
+    return frozenset(range(os.cpu_count() or 1))
+
+
+@dataclass(frozen=True)
+class CpuPartition:
+    """Where the controller, the server and batch work run.
+
+    Attributes:
+        controller: The controller process's CPU, or None (no partition: all run everywhere).
+        everywhere: The CPUs the server was started with (batch work goes back to them).
+        reason: Why there is no partition (None when there is one).
+    """
+
+    controller: int | None
+    everywhere: frozenset[int]
+    reason: str | None = None
+
+    @property
+    def server(self) -> frozenset[int]:
+        """The CPUs of the server's own threads."""
+        if self.controller is None:
+            return self.everywhere
+        return self.everywhere - {self.controller}
+
+    def keep_server_off(self) -> str | None:
+        """Narrow this process's threads to :attr:`server`: the calling one (and what it
+        starts from now on) and, on Linux, every other one already running (the worker
+        threads a library starts at import, OpenBLAS's among them). The error text when the
+        OS refused, else None."""
+        if self.controller is None:
+            return None
+        refused = widen(self.server)
+        tasks = Path("/proc/self/task")
+        if refused is None and tasks.is_dir():
+            for task in tasks.iterdir():
+                with contextlib.suppress(OSError, ValueError):  # a thread that just ended
+                    os.sched_setaffinity(int(task.name), self.server)
+        return refused
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready (``GET /supervision``'s ``controller.cpus``)."""
+        return {
+            "controller_cpu": self.controller,
+            "server_cpus": sorted(self.server),
+            "all_cpus": sorted(self.everywhere),
+            "reason": self.reason,
+        }
+
+
+def partition(
+    setting: ControllerCpu, *, realtime: bool, allowed: frozenset[int] | None = None
+) -> CpuPartition:
+    """The partition ``setting`` asks for on this machine.
+
+    Args:
+        setting: ``Settings.controller_cpu``.
+        realtime: The controller may use ``SCHED_FIFO`` (``Settings.realtime``).
+        allowed: The CPUs to share out (default: :func:`allowed_cpus`).
+
+    Raises:
+        InvalidInputError: A CPU number this process may not use, or one CPU in all.
+    """
+    cpus = allowed_cpus() if allowed is None else frozenset(allowed)
+    if setting == "none":
+        return CpuPartition(None, cpus, "controller_cpu is none")
+    if not hasattr(os, "sched_setaffinity"):
+        if setting == "auto":
+            return CpuPartition(None, cpus, "this OS has no CPU affinity")
+        raise InvalidInputError(f"controller_cpu {setting}: this OS has no CPU affinity")
+    if setting == "auto":
+        if not realtime:
+            return CpuPartition(None, cpus, "no real-time policy (--no-realtime)")
+        if len(cpus) < 2:
+            return CpuPartition(None, cpus, f"only {len(cpus)} CPU available")
+        return CpuPartition(max(cpus), cpus)
+    if isinstance(setting, bool) or not isinstance(setting, int):
+        raise InvalidInputError(
+            f"controller_cpu must be a CPU number, 'auto' or 'none', got {setting!r}"
+        )
+    if setting not in cpus:
+        raise InvalidInputError(
+            f"controller_cpu {setting} is not a CPU this process may use: {sorted(cpus)}"
+        )
+    if len(cpus) < 2:
+        raise InvalidInputError(
+            f"controller_cpu {setting}: the server needs another CPU, and only "
+            f"{sorted(cpus)} is available"
+        )
+    return CpuPartition(setting, cpus)
+
+
+def widen(cpus: frozenset[int] | set[int] | None) -> str | None:
+    """Let the calling thread (and what it starts from now on) run on ``cpus``; None: leave
+    it as it is. Returns the error text when the OS refused, else None."""
+    setter = getattr(os, "sched_setaffinity", None)
+    if not cpus or setter is None:
+        return None
+    try:
+        setter(0, cpus)
+    except OSError as exc:
+        logger.warning("CPU affinity %s refused: %s", sorted(cpus), exc)
+        return str(exc)
+    return None

@@ -1,0 +1,157 @@
+"""The CPU partition (``server/cpus.py``): which CPU the controller gets, how bad settings are
+refused, and that batch work started from a thread kept off the controller's CPU gets every
+CPU back (plan builds, simulations, studies). ``ppsr serve`` end to end
+(every thread of the process kept off the controller's CPU): ``tests/server/test_serve_cli.py``.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+
+from ppsr_core.errors import InvalidInputError
+from server.cpus import CpuPartition, allowed_cpus, partition, widen
+from server.plans import PlanBuildPool
+from server.store import Store
+from server.studies import StudyRunner
+from server.worker import SimulationRunner
+
+TWO = frozenset({0, 1})
+FOUR = frozenset({0, 1, 2, 3})
+
+needs_two_cpus = pytest.mark.skipif(
+    not hasattr(os, "sched_setaffinity") or len(allowed_cpus()) < 2,
+    reason="needs CPU affinity and two CPUs",
+)
+
+
+def test_auto_gives_the_controller_the_last_cpu_with_the_realtime_policy_only() -> None:
+    p = partition("auto", realtime=True, allowed=FOUR)
+    assert p.controller == 3 and p.server == {0, 1, 2} and p.everywhere == FOUR
+    assert p.reason is None
+    assert p.to_dict() == {
+        "controller_cpu": 3,
+        "server_cpus": [0, 1, 2],
+        "all_cpus": [0, 1, 2, 3],
+        "reason": None,
+    }
+    off = partition("auto", realtime=False, allowed=FOUR)
+    assert off.controller is None and off.server == FOUR and "no real-time" in str(off.reason)
+    one = partition("auto", realtime=True, allowed=frozenset({5}))
+    assert one.controller is None and one.server == {5} and "only 1 CPU" in str(one.reason)
+    none = partition("none", realtime=True, allowed=TWO)
+    assert none.controller is None and none.server == TWO
+
+
+def test_a_chosen_cpu_must_be_usable_and_leave_one_for_the_server() -> None:
+    p = partition(0, realtime=False, allowed=TWO)  # chosen: also without the real-time policy
+    assert p.controller == 0 and p.server == {1}
+    with pytest.raises(InvalidInputError, match=r"controller_cpu 7 is not a CPU .*\[0, 1\]"):
+        partition(7, realtime=True, allowed=TWO)
+    with pytest.raises(InvalidInputError, match="the server needs another CPU"):
+        partition(2, realtime=True, allowed=frozenset({2}))
+    for bad in (True, 1.0, "1"):
+        with pytest.raises(InvalidInputError, match="CPU number, 'auto' or 'none'"):
+            partition(bad, realtime=True, allowed=TWO)  # type: ignore[arg-type]
+
+
+def test_no_partition_leaves_threads_where_they_are() -> None:
+    before = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    assert CpuPartition(None, TWO).keep_server_off() is None
+    assert widen(None) is None and widen(frozenset()) is None
+    if before is not None:
+        assert os.sched_getaffinity(0) == before
+
+
+def _in_thread(fn: Callable[[], Any]) -> Any:
+    """``fn()`` on a fresh thread (affinity is per thread: the test's own is never changed)."""
+    out: dict[str, Any] = {}
+
+    def body() -> None:
+        try:
+            out["value"] = fn()
+        except BaseException as exc:  # re-raised on the test's thread
+            out["error"] = exc
+
+    t = threading.Thread(target=body)
+    t.start()
+    t.join(120)
+    assert not t.is_alive()
+    if "error" in out:
+        raise out["error"]
+    return out["value"]
+
+
+@needs_two_cpus
+def test_a_thread_kept_off_the_controllers_cpu_passes_it_on() -> None:
+    # (keep_server_off does this to every thread of the process: ``ppsr serve``'s test)
+    p = partition("auto", realtime=True)
+    before = os.sched_getaffinity(0)
+
+    def body() -> tuple[set[int], set[int]]:
+        assert widen(p.server) is None
+        child: dict[str, set[int]] = {}
+        t = threading.Thread(target=lambda: child.setdefault("cpus", os.sched_getaffinity(0)))
+        t.start()
+        t.join()
+        return os.sched_getaffinity(0), child["cpus"]
+
+    mine, childs = _in_thread(body)
+    assert mine == childs == p.server and p.controller not in mine
+    assert os.sched_getaffinity(0) == before
+
+
+def _affinity(pid: int) -> set[int]:
+    return os.sched_getaffinity(pid)
+
+
+def _settled(tid: int, expected: frozenset[int], timeout: float = 10.0) -> set[int]:
+    """The affinity of thread ``tid`` once it is ``expected`` or ``timeout`` has passed (the
+    thread sets it first thing, but may not have run yet)."""
+    deadline = time.monotonic() + timeout
+    while (got := _affinity(tid)) != expected and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return got
+
+
+@needs_two_cpus
+def test_batch_work_started_from_the_server_gets_every_cpu_back(tmp_path) -> None:
+    p = partition("auto", realtime=True)
+    store = Store.open(tmp_path / "data")
+
+    def body() -> dict[str, Any]:
+        assert widen(p.server) is None  # this thread stands for the server's event loop
+        pool = PlanBuildPool(1, cpus=p.everywhere)
+        studies = StudyRunner(store, cpus=p.everywhere)
+        sims = SimulationRunner(store, cpus=p.everywhere)
+        try:
+            pool.warm()
+            pool.build({"version": 1, "source": "scenario", "scenario": "paper", "overrides": {}})
+            workers = [_affinity(pid) for pid in pool.pids()]
+            # starts the dispatcher thread (the run itself fails: there is no such record)
+            sims.submit("no-such-simulation")
+            assert sims._thread is not None and studies._thread.native_id is not None
+            return {
+                "workers": workers,
+                "studies_thread": _settled(studies._thread.native_id, p.everywhere),
+                "simulations_thread": _settled(sims._thread.native_id, p.everywhere),
+                "mine": os.sched_getaffinity(0),
+            }
+        finally:
+            pool.close()
+            studies.close()
+            sims.close()
+
+    try:
+        got = _in_thread(body)
+    finally:
+        store.close()
+    assert got["mine"] == p.server
+    assert got["workers"] and all(w == p.everywhere for w in got["workers"])
+    assert got["studies_thread"] == p.everywhere
+    assert got["simulations_thread"] == p.everywhere
