@@ -19,6 +19,7 @@ Run: ``python -m bench.abort_latency [--aborts N]`` (prints JSON) or
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import tempfile
 import threading
@@ -26,7 +27,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bench._serve import SHORT_PLAN, ServeProcess, raise_client_priority
+from bench._serve import SHORT_PLAN, ServeProcess, kept_off, raise_client_priority
 
 _TOKEN = "bench-abort-latency-token-0123"
 MIN_ABORTS = 50
@@ -113,6 +114,7 @@ def run(
         extra = () if realtime else ("--no-realtime",)
         server = ServeProcess(Path(tmp) / "data", _TOKEN, *extra, viewer=viewer)
         stream = None
+        kept = contextlib.ExitStack()  # this thread's CPUs, given back at the end
         try:
             headers = {"Authorization": f"Bearer {_TOKEN}"}
             with httpx.Client(base_url=server.url, headers=headers, timeout=60.0) as client:
@@ -120,6 +122,10 @@ def run(
                 r = client.post("/api/v1/plans", json=SHORT_PLAN)
                 r.raise_for_status()
                 plan_id = r.json()["id"]
+                controller = client.get("/api/v1/supervision").json()["controller"]
+                # off the controller's CPU, as a console on another machine (before the stream
+                # thread starts: it inherits them)
+                client_cpus = kept.enter_context(kept_off(controller.get("cpu")))
                 stream = _Stream(
                     server.url.replace("http://", "ws://") + "/api/v1/supervision/stream"
                 )
@@ -167,6 +173,7 @@ def run(
         finally:
             if stream is not None:
                 stream.close()
+            kept.close()
             server.stop()
     ms = 1e3 * np.asarray(latencies)
     p99 = float(np.percentile(ms, 99))
@@ -187,6 +194,8 @@ def run(
         "realtime": realtime,
         "stages_ms": stage_summary(stages),
         "client_nice": client_nice,
+        "controller_cpu": controller.get("cpu"),
+        "client_cpus": client_cpus,
         "wall_s": time.perf_counter() - t_start,
     }
 

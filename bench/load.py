@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bench._serve import SHORT_PLAN, ServeProcess, raise_client_priority
+from bench._serve import SHORT_PLAN, ServeProcess, kept_off, raise_client_priority
 from bench.abort_latency import stage_summary, stages_from
 
 _TOKEN = "bench-load-operator-token-0123456"
@@ -247,8 +247,11 @@ async def _operator(
             since,
             window.end,
         )
-        if i is None:  # the window closed first
+        if i is None:  # the window closed first: stop the run, and let it end before the
+            # next cycle (the window may be extended for more aborts; a start while this run
+            # still retracts is refused with 409)
             await client.post("/api/v1/supervision/abort")
+            await first(lambda f: f[4] == rid and f[3] in _FINAL, since, time.perf_counter() + 30)
             return
         if frames[i][3] in _FINAL:  # ended before the needle was out (a fault?)
             tally.runs.append(frames[i][3])
@@ -302,13 +305,21 @@ _OPERATOR_FIELDS = ("errors", "stream_errors", "runs", "fault_reasons", "abort_m
 
 
 def _operator_main(
-    base: str, ws_url: str, plan_id: str, end: Any, latest: float, min_aborts: int, conn: Any
+    base: str,
+    ws_url: str,
+    plan_id: str,
+    end: Any,
+    latest: float,
+    min_aborts: int,
+    conn: Any,
+    controller_cpu: int | None = None,
 ) -> None:
     """The operator and the stream client it watches, in a process of their own (started by
     :func:`_drive`): its own interpreter and event loop, so the abort is sent, and its frame
     stamped, the moment they happen, not after the 20 REST clients' turn on a shared loop (the
-    last bench run lost up to 42 ms there). Sends back its ``_Tally`` fields, the stream's
-    frames and its CPU time."""
+    last bench run lost up to 42 ms there), and kept off the controller's CPU as a console on
+    another machine is (``bench._serve.kept_off``; the REST clients are load, on any CPU).
+    Sends back its ``_Tally`` fields, the stream's frames and its CPU time."""
     raise_client_priority()
     window = _Window(end, latest, min_aborts)
     tally = _Tally()
@@ -325,7 +336,8 @@ def _operator_main(
             await stream
 
     try:
-        asyncio.run(main())
+        with kept_off(controller_cpu):
+            asyncio.run(main())
     except Exception as exc:  # reported as an error of the run, never lost
         tally.errors.append(f"operator process: {type(exc).__name__}: {exc}")
     out = {name: getattr(tally, name) for name in _OPERATOR_FIELDS}
@@ -342,9 +354,11 @@ async def _drive(
     plan_fraction: float,
     rest_clients: int = REST_CLIENTS,
     min_aborts: int = 0,
+    controller_cpu: int | None = None,
 ) -> Any:
     """The load phase: the REST clients and the second stream client on this loop, the
-    operator and the first stream client in their own process (:func:`_operator_main`).
+    operator and the first stream client in their own process (:func:`_operator_main`, off
+    ``controller_cpu``).
 
     Returns:
         ``(tally, start, end, operator_cpu_s)``.
@@ -358,7 +372,7 @@ async def _drive(
     receive, send = ctx.Pipe(duplex=False)
     operator = ctx.Process(
         target=_operator_main,
-        args=(base, ws_url, plan_id, end, window.latest, min_aborts, send),
+        args=(base, ws_url, plan_id, end, window.latest, min_aborts, send, controller_cpu),
         name="bench-load-operator",
         daemon=True,
     )
@@ -527,6 +541,7 @@ def run(
                         plan_fraction,
                         rest_clients,
                         min_aborts,
+                        ctl0.get("cpu"),
                     )
                 )
                 cpu1 = (_proc_cpu_s(server.proc.pid), time.process_time(), _machine_busy())
@@ -607,6 +622,7 @@ def _controller_figures(before: dict[str, Any], after: dict[str, Any]) -> dict[s
     return {
         "priority": after.get("priority"),
         "realtime": after.get("realtime"),
+        "cpu": after.get("cpu"),
         "ticks": after.get("ticks", 0) - before.get("ticks", 0),
         "deadline_misses": after.get("deadline_misses", 0) - before.get("deadline_misses", 0),
         "steps": steps,
