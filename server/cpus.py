@@ -8,7 +8,8 @@ there, the server thread that just wrote the abort command included; and an ordi
 woken on the controller's CPU (a timer, a socket) waits there until the controller sleeps
 again. With the controller on one CPU and the server's threads kept off it, neither happens:
 abort -> first retracting frame at speed 1, p50 8.8 / 8.0 ms and p99 16.8 / 48.1 ms unpinned,
-6.4 ms and 10.9 ms pinned. The design note is ``docs/timing.md``.
+6.4 ms and 10.9 ms pinned. The design is described in ``README.md``, "The controller
+process".
 
 Linux only (``os.sched_setaffinity``); elsewhere, with fewer than two CPUs, or with
 ``--no-realtime`` (no real-time policy, so nothing to keep apart) there is no partition, and
