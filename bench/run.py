@@ -116,7 +116,10 @@ def _server(quick: bool) -> dict[str, Any]:
 
     parts: list[tuple[str, str, dict[str, Any]]] = [
         ("api_latency", "bench.api_latency", {"requests": 10 if quick else 40}),
-        ("abort_latency", "bench.abort_latency", {"n": 10 if quick else 60}),
+        # in an interpreter of its own, as the load bench's operator: a client sharing this
+        # process's heap and threads with the benches before it timed p99 28.8 ms where a
+        # fresh one, same code, right after, timed 10.6 ms
+        ("abort_latency", "bench.abort_latency", {"fresh": ["--aborts", "10" if quick else "60"]}),
         ("viewer_cpu", "bench.viewer_cpu", {"duration_s": 3.0 if quick else 8.0}),
         (
             "load",
@@ -139,11 +142,42 @@ def _server(quick: bool) -> dict[str, Any]:
     for key, module_name, kwargs in parts:
         print(f"server: {key} ...", file=sys.stderr)
         try:
-            module = importlib.import_module(module_name)
-            out[key] = module.run(**kwargs)
+            if "fresh" in kwargs:
+                out[key] = fresh_interpreter(module_name, kwargs["fresh"])
+            else:
+                out[key] = importlib.import_module(module_name).run(**kwargs)
         except Exception as exc:  # reported in the table and the JSON
             out[key] = {"error": f"{type(exc).__name__}: {exc}"}
     return out
+
+
+def fresh_interpreter(module_name: str, argv: list[str], timeout_s: float = 3600.0) -> Any:
+    """``python -m module_name *argv`` in a new interpreter; the JSON document it prints last
+    (from its last line that is a lone ``{``).
+
+    Raises:
+        RuntimeError: It failed, timed out or printed no JSON document (with its stderr's end).
+    """
+    import subprocess
+
+    try:
+        done = subprocess.run(
+            [sys.executable, "-m", module_name, *argv],
+            capture_output=True,
+            text=True,
+            timeout=timeout_s,
+            cwd=Path(__file__).resolve().parent.parent,
+        )
+    except subprocess.TimeoutExpired:
+        raise RuntimeError(f"{module_name} did not finish within {timeout_s:.0f} s") from None
+    lines = done.stdout.splitlines()
+    starts = [i for i, line in enumerate(lines) if line == "{"]
+    if done.returncode != 0 or not starts:
+        raise RuntimeError(
+            f"{module_name} exited with {done.returncode} without a JSON report: "
+            f"{done.stderr.strip()[-300:]}"
+        )
+    return json.loads("\n".join(lines[starts[-1] :]))
 
 
 def _server_rows(srv: dict[str, Any]) -> list[tuple[str, str, str]]:
