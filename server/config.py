@@ -27,6 +27,8 @@ from typing import Annotated, Literal
 from pydantic import Field, PrivateAttr, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from server.cpus import ControllerCpu
+
 #: Name under which the main token (``PPSR_TOKEN`` or the generated one) appears in the audit log.
 DEFAULT_TOKEN_NAME = "operator"
 
@@ -122,7 +124,7 @@ class Settings(BaseSettings):
     realtime: bool = True
     """Ask the OS for ``SCHED_FIFO`` for the controller process during the puncture, where it
     allows it (``PPSR_REALTIME=0`` / ``ppsr serve --no-realtime``: raised niceness only)."""
-    controller_cpu: int | Literal["auto", "none"] = "auto"
+    controller_cpu: ControllerCpu = "auto"
     """The controller process's own CPU, the server's threads kept off it (``server/cpus.py``;
     ``PPSR_CONTROLLER_CPU`` / ``ppsr serve --controller-cpu``): a CPU number, ``auto`` (the
     last CPU, with two or more and ``realtime`` on) or ``none``. Applied by ``ppsr serve``."""

@@ -26,7 +26,7 @@ import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 from ppsr_core.errors import InvalidInputError
 
@@ -83,15 +83,6 @@ class CpuPartition:
                 with contextlib.suppress(OSError, ValueError):  # a thread that just ended
                     os.sched_setaffinity(int(task.name), self.server)
         return refused
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready (``GET /supervision``'s ``controller.cpus``)."""
-        return {
-            "controller_cpu": self.controller,
-            "server_cpus": sorted(self.server),
-            "all_cpus": sorted(self.everywhere),
-            "reason": self.reason,
-        }
 
 
 def partition(

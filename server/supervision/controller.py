@@ -202,11 +202,12 @@ def priority_info(realtime: bool, cpu: int | None = None) -> dict[str, Any]:
             info["cpu"] = int(cpu)
         else:
             info["cpu_refused"] = refused
-    where = (
-        f", on CPU {info['cpu']}"
-        if info["cpu"] is not None
-        else (f" (CPU {cpu} refused: {info['cpu_refused']})" if cpu is not None else "")
-    )
+    if cpu is None:
+        where = ""
+    elif info["cpu"] is not None:
+        where = f", on CPU {cpu}"
+    else:
+        where = f" (CPU {cpu} refused: {info['cpu_refused']})"
     info["priority"] = (
         f"SCHED_FIFO {RT_PRIORITY} during a puncture paced at speed <= 1, nice {info['nice']} "
         f"otherwise{where}"

@@ -34,12 +34,6 @@ def test_auto_gives_the_controller_the_last_cpu_with_the_realtime_policy_only() 
     p = partition("auto", realtime=True, allowed=FOUR)
     assert p.controller == 3 and p.server == {0, 1, 2} and p.everywhere == FOUR
     assert p.reason is None
-    assert p.to_dict() == {
-        "controller_cpu": 3,
-        "server_cpus": [0, 1, 2],
-        "all_cpus": [0, 1, 2, 3],
-        "reason": None,
-    }
     off = partition("auto", realtime=False, allowed=FOUR)
     assert off.controller is None and off.server == FOUR and "no real-time" in str(off.reason)
     one = partition("auto", realtime=True, allowed=frozenset({5}))
