@@ -185,9 +185,10 @@ def run(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from ppsr_core.errors import InvalidInputError
+    from server.api.abort_protocol import early_abort_protocol
     from server.config import Settings, is_loopback_host
     from server.cpus import partition
-    from server.main import create_app
+    from server.main import API_PREFIX, create_app
     from server.store import Store, StoreError
 
     overrides = {
@@ -293,6 +294,7 @@ def run(args: argparse.Namespace) -> int:
 
     config = uvicorn.Config(
         app,
+        http=early_abort_protocol(app, path=f"{API_PREFIX}/supervision/abort"),
         workers=1,
         log_level=args.log_level,
         lifespan="on",

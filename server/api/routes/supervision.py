@@ -77,7 +77,7 @@ RETRACTING = Workphase.RETRACTING.value
 
 
 #: Key in ``scope["state"]`` of the :class:`~server.supervision.AbortSignal` that
-#: :class:`AbortFastPath` sent for this request.
+#: :class:`AbortFastPath` (or :mod:`server.api.abort_protocol`) sent for this request.
 ABORT_SIGNAL_STATE_KEY = "ppsr_abort_signal"
 
 
@@ -90,7 +90,9 @@ class AbortFastPath:
 
     Sits inside :class:`~server.auth.BearerAuthMiddleware` (the actor it resolved, in
     ``scope["state"]``, is required: without it the request passes on untouched and the route
-    signals itself) and inside the body-size limit (a refused request never aborts).
+    signals itself) and inside the body-size limit (a refused request never aborts). Behind
+    ``ppsr serve``'s HTTP protocol (:mod:`server.api.abort_protocol`) a bodiless abort is
+    signalled earlier still, as its headers are parsed; this then leaves that signal alone.
 
     Args:
         app: The wrapped application.
@@ -106,7 +108,8 @@ class AbortFastPath:
             state = scope.get("state") or {}
             actor = state.get(ACTOR_STATE_KEY)
             session = getattr(getattr(scope.get("app"), "state", None), "session", None)
-            if actor is not None and session is not None:
+            early = ABORT_SIGNAL_STATE_KEY in state  # server.api.abort_protocol signalled it
+            if actor is not None and session is not None and not early:
                 scope["state"] = {**state, ABORT_SIGNAL_STATE_KEY: session.signal_abort(actor)}
         await self.app(scope, receive, send)
 
