@@ -35,7 +35,7 @@ class Subscription:
         self._cond = threading.Condition(threading.Lock())
         self._closed = False
         self._on_close = on_close
-        self._async_waiter: tuple[asyncio.AbstractEventLoop, asyncio.Event] | None = None
+        self._async_waiter: tuple[asyncio.AbstractEventLoop, asyncio.Future[None]] | None = None
         #: Snapshots dropped because the consumer was slow.
         self.dropped = 0
         #: Snapshots delivered to this subscription (including dropped ones).
@@ -84,28 +84,32 @@ class Subscription:
             return items
 
     async def aget(self, timeout: float | None = None) -> SessionState | None:
-        """Like :meth:`get`, for asyncio code: awaits without blocking the event loop."""
+        """Like :meth:`get`, for asyncio code: awaits without blocking the event loop.
+
+        The task awaits a bare future that the producer resolves through the loop's
+        ``call_soon_threadsafe``: woken two loop iterations after the publish (an
+        ``asyncio.Event`` under ``asyncio.wait_for`` took four, each one behind every other
+        ready callback; under the load bench that was most of an abort's way to the stream)."""
         loop = asyncio.get_running_loop()
-        deadline = None if timeout is None else loop.time() + timeout
-        while True:
+        try:
+            async with asyncio.timeout(timeout):
+                while True:
+                    with self._cond:
+                        if self._buf:
+                            return self._buf.popleft()
+                        if self._closed:
+                            return None
+                        waiter: asyncio.Future[None] = loop.create_future()
+                        self._async_waiter = (loop, waiter)
+                    try:
+                        await waiter
+                    finally:
+                        with self._cond:
+                            if self._async_waiter is not None and self._async_waiter[1] is waiter:
+                                self._async_waiter = None
+        except TimeoutError:
             with self._cond:
-                if self._buf:
-                    return self._buf.popleft()
-                if self._closed:
-                    return None
-                event = asyncio.Event()
-                self._async_waiter = (loop, event)
-            remaining = None if deadline is None else deadline - loop.time()
-            if remaining is not None and remaining <= 0:
-                with self._cond:
-                    self._async_waiter = None
-                    return self._buf.popleft() if self._buf else None
-            try:
-                await asyncio.wait_for(event.wait(), remaining)
-            except TimeoutError:
-                with self._cond:
-                    self._async_waiter = None
-                    return self._buf.popleft() if self._buf else None
+                return self._buf.popleft() if self._buf else None
 
     def close(self) -> None:
         """Stop receiving snapshots (idempotent); wakes any waiting :meth:`get`/:meth:`aget`."""
@@ -126,7 +130,12 @@ class Subscription:
         self.close()
 
 
-def _wake(waiter: tuple[asyncio.AbstractEventLoop, asyncio.Event]) -> None:
-    loop, event = waiter
+def _wake(waiter: tuple[asyncio.AbstractEventLoop, asyncio.Future[None]]) -> None:
+    loop, future = waiter
     with contextlib.suppress(RuntimeError):  # the loop was closed meanwhile
-        loop.call_soon_threadsafe(event.set)
+        loop.call_soon_threadsafe(_resolve, future)
+
+
+def _resolve(future: asyncio.Future[None]) -> None:
+    if not future.done():  # not cancelled (the stream closed) nor resolved already
+        future.set_result(None)

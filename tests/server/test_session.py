@@ -378,6 +378,65 @@ def test_subscription_get_aget_and_close(session: SupervisionSession) -> None:
     assert sub.pending == 0  # a closed subscription receives nothing
 
 
+def test_aget_resumes_two_loop_iterations_after_a_publish(session: SupervisionSession) -> None:
+    """The stream's wake-up: under load every loop iteration waits behind all the other ready
+    callbacks, so a publish must reach the waiting task in as few of them as asyncio allows
+    (the threadsafe callback, then the task's step), and a cancelled wait must leave nothing
+    behind that a later publish trips over."""
+    sub = session.subscribe(maxsize=8)
+
+    async def measure() -> tuple[int, int]:
+        loop = asyncio.get_running_loop()
+        ticks = 0
+        running = True
+
+        def tick() -> None:
+            nonlocal ticks
+            ticks += 1
+            if running:
+                loop.call_soon(tick)
+
+        seen: dict[str, int] = {}
+
+        async def wait() -> SessionState | None:
+            state = await sub.aget(timeout=5.0)
+            seen["resumed"] = ticks
+            return state
+
+        waiting = asyncio.create_task(wait())
+        await asyncio.sleep(0.01)  # the task waits on its future now
+
+        def publish() -> None:
+            session.update_gains({"arm_kp": 415.0}, "operator")
+            seen["published"] = ticks
+
+        loop.call_soon(publish)
+        loop.call_soon(tick)
+        state = await waiting
+        running = False
+        assert state is not None and state.gains["arm_kp"] == (415.0,) * 6
+        # a wait cancelled before its wake-up, then a publish: no error, the next wait gets it
+        cancelled = asyncio.create_task(sub.aget(timeout=5.0))
+        await asyncio.sleep(0.01)
+        cancelled.cancel()
+        session.update_gains({"arm_kp": 416.0}, "operator")
+        await asyncio.sleep(0.01)
+        again = await sub.aget(timeout=1.0)
+        assert again is not None and again.gains["arm_kp"] == (416.0,) * 6
+        return seen["published"], seen["resumed"]
+
+    errors: list[dict] = []
+
+    async def main() -> tuple[int, int]:
+        asyncio.get_running_loop().set_exception_handler(lambda loop, ctx: errors.append(ctx))
+        return await measure()
+
+    published, resumed = asyncio.run(main())
+    assert resumed - published <= 2, (published, resumed)
+    assert errors == []
+    sub.close()
+
+
 def test_workphase_enum_matches_the_contract() -> None:
     assert [w.value for w in Workphase] == [
         "idle",
