@@ -22,9 +22,10 @@ Used by ``ppsr serve`` (``uvicorn.Config(http=early_abort_protocol(app))``).
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import Any, cast
 
 from fastapi import HTTPException
+from starlette.types import Scope
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
 from server.api.routes.supervision import ABORT_SIGNAL_STATE_KEY
@@ -33,7 +34,7 @@ from server.auth import TokenRegistry, authenticate, route_path
 logger = logging.getLogger("ppsr.server")
 
 
-def _early_actor(scope: dict[str, Any], tokens: TokenRegistry, path: str) -> str | None:
+def _early_actor(scope: Scope, tokens: TokenRegistry, path: str) -> str | None:
     """The token's name when ``scope`` is a bodiless POST to ``path`` with a known token."""
     if scope.get("method") != "POST" or route_path(scope) != path:
         return None
@@ -71,7 +72,7 @@ def early_abort_protocol(app: Any, *, path: str) -> type[HttpToolsProtocol]:
                 session = getattr(app.state, "session", None)
                 if session is None:
                     return
-                actor = _early_actor(self.scope, app.state.tokens, path)
+                actor = _early_actor(cast(Scope, self.scope), app.state.tokens, path)
                 if actor is not None:
                     self.scope["state"][ABORT_SIGNAL_STATE_KEY] = session.signal_abort(actor)
             except Exception:  # the ordinary way (the middleware) signals it then
