@@ -522,6 +522,7 @@ def run(
                 r.raise_for_status()
                 plan_id = r.json()["id"]
                 ctl0 = client.get("/api/v1/supervision").json().get("controller") or {}
+            browser = _open_browser(server.url) if viewer else None
             hog_procs = [  # at the ordinary priority, not this client's
                 subprocess.Popen(
                     [sys.executable, "-c", "import os; os.nice(-os.nice(0))\nwhile True: pass"]
@@ -550,6 +551,7 @@ def run(
                 for hog in hog_procs:
                     hog.kill()
                     hog.wait()
+                dashboard = _close_browser(browser)
             with httpx.Client(base_url=server.url, headers=headers, timeout=60.0) as client:
                 ctl1 = client.get("/api/v1/supervision").json().get("controller") or {}
         finally:
@@ -609,9 +611,54 @@ def run(
         "machine_busy_cores": (cpu1[2] - cpu0[2]) / t_drive,
         "machine_cores": os.cpu_count(),
         "viewer": viewer,
+        # what a browser on the dashboard got over the load phase (it idles between runs:
+        # a frame goes out only for a new snapshot)
+        "dashboard": dashboard,
         "hogs": hogs,
         "controller": _controller_figures(ctl0, ctl1),
         "wall_s": time.perf_counter() - t_start,
+    }
+
+
+def _open_browser(url: str) -> subprocess.Popen[str]:
+    """The dashboard's "browser" (``bench.viewer_cpu``'s websocket client, through the
+    ``/viewer`` proxy with the token cookie) for the load phase: the issue's load run has the
+    dashboard open at 30 Hz, and a connected browser is what makes it send."""
+    import base64
+
+    host = url.removeprefix("http://")
+    cookie = base64.urlsafe_b64encode(_TOKEN.encode()).decode()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "bench.viewer_cpu", "--client", f"ws://{host}/viewer", url]
+        + [cookie, "3600"],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=str(Path(__file__).resolve().parents[1]),
+    )
+    if proc.stdout is None or proc.stdout.readline().strip() != "connected":
+        proc.kill()
+        proc.wait()
+        raise RuntimeError("the load bench's dashboard browser could not connect")
+    return proc
+
+
+def _close_browser(proc: subprocess.Popen[str] | None) -> dict[str, Any] | None:
+    """Stop the browser; what it got: frames per second and kB per second."""
+    if proc is None:
+        return None
+    proc.terminate()
+    try:
+        out, _ = proc.communicate(timeout=30.0)
+        got = json.loads(out.strip().splitlines()[-1])
+    except (subprocess.TimeoutExpired, ValueError, IndexError):
+        proc.kill()
+        proc.wait()
+        return {"error": "the dashboard browser gave no figures"}
+    span = max(float(got["span_s"]), 1e-9)
+    return {
+        "frames_per_s": round(got["frames"] / span, 1),
+        "kbytes_per_s": round(got["bytes"] / span / 1024.0, 1),
+        "span_s": round(span, 1),
     }
 
 

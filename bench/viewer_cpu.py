@@ -141,9 +141,15 @@ class PlanPlayback:
 
 
 def _client_main(url: str, origin: str, cookie: str, duration_s: float) -> int:
-    """The "browser": read and decode frames through the proxy for ``duration_s``."""
+    """The "browser": read and decode frames through the proxy for ``duration_s``, or until
+    SIGTERM (``bench.load`` stops it when its load phase ends). Prints its figures."""
+    import signal
+
     import viser
     from websockets.sync.client import connect
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
 
     from server.viewer.wire import decode_server_frame, encode_client_message
 
@@ -173,11 +179,11 @@ def _client_main(url: str, origin: str, cookie: str, duration_s: float) -> int:
         print("connected", flush=True)
         end = time.monotonic() + duration_s
         counting_from = None
-        while (remaining := end - time.monotonic()) > 0:
+        while (remaining := end - time.monotonic()) > 0 and not stop.is_set():
             try:
-                frame = ws.recv(timeout=remaining)
+                frame = ws.recv(timeout=min(remaining, 0.2))
             except TimeoutError:
-                break
+                continue
             if isinstance(frame, bytes):
                 decoded = decode_server_frame(frame)
                 if counting_from is None:

@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -125,6 +126,50 @@ def partition(
             f"{sorted(cpus)} is available"
         )
     return CpuPartition(setting, cpus)
+
+
+def as_batch() -> str | None:
+    """Mark the calling thread (and what it starts from now on) as batch work: Linux
+    ``SCHED_BATCH``, the same CPU share as before, but a thread the server wakes (the event
+    loop on an abort's bytes, the controller link's drain thread, the stream) takes the CPU
+    from it at once instead of waiting for its time slice to end.
+
+    Why (``bench/abort_latency.py``, 40 aborts a run, side by side): with the dashboard's
+    render thread ordinary, abort -> first retracting frame p99 12.3 ms; as batch, 7.8 ms.
+    A render is several milliseconds of CPU; the server's threads that woke during one waited
+    for it on the shared CPU, at every hop of the abort's way.
+
+    Returns:
+        None, or why the OS refused (the thread then keeps its policy).
+    """
+    policy = getattr(os, "SCHED_BATCH", None)
+    if policy is None:
+        return "no SCHED_BATCH on this OS"
+    try:
+        os.sched_setscheduler(0, policy, os.sched_param(0))
+    except OSError as exc:
+        return str(exc)
+    return None
+
+
+@contextlib.contextmanager
+def batch_threads() -> Iterator[str | None]:
+    """Threads started inside run as batch work (:func:`as_batch`; a thread inherits the
+    policy of the one that starts it), the calling thread keeps its own: for a library that
+    starts its threads itself (Viser's server and the ones it starts later). Yields None, or
+    why the OS refused."""
+    try:
+        policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    except (AttributeError, OSError) as exc:  # not Linux
+        yield str(exc)
+        return
+    refused = as_batch()
+    try:
+        yield refused
+    finally:
+        if refused is None:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, policy, param)
 
 
 def widen(cpus: frozenset[int] | set[int] | None) -> str | None:

@@ -34,7 +34,7 @@ from typing import Any
 from ppsr_core.study import results as study_results
 from ppsr_core.study.runner import TERMINAL_STATES, check_run_options, read_status, write_status
 from ppsr_core.study.spec import StudySpec, parse_spec
-from server.cpus import widen
+from server.cpus import as_batch, widen
 from server.store import NotFoundError, StateConflictError, Store
 
 logger = logging.getLogger("ppsr.server")
@@ -269,6 +269,7 @@ class StudyRunner:
 
     def _loop(self) -> None:
         widen(self._cpus)  # inherited by every study process started from here
+        as_batch()  # so is the batch policy: a study never delays the abort's way
         while not self._closing.is_set():
             with self._lock:
                 current = self._current

@@ -245,6 +245,11 @@ class Dashboard:
         return 1.0 / self._period_s
 
     def _loop(self) -> None:
+        from server.cpus import as_batch
+
+        refused = as_batch()  # a render never delays the abort's way through the server
+        if refused is not None:
+            _log.info("viewer: the render thread keeps the ordinary policy (%s)", refused)
         next_s = time.monotonic()
         failures = 0
         while not self._stop.is_set():

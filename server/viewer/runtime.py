@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Any
 from urllib.parse import unquote
 
 from ppsr_core.errors import InvalidInputError, ViewerStateError
+from server.cpus import batch_threads
 
 if TYPE_CHECKING:
     import viser
@@ -112,7 +113,9 @@ class ViewerRuntime:
             # Viser prints a banner with its internal (unauthenticated) URL; keep it out of the
             # console so nobody is invited to bypass the proxy. Logged at debug level instead.
             banner = io.StringIO()
-            with contextlib.redirect_stdout(banner):
+            # Viser's threads (its event loop sends every frame to the browsers) are batch
+            # work, as the dashboard's render thread: they never delay the abort's way
+            with contextlib.redirect_stdout(banner), batch_threads():
                 server = viser.ViserServer(
                     host=self._host, port=self._requested_port, label=self._label, verbose=False
                 )

@@ -15,7 +15,7 @@ from typing import Any
 import pytest
 
 from ppsr_core.errors import InvalidInputError
-from server.cpus import CpuPartition, allowed_cpus, partition, widen
+from server.cpus import CpuPartition, allowed_cpus, as_batch, partition, widen
 from server.plans import PlanBuildPool
 from server.store import Store
 from server.studies import StudyRunner
@@ -149,3 +149,29 @@ def test_batch_work_started_from_the_server_gets_every_cpu_back(tmp_path) -> Non
     assert got["workers"] and all(w == p.everywhere for w in got["workers"])
     assert got["studies_thread"] == p.everywhere
     assert got["simulations_thread"] == p.everywhere
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_BATCH"), reason="Linux scheduling policies")
+def test_batch_work_marks_its_own_thread_only_and_says_when_refused(monkeypatch) -> None:
+    seen: dict[str, Any] = {}
+
+    def batch_thread() -> None:
+        seen["refused"] = as_batch()
+        seen["policy"] = os.sched_getscheduler(0)
+        child = threading.Thread(target=lambda: seen.update(child=os.sched_getscheduler(0)))
+        child.start()
+        child.join()
+
+    thread = threading.Thread(target=batch_thread)
+    thread.start()
+    thread.join()
+    assert seen == {"refused": None, "policy": os.SCHED_BATCH, "child": os.SCHED_BATCH}
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # the caller's thread only
+
+    def refuse(*args: Any) -> None:
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    assert as_batch() == "[Errno 1] Operation not permitted"
+    monkeypatch.delattr(os, "SCHED_BATCH")
+    assert as_batch() == "no SCHED_BATCH on this OS"

@@ -131,7 +131,7 @@ def test_serve_keeps_its_threads_off_the_controllers_cpu_and_batch_work_on_all(
 ) -> None:
     every = os.sched_getaffinity(0)
     cpu = max(every)
-    server = ServeProcess(tmp_path / "data", "cpu-partition-token-123456", viewer=False)
+    server = ServeProcess(tmp_path / "data", "cpu-partition-token-123456", viewer=True)
     try:
         assert server.cpu_line.endswith(
             f"controller process on CPU {cpu}, this server on CPU(s) "
@@ -147,6 +147,13 @@ def test_serve_keeps_its_threads_off_the_controllers_cpu_and_batch_work_on_all(
         assert sorted(map(sorted, threads.values())) == sorted(
             [sorted(every)] + [sorted(every - {cpu})] * (len(threads) - 1)
         ), threads
+        # batch work runs as SCHED_BATCH (server.cpus.as_batch): the studies thread, the one
+        # on every CPU, and the dashboard's render thread; the others keep the ordinary policy
+        policies = {t: os.sched_getscheduler(t) for t in threads}
+        batch = {t for t, policy in policies.items() if policy == os.SCHED_BATCH}
+        assert len(batch) == 2, policies
+        assert {t for t, cpus in threads.items() if cpus == every} < batch
+        assert set(policies.values()) == {os.SCHED_OTHER, os.SCHED_BATCH}
         # the plan builders (2 by default, started at once) are batch work: every CPU
         builders: list[int] = []
         deadline = time.monotonic() + 60
@@ -159,6 +166,7 @@ def test_serve_keeps_its_threads_off_the_controllers_cpu_and_batch_work_on_all(
             time.sleep(0.1)
         assert len(builders) == 2
         assert all(os.sched_getaffinity(b) == every for b in builders)
+        assert all(os.sched_getscheduler(b) == os.SCHED_BATCH for b in builders)
     finally:
         server.stop()
 
