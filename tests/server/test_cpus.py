@@ -15,7 +15,7 @@ from typing import Any
 import pytest
 
 from ppsr_core.errors import InvalidInputError
-from server.cpus import CpuPartition, allowed_cpus, as_batch, partition, widen
+from server.cpus import CpuPartition, allowed_cpus, as_batch, batch_threads, partition, widen
 from server.plans import PlanBuildPool
 from server.store import Store
 from server.studies import StudyRunner
@@ -175,3 +175,18 @@ def test_batch_work_marks_its_own_thread_only_and_says_when_refused(monkeypatch)
     assert as_batch() == "[Errno 1] Operation not permitted"
     monkeypatch.delattr(os, "SCHED_BATCH")
     assert as_batch() == "no SCHED_BATCH on this OS"
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_BATCH"), reason="Linux scheduling policies")
+def test_threads_started_inside_batch_threads_are_batch_work_and_the_caller_is_not() -> None:
+    seen: dict[str, int] = {}
+    with batch_threads() as refused:
+        started = threading.Thread(target=lambda: seen.update(inside=os.sched_getscheduler(0)))
+        started.start()
+        started.join()
+    after = threading.Thread(target=lambda: seen.update(after=os.sched_getscheduler(0)))
+    after.start()
+    after.join()
+    assert refused is None
+    assert seen == {"inside": os.SCHED_BATCH, "after": os.SCHED_OTHER}
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER

@@ -147,12 +147,15 @@ def test_serve_keeps_its_threads_off_the_controllers_cpu_and_batch_work_on_all(
         assert sorted(map(sorted, threads.values())) == sorted(
             [sorted(every)] + [sorted(every - {cpu})] * (len(threads) - 1)
         ), threads
-        # batch work runs as SCHED_BATCH (server.cpus.as_batch): the studies thread, the one
-        # on every CPU, and the dashboard's render thread; the others keep the ordinary policy
+        # batch work runs as SCHED_BATCH (server.cpus): the studies thread (the one on every
+        # CPU), the dashboard's render thread and Viser's thread (the view: 3 with no browser
+        # connected yet); the event loop's (the main thread) and the others keep the
+        # ordinary policy
         policies = {t: os.sched_getscheduler(t) for t in threads}
         batch = {t for t, policy in policies.items() if policy == os.SCHED_BATCH}
-        assert len(batch) == 2, policies
+        assert len(batch) == 3, policies
         assert {t for t, cpus in threads.items() if cpus == every} < batch
+        assert policies[pid] == os.SCHED_OTHER
         assert set(policies.values()) == {os.SCHED_OTHER, os.SCHED_BATCH}
         # the plan builders (2 by default, started at once) are batch work: every CPU
         builders: list[int] = []
