@@ -119,9 +119,24 @@ def rows(d: dict[str, Any]) -> list[tuple[str, str, str]]:
             ("saturated: puncture pace (simulated s per wall s)", _pace(sat), ">= 0.98"),
             ("saturated: 1 kHz control steps in late ticks", _late(sat), ""),
             ("load / saturated: supervised runs, and why any faulted", _runs(ld, sat), ""),
+            (
+                "load / saturated: dashboard frames a browser got (none between runs)",
+                _dashboard(ld, sat),
+                "",
+            ),
             ("controller process priority", _priority(ld), ""),
         ]
     return out
+
+
+def _dashboard(*parts: dict[str, Any]) -> str:
+    """Frames per second the load runs' browser got from the dashboard (``bench.load``)."""
+    out = []
+    for d in parts:
+        got = d.get("dashboard") or {}
+        rate = got.get("frames_per_s")
+        out.append("n/a" if rate is None else f"{rate:.1f} /s")
+    return " / ".join(out)
 
 
 def _runs(*parts: dict[str, Any]) -> str:
