@@ -6,7 +6,11 @@ Every ``client`` test also checks afterwards that no request reached the catch-a
 
 from __future__ import annotations
 
+import asyncio
+import sys
 from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
@@ -43,6 +47,51 @@ def client(app) -> Iterator[TestClient]:
     with TestClient(app) as c:
         yield c
     assert app.state.internal_errors == 0, "a request reached the catch-all 500 handler"
+
+
+@dataclass
+class AbortCalls:
+    """What ``session.signal_abort`` and ``session.abort`` were called with (``abort_calls``).
+
+    Attributes:
+        signals: Per ``signal_abort`` call: the actor, the qualified names of its callers
+            (innermost first), the asyncio task it ran in (None: outside any task) and the
+            signal it returned.
+        aborts: The ``signal`` each ``abort`` call was handed.
+    """
+
+    signals: list[tuple[str, list[str], Any, Any]] = field(default_factory=list)
+    aborts: list[Any] = field(default_factory=list)
+
+
+@pytest.fixture
+def abort_calls(client: TestClient, monkeypatch: pytest.MonkeyPatch) -> AbortCalls:
+    """Records the client's session's abort calls; they still do what they do."""
+    session = client.app.state.session
+    calls = AbortCalls()
+    real_signal, real_abort = session.signal_abort, session.abort
+
+    def signal_abort(actor: str) -> Any:
+        callers = []
+        frame = sys._getframe(1)
+        while frame is not None:
+            callers.append(frame.f_code.co_qualname)
+            frame = frame.f_back
+        try:
+            task = asyncio.current_task()
+        except RuntimeError:  # no running loop in this thread
+            task = None
+        signal = real_signal(actor)
+        calls.signals.append((actor, callers, task, signal))
+        return signal
+
+    def abort(actor: str, *, signal: Any = None) -> Any:
+        calls.aborts.append(signal)
+        return real_abort(actor, signal=signal)
+
+    monkeypatch.setattr(session, "signal_abort", signal_abort)
+    monkeypatch.setattr(session, "abort", abort)
+    return calls
 
 
 @pytest.fixture

@@ -3,13 +3,10 @@ bodiless abort while parsing it, outside any task, and the route answers with th
 
 from __future__ import annotations
 
-import asyncio
 import http.client
 import socket
-import sys
 import threading
 from collections.abc import Iterator
-from typing import Any
 
 import pytest
 import uvicorn
@@ -60,30 +57,9 @@ def _post(address: tuple[str, int], headers: dict[str, str], body: bytes | None 
 
 
 def test_a_bodiless_abort_is_signalled_as_its_headers_are_parsed(
-    client: TestClient, served, auth, alice, monkeypatch
+    client: TestClient, served, auth, alice, abort_calls
 ) -> None:
-    session = client.app.state.session
-    signals: list[tuple[str, list[str], Any, Any]] = []
-    aborts: list[Any] = []
-    real_signal, real_abort = session.signal_abort, session.abort
-
-    def signal_abort(actor: str):
-        callers = []
-        frame = sys._getframe(1)
-        while frame is not None:
-            callers.append(frame.f_code.co_qualname)
-            frame = frame.f_back
-        signal = real_signal(actor)
-        signals.append((actor, callers, asyncio.current_task(), signal))
-        return signal
-
-    def abort(actor: str, *, signal=None):
-        aborts.append(signal)
-        return real_abort(actor, signal=signal)
-
-    monkeypatch.setattr(session, "signal_abort", signal_abort)
-    monkeypatch.setattr(session, "abort", abort)
-
+    signals, aborts = abort_calls.signals, abort_calls.aborts
     status, _ = _post(served, alice)  # http.client sends "Content-Length: 0"
     assert status == 200
     assert len(signals) == 1

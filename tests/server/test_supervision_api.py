@@ -166,36 +166,16 @@ def test_abort_when_idle_is_harmless(client: TestClient, auth) -> None:
 
 
 def test_the_abort_is_signalled_before_routing_and_only_when_allowed(
-    client: TestClient, auth, monkeypatch
+    client: TestClient, auth, abort_calls
 ) -> None:
     """``AbortFastPath`` signals an authenticated abort from in front of the router, once; the
     route hands that very signal to ``session.abort``. A refused request never signals."""
-    import sys
-
-    session = client.app.state.session
-    signals, aborts = [], []
-    real_signal, real_abort = session.signal_abort, session.abort
-
-    def signal_abort(actor: str):
-        callers = []
-        frame = sys._getframe(1)
-        while frame is not None:
-            callers.append(frame.f_code.co_qualname)
-            frame = frame.f_back
-        signals.append((actor, callers, real_signal(actor)))
-        return signals[-1][2]
-
-    def abort(actor: str, *, signal=None):
-        aborts.append(signal)
-        return real_abort(actor, signal=signal)
-
-    monkeypatch.setattr(session, "signal_abort", signal_abort)
-    monkeypatch.setattr(session, "abort", abort)
+    signals, aborts = abort_calls.signals, abort_calls.aborts
 
     response = client.post(f"{SUP}/abort", headers=auth)
     assert response.status_code == 200 and response.json()["action"] == "none"
     assert len(signals) == 1
-    actor, callers, signal = signals[0]
+    actor, callers, _, signal = signals[0]
     assert actor == "operator"
     assert "AbortFastPath.__call__" in callers
     assert not any("abort_supervision" in name for name in callers)  # not from the route
