@@ -269,7 +269,7 @@ class StudyRunner:
 
     def _loop(self) -> None:
         widen(self._cpus)  # inherited by every study process started from here
-        as_batch()  # so is the batch policy: a study never delays the abort's way
+        as_batch()  # so is the batch policy: a study yields the CPU to the server's threads
         while not self._closing.is_set():
             with self._lock:
                 current = self._current

@@ -420,7 +420,7 @@ class SimulationRunner:
 
     def _dispatch(self) -> None:
         widen(self._cpus)  # inherited by every worker process started from here
-        as_batch()  # so is the batch policy: a simulation never delays the abort's way
+        as_batch()  # so is the batch policy: a simulation yields the CPU to the server's threads
         while True:
             sim_id = self._next()
             if sim_id is None:

@@ -247,7 +247,7 @@ class Dashboard:
     def _loop(self) -> None:
         from server.cpus import as_batch
 
-        refused = as_batch()  # a render never delays the abort's way through the server
+        refused = as_batch()  # a render yields the CPU to a server thread that wakes
         if refused is not None:
             _log.info("viewer: the render thread keeps the ordinary policy (%s)", refused)
         next_s = time.monotonic()

@@ -114,7 +114,8 @@ class ViewerRuntime:
             # console so nobody is invited to bypass the proxy. Logged at debug level instead.
             banner = io.StringIO()
             # Viser's threads (its event loop sends every frame to the browsers) are batch
-            # work, as the dashboard's render thread: they never delay the abort's way
+            # work, as the dashboard's render thread: they yield the CPU to a server thread
+            # that wakes on the abort's way
             with contextlib.redirect_stdout(banner), batch_threads():
                 server = viser.ViserServer(
                     host=self._host, port=self._requested_port, label=self._label, verbose=False
