@@ -56,6 +56,10 @@ def _post(address: tuple[str, int], headers: dict[str, str], body: bytes | None 
         conn.close()
 
 
+def _header_lines(headers: dict[str, str]) -> str:
+    return "".join(f"{name}: {value}\r\n" for name, value in headers.items())
+
+
 def test_a_bodiless_abort_is_signalled_as_its_headers_are_parsed(
     client: TestClient, served, auth, alice, abort_calls
 ) -> None:
@@ -82,6 +86,14 @@ def test_a_bodiless_abort_is_signalled_as_its_headers_are_parsed(
     # A refused request never signals, on either way.
     for headers in ({}, {"Authorization": "Bearer wrong-token-123456"}):
         assert _post(served, headers)[0] == 401
-    too_big = b"x" * (client.app.state.settings.max_body_bytes + 1)
-    assert _post(served, {**auth, "Content-Type": "text/plain"}, too_big)[0] == 413
+    # Too big a body is refused from its Content-Length, before it is read: announce it and
+    # send none (sending it all would race the server closing the connection on its 413).
+    too_big = client.app.state.settings.max_body_bytes + 1
+    with socket.create_connection(served, timeout=30) as sock:
+        sock.sendall(
+            f"POST {ABORT} HTTP/1.1\r\nHost: test\r\n{_header_lines(auth)}"
+            f"Content-Type: text/plain\r\nContent-Length: {too_big}\r\n\r\n".encode()
+        )
+        answer = sock.makefile("rb").readline()
+    assert answer.split()[1] == b"413", answer
     assert len(signals) == 2 and len(aborts) == 2
