@@ -43,6 +43,7 @@ from typing import Any
 
 from bench._serve import SHORT_PLAN, ServeProcess, kept_off, raise_client_priority
 from bench.abort_latency import stage_summary, stages_from
+from bench.viewer_cpu import browser_rates, start_browser
 
 _TOKEN = "bench-load-operator-token-0123456"
 REST_CLIENTS = 20
@@ -522,7 +523,9 @@ def run(
                 r.raise_for_status()
                 plan_id = r.json()["id"]
                 ctl0 = client.get("/api/v1/supervision").json().get("controller") or {}
-            browser = _open_browser(server.url) if viewer else None
+            # the issue's load run has the dashboard open: a connected browser makes it send
+            host = server.url.removeprefix("http://")
+            browser = start_browser(host, _TOKEN, 3600.0) if viewer else None
             hog_procs = [  # at the ordinary priority, not this client's
                 subprocess.Popen(
                     [sys.executable, "-c", "import os; os.nice(-os.nice(0))\nwhile True: pass"]
@@ -620,46 +623,18 @@ def run(
     }
 
 
-def _open_browser(url: str) -> subprocess.Popen[str]:
-    """The dashboard's "browser" (``bench.viewer_cpu``'s websocket client, through the
-    ``/viewer`` proxy with the token cookie) for the load phase: the issue's load run has the
-    dashboard open at 30 Hz, and a connected browser is what makes it send."""
-    import base64
-
-    host = url.removeprefix("http://")
-    cookie = base64.urlsafe_b64encode(_TOKEN.encode()).decode()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "bench.viewer_cpu", "--client", f"ws://{host}/viewer", url]
-        + [cookie, "3600"],
-        stdout=subprocess.PIPE,
-        text=True,
-        cwd=str(Path(__file__).resolve().parents[1]),
-    )
-    if proc.stdout is None or proc.stdout.readline().strip() != "connected":
-        proc.kill()
-        proc.wait()
-        raise RuntimeError("the load bench's dashboard browser could not connect")
-    return proc
-
-
 def _close_browser(proc: subprocess.Popen[str] | None) -> dict[str, Any] | None:
-    """Stop the browser; what it got: frames per second and kB per second."""
+    """Stop the dashboard's browser (``bench.viewer_cpu.start_browser``); what it got."""
     if proc is None:
         return None
     proc.terminate()
     try:
         out, _ = proc.communicate(timeout=30.0)
-        got = json.loads(out.strip().splitlines()[-1])
+        return browser_rates(json.loads(out.strip().splitlines()[-1]))
     except (subprocess.TimeoutExpired, ValueError, IndexError):
         proc.kill()
         proc.wait()
         return {"error": "the dashboard browser gave no figures"}
-    span = max(float(got["span_s"]), 1e-9)
-    return {
-        "frames_per_s": round(got["frames"] / span, 1),
-        "kbytes_per_s": round(got["bytes"] / span / 1024.0, 1),
-        "span_s": round(span, 1),
-    }
 
 
 def _controller_figures(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:

@@ -200,6 +200,41 @@ def _client_main(url: str, origin: str, cookie: str, duration_s: float) -> int:
     return 0
 
 
+def start_browser(host: str, token: str, duration_s: float) -> subprocess.Popen[str]:
+    """The "browser" (:func:`_client_main`) in a process of its own, connected to the viewer
+    at ``host`` (``127.0.0.1:port``, through the ``/viewer`` proxy, with ``token``'s cookie):
+    it reads for ``duration_s`` or until SIGTERM, then prints its figures on stdout.
+
+    Raises:
+        RuntimeError: It could not connect (the process is gone then).
+    """
+    cookie = base64.urlsafe_b64encode(token.encode()).decode()
+    repo = str(Path(__file__).resolve().parents[1])
+    client = subprocess.Popen(
+        [sys.executable, "-m", "bench.viewer_cpu", "--client", f"ws://{host}/viewer"]
+        + [f"http://{host}", cookie, str(duration_s)],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=dict(os.environ, PYTHONPATH=repo),
+        cwd=repo,
+    )
+    if client.stdout is None or client.stdout.readline().strip() != "connected":
+        client.kill()
+        client.wait()
+        raise RuntimeError("the benchmark browser could not connect")
+    return client
+
+
+def browser_rates(got: dict[str, Any]) -> dict[str, float]:
+    """Frames and kB per second from the figures :func:`_client_main` printed."""
+    span = max(float(got["span_s"]), 1e-9)
+    return {
+        "frames_per_s": round(got["frames"] / span, 1),
+        "kbytes_per_s": round(got["bytes"] / span / 1024.0, 1),
+        "span_s": round(span, 1),
+    }
+
+
 def run(
     duration_s: float = 6.0, rate_hz: float = 30.0, warmup_s: float = 1.5, publish_hz: float = 100.0
 ) -> dict[str, Any]:
@@ -243,26 +278,7 @@ def run(
             while not server.started and time.monotonic() < deadline:
                 time.sleep(0.01)
             dashboard = Dashboard(runtime, playback, robot, plans, rate_hz=rate_hz, start=False)
-            cookie = base64.urlsafe_b64encode(_TOKEN.encode()).decode()
-            env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
-            client = subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "bench.viewer_cpu",
-                    "--client",
-                    f"ws://{host}/viewer",
-                    f"http://{host}",
-                    cookie,
-                    str(warmup_s + duration_s + 0.5),
-                ],
-                stdout=subprocess.PIPE,
-                text=True,
-                env=env,
-                cwd=str(Path(__file__).resolve().parents[1]),
-            )
-            if client.stdout is None or client.stdout.readline().strip() != "connected":
-                raise RuntimeError("the benchmark browser could not connect")
+            client = start_browser(host, _TOKEN, warmup_s + duration_s + 0.5)
             playback.start()
             dashboard.start()
             time.sleep(warmup_s)
@@ -295,12 +311,12 @@ def run(
             runtime.stop()
             store.close()
     cpu_percent = 100.0 * max(cpu - play, 0.0) / wall
-    span = max(float(browser["span_s"]), 1e-9)
+    got = browser_rates(browser)
     return {
         "cpu_percent_one_core": round(cpu_percent, 1),
         "frames_per_s": round(frames / wall, 1),
-        "client_frames_per_s": round(browser["frames"] / span, 1),
-        "client_kbytes_per_s": round(browser["bytes"] / span / 1024.0, 1),
+        "client_frames_per_s": got["frames_per_s"],
+        "client_kbytes_per_s": got["kbytes_per_s"],
         "render_ms_mean": round(1e3 * render_s / max(ticks, 1), 2),
         "rate_hz": float(rate_hz),
         "duration_s": round(wall, 2),
