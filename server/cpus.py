@@ -172,6 +172,14 @@ def batch_threads() -> Iterator[str | None]:
                 os.sched_setscheduler(0, policy, param)
 
 
+def batch_work(cpus: frozenset[int] | set[int] | None) -> None:
+    """The calling thread does batch work from now on, and so does what it starts: on
+    ``cpus`` (:func:`widen`; None: where it is) and as ``SCHED_BATCH`` (:func:`as_batch`).
+    Where the OS refuses either, the thread goes on as it was (:func:`widen` logs it)."""
+    widen(cpus)
+    as_batch()
+
+
 def widen(cpus: frozenset[int] | set[int] | None) -> str | None:
     """Let the calling thread (and what it starts from now on) run on ``cpus``; None: leave
     it as it is. Returns the error text when the OS refused, else None."""

@@ -232,11 +232,10 @@ def _build_worker_init(parent_pid: int, cpus: frozenset[int] | None = None) -> N
     it inherited), Ctrl-C left to the parent, and an exit as soon as the parent is gone (a
     killed server leaves no builder behind)."""
     from ppsr_core._process import start_parent_watch
-    from server.cpus import as_batch, widen
+    from server.cpus import batch_work
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    widen(cpus)
-    as_batch()  # where refused, the lowered priority below still applies
+    batch_work(cpus)  # where SCHED_BATCH is refused, the lowered priority below still applies
     try:
         os.nice(BUILD_NICE - os.nice(0))
     except OSError:  # pragma: no cover - a raised priority could not be lowered

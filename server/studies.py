@@ -34,7 +34,7 @@ from typing import Any
 from ppsr_core.study import results as study_results
 from ppsr_core.study.runner import TERMINAL_STATES, check_run_options, read_status, write_status
 from ppsr_core.study.spec import StudySpec, parse_spec
-from server.cpus import as_batch, widen
+from server.cpus import batch_work
 from server.store import NotFoundError, StateConflictError, Store
 
 logger = logging.getLogger("ppsr.server")
@@ -268,8 +268,7 @@ class StudyRunner:
             log.close()
 
     def _loop(self) -> None:
-        widen(self._cpus)  # inherited by every study process started from here
-        as_batch()  # so is the batch policy: a study yields the CPU to the server's threads
+        batch_work(self._cpus)  # inherited by every study process started from here
         while not self._closing.is_set():
             with self._lock:
                 current = self._current

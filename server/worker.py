@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from ppsr_core._process import start_parent_watch
-from server.cpus import as_batch, widen
+from server.cpus import batch_work
 from server.store import (
     TERMINAL_STATUSES,
     NotFoundError,
@@ -419,8 +419,7 @@ class SimulationRunner:
             return sim_id
 
     def _dispatch(self) -> None:
-        widen(self._cpus)  # inherited by every worker process started from here
-        as_batch()  # so is the batch policy: a simulation yields the CPU to the server's threads
+        batch_work(self._cpus)  # inherited by every worker process started from here
         while True:
             sim_id = self._next()
             if sim_id is None:
