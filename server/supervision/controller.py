@@ -400,6 +400,9 @@ class _Controller:
             "reason": reason,
             "message": message,
             "changes": changes,
+            # the counters as of this change: a run's final workphase and the deadline misses
+            # that ended it reach the server together ("ended" follows, but not before it)
+            "stats": self.stats.to_dict(),
         }
         timeline = self.abort_timeline
         if cause == "abort" and timeline and "produced" not in timeline:

@@ -887,6 +887,7 @@ class SupervisionSession:
                 self._publish(**_frozen(changes))
         elif kind == "change":
             _, run_id, ev = message
+            self._info.stats = ev["stats"]
             run = self._current(run_id)
             if run is None:
                 return
