@@ -19,6 +19,7 @@ bounded in time) before the store.
 
 from __future__ import annotations
 
+import asyncio
 import gc
 import logging
 import socket
@@ -270,6 +271,7 @@ def _open_supervision(app: FastAPI, store: Store) -> None:
         puncture_config=PunctureConfig(hold_s=settings.hold_s),
         realtime=settings.realtime,
         controller_cpu=None if app.state.cpus is None else app.state.cpus.controller,
+        loop=asyncio.get_running_loop(),  # the lifespan runs on the API's event loop
     )
     runtime = app.state.viewer
     if runtime is None:

@@ -40,15 +40,19 @@ The store is never touched here: every event goes to the server, the only writer
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import gc
 import json
 import logging
 import math
 import os
+import queue
+import select
+import threading
 import time
 import traceback
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -73,6 +77,11 @@ from server.supervision.state import LEARNED_PATH_MAX_POINTS, Workphase, _vec
 from server.supervision.state import finite_errors as _finite_errors
 
 logger = logging.getLogger("ppsr.controller")
+
+# On ControllerLink's hand-off queue, after the last message the loop handed over: the loop
+# gave the event pipe back to the drain thread (_RELEASED), or read its end (_EOF).
+_RELEASED: tuple[Any, ...] = ("released",)
+_EOF: tuple[Any, ...] = ("eof",)
 
 #: Real-time priority of the paced puncture (``SCHED_FIFO``; modest: 1..99).
 RT_PRIORITY = 10
@@ -897,16 +906,27 @@ class ControllerLink:
     """The server's side of one controller process: spawn, heartbeat, event drain, watchdog.
 
     Two threads of the server: the heartbeat (writes shared memory every
-    ``channel.HEARTBEAT_PERIOD_S``) and the drain (reads the event pipe with a timeout and
-    hands every message to ``on_event``; calls ``on_lost(why)`` once when the controller died,
-    or, while ``busy()`` is true, sent nothing for ``hang_timeout_s``; a hung process is then
-    killed so that it can never resume a run the server has already ended).
+    ``channel.HEARTBEAT_PERIOD_S``) and the drain. Without ``loop`` the drain reads the event
+    pipe with a timeout and hands every message to ``on_event``. With ``loop`` (the API's event
+    loop) the loop reads the pipe itself (``add_reader``) and calls ``on_event`` there: the
+    frame an abort produced reaches the stream task with no thread hand-over on the way (under
+    the load bench the drain thread's wake-up took up to 7 ms of the abort's way and its
+    hand-over to the loop up to 10 ms, waiting for the GIL and a CPU). Messages whose kind is
+    in ``off_loop`` (a handler that may block) go from the loop to the drain thread, in order.
+    In both modes the drain thread calls ``on_lost(why)`` once when the controller died, or
+    when it sent nothing for longer than ``busy()`` (None: no run, no limit); a hung process
+    is then killed so that it can never resume a run the server has already ended. A silence
+    with unread frames in the pipe is the server's, not the controller's, and never counts as
+    a hang. :meth:`close` takes the pipe back from the loop first, so the last events are read
+    even while the loop thread waits in ``close``.
 
     Args:
         config: The controller's :class:`ControllerConfig`.
-        on_event: Called on the drain thread with every message (a tuple).
+        on_event: Called with every message (a tuple): on the drain thread, or on ``loop``.
         on_lost: Called on the drain thread when the controller is lost.
         busy: The silence that counts as a hang now [s], or None (no run in flight).
+        loop: The event loop that reads the pipe, or None (the drain thread does).
+        off_loop: Message kinds handled on the drain thread even when ``loop`` reads.
     """
 
     def __init__(
@@ -915,9 +935,11 @@ class ControllerLink:
         on_event: Callable[[tuple[Any, ...]], None],
         on_lost: Callable[[str], None],
         busy: Callable[[], float | None],
+        *,
+        loop: asyncio.AbstractEventLoop | None = None,
+        off_loop: Collection[str] = (),
     ) -> None:
         import multiprocessing as mp
-        import threading
 
         ctx = mp.get_context("forkserver")
         ctx.set_forkserver_preload(list(PRELOAD))
@@ -934,6 +956,13 @@ class ControllerLink:
         self._send_lock = threading.Lock()
         self._halt = threading.Event()
         self._closing = False
+        self._loop = loop
+        self._off_loop = frozenset(off_loop)
+        #: Loop -> drain thread: the ``off_loop`` messages, then _RELEASED or _EOF.
+        self._handoff: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
+        #: True from the drain thread's hand-over until the loop gives the pipe back (changed
+        #: on the loop thread only, once set).
+        self._loop_reads = False
         #: Set it to stop the heartbeat (fault-injection tests: a server that stalls).
         self.heartbeat_paused = threading.Event()
         self.lost: str | None = None
@@ -964,6 +993,11 @@ class ControllerLink:
     def alive(self) -> bool:
         return self.lost is None and self.process.is_alive()
 
+    @property
+    def read_on_loop(self) -> bool:
+        """True while the event loop reads the event pipe."""
+        return self._loop_reads
+
     def send(self, *message: Any) -> bool:
         """Write a command and bump the counter the controller reads every step."""
         with self._send_lock:
@@ -992,34 +1026,130 @@ class ControllerLink:
                 self._worst_beat_gap_s = max(self._worst_beat_gap_s, now - self._last_beat)
                 self._last_beat = now
 
+    def _handle(self, message: tuple[Any, ...]) -> None:
+        self.last_event = time.monotonic()
+        if message[0] == "hello":
+            self.hello = dict(message[1])
+            self.start_latency_s = time.perf_counter() - self.t_spawn
+            self.ready.set()
+        try:
+            self._on_event(message)
+        except Exception:
+            logger.exception("controller event %r could not be handled", message[0])
+
+    # --- the event pipe on the loop -----------------------------------------------------------
+
+    def _hand_to_loop(self) -> bool:
+        """On the drain thread, which stops reading: the loop reads from its next iteration."""
+        loop = self._loop
+        if loop is None or self._closing:
+            return False
+        self._loop_reads = True
+        try:
+            loop.call_soon_threadsafe(self._add_reader)
+        except RuntimeError:  # the loop is closed: the drain thread keeps the pipe
+            self._loop_reads = False
+            return False
+        return True
+
+    def _add_reader(self) -> None:
+        if self._loop_reads and self._loop is not None:  # not given back meanwhile
+            self._loop.add_reader(self._reader.fileno(), self._on_readable)
+
+    def _on_readable(self) -> None:
+        """On the loop: every whole message in the pipe now, handled in order."""
+        reader = self._reader
+        if self.lost is not None:  # the drain thread gave this controller up
+            self._give_back(_RELEASED)
+            return
+        for message in reader.read(0.0):
+            if message[0] in self._off_loop:
+                self._handoff.put(message)
+            else:
+                self._handle(message)
+        self.last_event = time.monotonic()
+        if reader.eof:
+            self._give_back(_EOF)
+
+    def _give_back(self, why: tuple[Any, ...]) -> None:
+        """On the loop: stop reading; the drain thread reads again after ``why``."""
+        if not self._loop_reads:
+            return
+        assert self._loop is not None
+        self._loop.remove_reader(self._reader.fileno())
+        self._loop_reads = False
+        self._handoff.put(why)
+
+    def _take_back(self, timeout: float = 1.0) -> None:
+        """The pipe back to the drain thread (from any thread; a no-op when it has it)."""
+        loop = self._loop
+        if loop is None or not self._loop_reads:
+            return
+        with contextlib.suppress(RuntimeError):
+            if asyncio.get_running_loop() is loop:
+                self._give_back(_RELEASED)
+                return
+        done = threading.Event()
+
+        def give_back() -> None:
+            self._give_back(_RELEASED)
+            done.set()
+
+        try:
+            loop.call_soon_threadsafe(give_back)
+        except RuntimeError:  # closed: its reader went with it
+            self._loop_reads = False
+            self._handoff.put(_RELEASED)
+            return
+        if not done.wait(timeout):  # a loop that stopped without closing
+            logger.warning("the event loop did not give the event pipe back within %.1f s", timeout)
+            self._loop_reads = False
+            self._handoff.put(_RELEASED)
+
+    def _unread(self) -> bool:
+        """True when the pipe holds bytes nobody has read yet."""
+        with contextlib.suppress(OSError, ValueError):
+            return bool(select.select([self._reader.fileno()], [], [], 0.0)[0])
+        return False
+
+    # --- the drain thread ---------------------------------------------------------------------
+
     def _drain_loop(self) -> None:
         reader = self._reader
+        on_loop = self._hand_to_loop()
         while True:
             got = False
-            for message in reader.read(HEARTBEAT_PERIOD_S):
-                got = True
-                self.last_event = time.monotonic()
-                if message[0] == "hello":
-                    self.hello = dict(message[1])
-                    self.start_latency_s = time.perf_counter() - self.t_spawn
-                    self.ready.set()
-                try:
-                    self._on_event(message)
-                except Exception:
-                    logger.exception("controller event %r could not be handled", message[0])
+            if on_loop:  # the loop reads: wait for what it hands over (watchdog meanwhile)
+                with contextlib.suppress(queue.Empty):
+                    message = self._handoff.get(timeout=HEARTBEAT_PERIOD_S)
+                    if message is _RELEASED or message is _EOF:
+                        on_loop = False
+                    else:
+                        got = True
+                        self._handle(message)
+            else:
+                for message in reader.read(HEARTBEAT_PERIOD_S):
+                    got = True
+                    self._handle(message)
             if got:  # the time spent handling them here is not the controller's silence
                 self.last_event = time.monotonic()
-            if reader.eof:
+            if reader.eof and not on_loop:
                 self.process.join(1.0)
                 code = self.process.exitcode
                 if not self._closing:
                     self._lose(f"controller process died (exit code {code})")
                 return
-            if self._halt.is_set() and not got:
+            if self._halt.is_set() and not got and not on_loop:
                 return
             silence = time.monotonic() - self.last_event
             limit = self._busy()
-            if self.ready.is_set() and limit is not None and silence > limit:
+            if (
+                self.ready.is_set()
+                and limit is not None
+                and silence > limit
+                and not self._unread()
+                and time.monotonic() - self.last_event > limit
+            ):
                 self._lose(
                     f"controller stopped responding (no frame for {1e3 * silence:.0f} ms > "
                     f"{1e3 * limit:.0f} ms); killed"
@@ -1047,6 +1177,7 @@ class ControllerLink:
         """Ask the controller to stop (it ends a run in flight first), then join it."""
         self.send("close")
         self._closing = True
+        self._take_back()  # the last events are read while this thread waits below
         self.process.join(timeout)
         if self.process.is_alive():
             logger.error("the controller did not stop within %.1f s; killed", timeout)

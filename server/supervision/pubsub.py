@@ -23,7 +23,8 @@ class Subscription:
     The producer appends under a short lock and never waits: when ``maxsize`` snapshots are
     pending, the oldest is dropped (counted in :attr:`dropped`). Thread consumers call
     :meth:`get`; asyncio consumers ``await`` :meth:`aget` (woken through the loop's
-    ``call_soon_threadsafe``, never by polling).
+    ``call_soon_threadsafe``, or directly when the publish runs on that loop; never by
+    polling).
 
     Use as a context manager, or call :meth:`close` when done.
     """
@@ -89,7 +90,8 @@ class Subscription:
         The task awaits a bare future that the producer resolves through the loop's
         ``call_soon_threadsafe``: woken two loop iterations after the publish (an
         ``asyncio.Event`` under ``asyncio.wait_for`` took four, each one behind every other
-        ready callback; under the load bench that was most of an abort's way to the stream)."""
+        ready callback; under the load bench that was most of an abort's way to the stream).
+        A publish on the task's own loop resolves the future at once: one iteration."""
         loop = asyncio.get_running_loop()
         try:
             async with asyncio.timeout(timeout):
@@ -132,6 +134,13 @@ class Subscription:
 
 def _wake(waiter: tuple[asyncio.AbstractEventLoop, asyncio.Future[None]]) -> None:
     loop, future = waiter
+    try:
+        here = asyncio.get_running_loop()
+    except RuntimeError:
+        here = None
+    if here is loop:  # published on the consumer's own loop: its task runs next iteration
+        _resolve(future)
+        return
     with contextlib.suppress(RuntimeError):  # the loop was closed meanwhile
         loop.call_soon_threadsafe(_resolve, future)
 

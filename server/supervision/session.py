@@ -8,6 +8,7 @@ Part of :mod:`server.supervision` (its package docstring has the state machine a
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import json
 import logging
@@ -149,6 +150,10 @@ class SupervisionSession:
         record_dir: Where the controller leaves its dead-man records (None: ``controller/``
             beside the store's database file; no records for an in-memory store).
         start_timeout_s: How long a start waits for a controller that is still starting [s].
+        loop: The API's event loop, which then reads the controller's events itself (a frame
+            reaches the streams without a thread hand-over; ``ControllerLink``), or None (a
+            drain thread reads them). The "ended" handler, which waits for the audit writer,
+            runs on the drain thread either way.
 
     Thread-safety: every public method may be called from any thread.
     """
@@ -174,6 +179,7 @@ class SupervisionSession:
         controller_cpu: int | None = None,
         record_dir: str | Path | None = None,
         start_timeout_s: float = 60.0,
+        loop: asyncio.AbstractEventLoop | None = None,
     ) -> None:
         if not (isinstance(publish_hz, int | float) and 60.0 <= publish_hz <= 1000.0):
             raise InvalidInputError(f"publish_hz must lie in [60, 1000], got {publish_hz!r}")
@@ -230,6 +236,7 @@ class SupervisionSession:
             ) from None
         self._controller_timeout_s = float(controller_timeout_s)
         self._start_timeout_s = float(start_timeout_s)
+        self._loop = loop
         self._info = ControllerInfo()
         self._link: ControllerLink | None = None
 
@@ -812,6 +819,8 @@ class SupervisionSession:
             on_event=self._on_event,
             on_lost=self._on_lost,
             busy=self._busy,
+            loop=self._loop,
+            off_loop=("ended",),
         )
         self._link = link
         self._info.pid, self._info.ready = link.pid, False
@@ -862,7 +871,8 @@ class SupervisionSession:
         self._info.last_abort = _relative_ms(timeline)
 
     def _on_event(self, message: tuple[Any, ...]) -> None:
-        """A controller event (on the link's drain thread)."""
+        """A controller event (on the event loop when the session has one, else on the link's
+        drain thread; "ended" always on the drain thread)."""
         t_read = time.monotonic()
         kind = message[0]
         if kind == "hello":

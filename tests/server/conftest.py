@@ -132,3 +132,20 @@ def store(tmp_path):
 
     with Store.open(tmp_path / "data") as s:
         yield s
+
+
+@pytest.fixture
+def running_loop() -> Iterator[asyncio.AbstractEventLoop]:
+    """An asyncio event loop running in a thread of its own (an API's loop, for a session
+    that reads its controller's events there); stopped and closed afterwards."""
+    import threading
+
+    loop = asyncio.new_event_loop()
+    thread = threading.Thread(target=loop.run_forever, name="test-loop", daemon=True)
+    thread.start()
+    try:
+        yield loop
+    finally:
+        loop.call_soon_threadsafe(loop.stop)
+        thread.join(5.0)
+        loop.close()

@@ -116,7 +116,8 @@ def test_the_controller_keeps_its_pace_while_the_server_burns_the_gil(store, sho
             halt.set()
             for t in burners:
                 t.join()
-        assert session.state.run_id == run_id and session.state.workphase not in FINAL
+        state = session.state
+        assert state.run_id == run_id and state.workphase not in FINAL, state.reason
         assert quiet > 0.95 and busy > 0.95 * quiet, (quiet, busy)
     finally:
         session.close()
@@ -196,10 +197,15 @@ def test_a_record_the_controller_left_is_audited_at_the_next_start(tmp_path: Pat
         assert record_interrupted_run(store, record_dir=record_dir) is None  # once
 
 
+@pytest.mark.parametrize("reader", ["drain thread", "event loop"])
 @pytest.mark.parametrize("how", ["kill", "stop"])
-def test_a_lost_controller_faults_the_run_and_a_new_run_works(store, short_plan, how) -> None:
-    session = _session(store, short_plan, controller_timeout_s=0.3)
+def test_a_lost_controller_faults_the_run_and_a_new_run_works(
+    store, short_plan, how, reader, request
+) -> None:
+    loop = request.getfixturevalue("running_loop") if reader == "event loop" else None
+    session = _session(store, short_plan, controller_timeout_s=0.3, loop=loop)
     try:
+        assert _wait_for(lambda: session._link.read_on_loop == (loop is not None))
         run_id = _start(session, speed=1.0)
         _wait(session, _inserting(run_id))
         pid = session.controller_info()["pid"]
@@ -215,6 +221,91 @@ def test_a_lost_controller_faults_the_run_and_a_new_run_works(store, short_plan,
         assert _wait(session, _final(run2)).workphase in ("done", "deferred")
         info = session.controller_info()
         assert info["pid"] != pid and info["restarts"] == 1 and info["alive"]
+        assert session._link.read_on_loop == (loop is not None)  # the new one too
+    finally:
+        session.close()
+
+
+def _wait_for(predicate, timeout: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+def _on_loop(loop, fn):
+    """``fn()`` run on ``loop``'s thread (as the lifespan runs its code); its result."""
+    import asyncio
+
+    async def call():
+        return fn()
+
+    return asyncio.run_coroutine_threadsafe(call(), loop).result(30.0)
+
+
+def test_on_the_event_loop_events_are_handled_there_and_ended_on_the_drain_thread(
+    store, short_plan, running_loop
+) -> None:
+    loop_thread = _on_loop(running_loop, threading.get_ident)
+    session = _session(store, short_plan, loop=running_loop)
+    seen: list[tuple[str, int]] = []
+    try:
+        link = session._link
+        assert _wait_for(lambda: link.read_on_loop)
+        handle = link._on_event
+        link._on_event = lambda m: (seen.append((m[0], threading.get_ident())), handle(m))
+        run_id = _start(session, speed=20.0)
+        assert _wait(session, _final(run_id)).workphase in ("done", "deferred")
+        assert _wait_for(lambda: any(kind == "ended" for kind, _ in seen))
+        kinds = {kind for kind, _ in seen}
+        assert {"change", "publish", "iteration", "ended"} <= kinds, kinds
+        for kind, thread in seen:
+            assert (thread == loop_thread) == (kind != "ended"), (kind, thread)
+        assert session.flush_audit()
+        assert store.list_audit(action="supervision.workphase", limit=500).items
+    finally:
+        session.close()
+
+
+def test_closed_on_its_loop_the_session_still_reads_the_runs_last_events(
+    store, short_plan, running_loop
+) -> None:
+    # The lifespan closes the session on the loop thread, which then waits for the controller:
+    # the pipe goes back to the drain thread, so the run's end is read, published and audited.
+    session = _session(store, short_plan, loop=running_loop)
+    run_id = _start(session, speed=1.0)
+    _wait(session, _inserting(run_id))
+    link = session._link
+    _on_loop(running_loop, session.close)
+    state = session.state
+    assert state.workphase in ("aborted", "fault") and "shutdown" in state.reason, state.reason
+    assert "did not report" not in state.reason  # the controller's own end, read in time
+    assert not link.read_on_loop
+    ends = [
+        e
+        for e in store.list_audit(action="supervision.workphase", limit=500).items
+        if e.details["run_id"] == run_id and e.details["cause"] == "shutdown"
+    ]
+    assert ends
+
+
+def test_a_stalled_event_loop_is_not_a_hung_controller(store, short_plan, running_loop) -> None:
+    # The loop (the API's, busy elsewhere) reads nothing for 0.6 s while the controller keeps
+    # writing: the unread frames say the silence is the server's, so no fault and no kill.
+    session = _session(store, short_plan, loop=running_loop, controller_timeout_s=0.3)
+    try:
+        assert _wait_for(lambda: session._link.read_on_loop)
+        run_id = _start(session, speed=1.0)
+        _wait(session, _inserting(run_id))
+        pid = session.controller_info()["pid"]
+        running_loop.call_soon_threadsafe(time.sleep, 0.6)
+        time.sleep(0.7)
+        final = _wait(session, _final(run_id))
+        assert final.workphase in ("done", "deferred"), final.reason
+        info = session.controller_info()
+        assert info["pid"] == pid and info["restarts"] == 0 and info["alive"]
     finally:
         session.close()
 

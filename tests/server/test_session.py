@@ -11,6 +11,7 @@ run takes a couple of seconds.
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import math
 import threading
@@ -378,11 +379,15 @@ def test_subscription_get_aget_and_close(session: SupervisionSession) -> None:
     assert sub.pending == 0  # a closed subscription receives nothing
 
 
-def test_aget_resumes_two_loop_iterations_after_a_publish(session: SupervisionSession) -> None:
+@pytest.mark.parametrize(("published_on", "iterations"), [("thread", 2), ("loop", 1)])
+def test_aget_resumes_within_two_loop_iterations_after_a_publish(
+    session: SupervisionSession, published_on: str, iterations: int
+) -> None:
     """The stream's wake-up: under load every loop iteration waits behind all the other ready
-    callbacks, so a publish must reach the waiting task in as few of them as asyncio allows
-    (the threadsafe callback, then the task's step), and a cancelled wait must leave nothing
-    behind that a later publish trips over."""
+    callbacks, so a publish must reach the waiting task in as few of them as asyncio allows:
+    from another thread the threadsafe callback, then the task's step; on the task's own loop
+    (where the controller's events are read) the task's step alone. A cancelled wait must
+    leave nothing behind that a later publish trips over."""
     sub = session.subscribe(maxsize=8)
 
     async def measure() -> tuple[int, int]:
@@ -407,7 +412,13 @@ def test_aget_resumes_two_loop_iterations_after_a_publish(session: SupervisionSe
         await asyncio.sleep(0.01)  # the task waits on its future now
 
         def publish() -> None:
-            session.update_gains({"arm_kp": 415.0}, "operator")
+            patch = functools.partial(session.update_gains, {"arm_kp": 415.0}, "operator")
+            if published_on == "loop":
+                patch()
+            else:
+                other = threading.Thread(target=patch)
+                other.start()
+                other.join()
             seen["published"] = ticks
 
         loop.call_soon(publish)
@@ -432,7 +443,7 @@ def test_aget_resumes_two_loop_iterations_after_a_publish(session: SupervisionSe
         return await measure()
 
     published, resumed = asyncio.run(main())
-    assert resumed - published <= 2, (published, resumed)
+    assert resumed - published == iterations, (published, resumed)
     assert errors == []
     sub.close()
 

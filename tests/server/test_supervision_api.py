@@ -310,6 +310,8 @@ def _next_non_state(ws) -> dict:
 
 
 def test_run_abort_mid_insertion_over_rest_and_stream(client: TestClient, auth, plan_id) -> None:
+    # the app's session reads its controller's events on the API's event loop
+    assert client.app.state.session._link.read_on_loop
     frames: list[dict] = []
     with client.websocket_connect(f"{SUP}/stream", headers=auth) as ws:
         # x4: the insertion lasts ~0.3 s of wall time, a few dozen frames; at x20 (60 ms) a
