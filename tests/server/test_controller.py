@@ -96,7 +96,12 @@ def _progress(session, seconds: float) -> float:
 
 
 def test_the_controller_keeps_its_pace_while_the_server_burns_the_gil(store, short_plan) -> None:
-    session = _session(store, short_plan, puncture_config=PunctureConfig(hold_s=6.0))
+    # The server here is the pytest process, at the default 5 ms GIL switch interval (ppsr
+    # serve sets 0.5 ms): two burners starved its heartbeat thread past 200 ms on a loaded
+    # machine ("server heartbeat lost (208 ms > 200 ms)"), a dead-man this test is not about.
+    session = _session(
+        store, short_plan, puncture_config=PunctureConfig(hold_s=6.0), heartbeat_timeout_s=1.0
+    )
     try:
         run_id = _start(session, speed=1.0)
         _wait(session, lambda s: s.run_id == run_id and s.workphase != "learning")
