@@ -153,7 +153,10 @@ class SupervisionSession:
         loop: The API's event loop, which then reads the controller's events itself (a frame
             reaches the streams without a thread hand-over; ``ControllerLink``), or None (a
             drain thread reads them). The "ended" handler, which waits for the audit writer,
-            runs on the drain thread either way.
+            runs on the drain thread either way. With a loop, the methods that wait for the
+            controller (:meth:`start`, :meth:`abort`, :meth:`wait_for`) must not be called
+            on its thread, which would then wait for itself (the routes run them in the
+            thread pool); :meth:`close` may.
 
     Thread-safety: every public method may be called from any thread.
     """
