@@ -960,8 +960,8 @@ class ControllerLink:
         self._off_loop = frozenset(off_loop)
         #: Loop -> drain thread: the ``off_loop`` messages, then _RELEASED or _EOF.
         self._handoff: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
-        #: True from the drain thread's hand-over until the loop gives the pipe back (changed
-        #: on the loop thread only, once set).
+        #: True from the drain thread's hand-over until the loop gives the pipe back (cleared
+        #: on the loop thread, or by :meth:`_loop_gone` once that loop cannot read any more).
         self._loop_reads = False
         #: Set it to stop the heartbeat (fault-injection tests: a server that stalls).
         self.heartbeat_paused = threading.Event()
@@ -1098,13 +1098,16 @@ class ControllerLink:
         try:
             loop.call_soon_threadsafe(give_back)
         except RuntimeError:  # closed: its reader went with it
-            self._loop_reads = False
-            self._handoff.put(_RELEASED)
+            self._loop_gone()
             return
         if not done.wait(timeout):  # a loop that stopped without closing
             logger.warning("the event loop did not give the event pipe back within %.1f s", timeout)
-            self._loop_reads = False
-            self._handoff.put(_RELEASED)
+            self._loop_gone()
+
+    def _loop_gone(self) -> None:
+        """The loop will not read again (closed, or stopped): the drain thread takes the pipe."""
+        self._loop_reads = False
+        self._handoff.put(_RELEASED)
 
     def _unread(self) -> bool:
         """True when the pipe holds bytes nobody has read yet."""

@@ -8,6 +8,7 @@ Timed targets belong to ``bench/``; the bounds here are generous.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import os
 import signal
@@ -242,7 +243,6 @@ def _wait_for(predicate, timeout: float = 5.0) -> bool:
 
 def _on_loop(loop, fn):
     """``fn()`` run on ``loop``'s thread (as the lifespan runs its code); its result."""
-    import asyncio
 
     async def call():
         return fn()
