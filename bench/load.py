@@ -534,6 +534,7 @@ def run(
             ]
             try:
                 cpu0 = (_proc_cpu_s(server.proc.pid), time.process_time(), _machine_busy())
+                steal0 = _cpu_steal_s(ctl0.get("cpu"))
                 t_drive = time.perf_counter()
                 tally, start, end, operator_cpu_s = asyncio.run(
                     _drive(
@@ -549,6 +550,7 @@ def run(
                     )
                 )
                 cpu1 = (_proc_cpu_s(server.proc.pid), time.process_time(), _machine_busy())
+                steal1 = _cpu_steal_s(ctl0.get("cpu"))
                 t_drive = time.perf_counter() - t_drive
             finally:
                 for hog in hog_procs:
@@ -618,7 +620,9 @@ def run(
         # a frame goes out only for a new snapshot)
         "dashboard": dashboard,
         "hogs": hogs,
-        "controller": _controller_figures(ctl0, ctl1),
+        "controller": _controller_figures(
+            ctl0, ctl1, None if steal0 is None or steal1 is None else steal1 - steal0
+        ),
         "wall_s": time.perf_counter() - t_start,
     }
 
@@ -637,8 +641,13 @@ def _close_browser(proc: subprocess.Popen[str] | None) -> dict[str, Any] | None:
         return {"error": "the dashboard browser gave no figures"}
 
 
-def _controller_figures(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:
-    """The controller's priority and its deadline figures over the load phase."""
+def _controller_figures(
+    before: dict[str, Any], after: dict[str, Any], steal_s: float | None = None
+) -> dict[str, Any]:
+    """The controller's priority and its deadline figures over the load phase: where the late
+    ticks' time went (``late_ticks``: the worst since the controller started and the sum over
+    the phase, ``server/supervision/ticktime.py``) and the time the hypervisor took from the
+    controller's CPU (``cpu_steal_ms``, /proc/stat; None where unknown)."""
     steps = after.get("steps", 0) - before.get("steps", 0)
     late = after.get("late_steps", 0) - before.get("late_steps", 0)
     return {
@@ -651,7 +660,39 @@ def _controller_figures(before: dict[str, Any], after: dict[str, Any]) -> dict[s
         "late_steps": late,
         "late_step_fraction": (late / steps) if steps else None,
         "worst_late_ms": after.get("worst_late_ms"),
+        "late_ticks": _late_ticks_over(before.get("late_ticks"), after.get("late_ticks")),
+        "cpu_steal_ms": None if steal_s is None else 1e3 * steal_s,
     }
+
+
+def _late_ticks_over(before: dict[str, Any] | None, after: dict[str, Any] | None) -> Any:
+    """The late ticks' breakdown over the phase: the count and sums after minus before; the
+    worst is the controller's since it started (None without a breakdown)."""
+    if not after or not after.get("total"):
+        return None
+    prior = (before or {}).get("total") or {}
+    total = {k: v - prior.get(k, 0.0) for k, v in after["total"].items() if v is not None}
+    return {
+        "count": after["count"] - (before or {}).get("count", 0),
+        "total": total,
+        "worst": after.get("worst"),
+    }
+
+
+def _cpu_steal_s(cpu: int | None) -> float | None:
+    """Seconds the hypervisor has taken from ``cpu`` so far (the steal column of its
+    /proc/stat line); None for no CPU or where unknown."""
+    if cpu is None:
+        return None
+    try:
+        lines = Path("/proc/stat").read_text().splitlines()
+    except OSError:
+        return None
+    for line in lines:
+        fields = line.split()
+        if fields and fields[0] == f"cpu{int(cpu)}" and len(fields) > 8:
+            return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    return None
 
 
 def _proc_cpu_s(pid: int) -> float:

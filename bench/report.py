@@ -100,7 +100,7 @@ def rows(d: dict[str, Any]) -> list[tuple[str, str, str]]:
                     "0 errors, streams >= 30 /s",
                 )
             )
-        from bench.run import _abort_split, _aborts, _late, _pace, _priority
+        from bench.run import _abort_split, _aborts, _late, _late_where, _pace, _priority
 
         sat = _part(srv, "saturated")
         out += [
@@ -111,6 +111,7 @@ def rows(d: dict[str, Any]) -> list[tuple[str, str, str]]:
                 "",
             ),
             ("load: 1 kHz control steps in late ticks", _late(ld), "<= 0.1 %"),
+            ("load: where the late ticks' time went (ms)", _late_where(ld), ""),
             (
                 "saturated (2 CPU hogs, 4 clients building plans): abort -> retracting p50 / max",
                 _aborts(sat, "p50", "max"),

@@ -226,6 +226,7 @@ def _server_rows(srv: dict[str, Any]) -> list[tuple[str, str, str]]:
             _late(srv.get("load", {})),
             "<= 0.1 %",
         ),
+        ("load: where the late ticks' time went", _late_where(srv.get("load", {})), ""),
         (
             "saturated: abort -> retracting p50 / max",
             _aborts(srv.get("saturated", {}), "p50", "max"),
@@ -265,6 +266,32 @@ def _late(d: dict[str, Any]) -> str:
     if c.get("late_step_fraction") is None:
         return "n/a"
     return f"{100 * c['late_step_fraction']:.3f} % ({c['deadline_misses']} of {c['ticks']} ticks)"
+
+
+def _late_where(d: dict[str, Any]) -> str:
+    """Where a load run's late ticks lost their time (``controller.late_ticks``) and what the
+    hypervisor took from the controller's CPU over the run."""
+    c = d.get("controller") or {}
+    lt = c.get("late_ticks") or {}
+    steal = c.get("cpu_steal_ms")
+    steal_text = "n/a" if steal is None else f"{steal:.0f} ms"
+    worst, total = lt.get("worst"), lt.get("total")
+    if not worst or not total:
+        return f"no late tick broken down; CPU steal {steal_text}"
+
+    def part(b: dict[str, Any]) -> str:
+        return (
+            f"{b['late_ms']:.1f} ms late: woke {b['woke_late_ms']:.1f} + compute "
+            f"{b['compute_ms']:.1f} (slept {b.get('slept_ms', 0.0):.1f}) = ran "
+            f"{b['ran_ms']:.1f} / queued {b['queued_ms']:.1f} / other {b['other_ms']:.1f}, "
+            f"{b.get('voluntary_switches', 0):.0f} voluntary switches, "
+            f"{b.get('major_faults', 0):.0f} major faults"
+        )
+
+    return (
+        f"worst {part(worst)}; all {lt.get('count')}: {part(total)}; "
+        f"CPU steal {steal_text} over the run"
+    )
 
 
 def _pace(d: dict[str, Any]) -> str:

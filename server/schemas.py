@@ -808,6 +808,37 @@ class GainsPublic(ResponseModel):
     limits: dict[str, dict[str, Any]]
 
 
+class LateTickPublic(ResponseModel):
+    """One late tick's time, or the sum over the late ticks, from the controller thread's own
+    scheduler accounting (``server/supervision/ticktime.py``) [ms]: the tick's busy window
+    (``woke_late_ms + compute_ms``, less ``slept_ms``: an abort's deliberate hand-off) is
+    ``ran_ms`` on a CPU, ``queued_ms`` runnable waiting for one, and ``other_ms`` neither
+    (blocked in the kernel, or the virtual CPU not running: the hypervisor's steal). Fault and
+    switch counts are plain numbers."""
+
+    late_ms: float
+    woke_late_ms: float
+    compute_ms: float
+    slept_ms: float = 0.0
+    ran_ms: float
+    queued_ms: float
+    other_ms: float
+    minor_faults: float | None = None
+    major_faults: float | None = None
+    voluntary_switches: float | None = None
+    involuntary_switches: float | None = None
+
+
+class LateTicksPublic(ResponseModel):
+    """Where the paced puncture's late ticks lost their time (Linux only: elsewhere count 0)."""
+
+    count: int
+    """Late ticks with a breakdown (since the controller started)."""
+    worst: LateTickPublic | None
+    total: LateTickPublic | None
+    """Summed over those ticks."""
+
+
 class ControllerPublic(ResponseModel):
     """The controller process that runs learning and the paced puncture
     (``server.supervision.controller``)."""
@@ -837,6 +868,8 @@ class ControllerPublic(ResponseModel):
     """Control steps done in late ticks."""
     late_step_fraction: float
     worst_late_ms: float
+    late_ticks: LateTicksPublic | None = None
+    """Where the late ticks' time went (None before the first puncture)."""
     dropped_frames: int
     """State frames the controller dropped because the server did not drain its pipe."""
     heartbeat_worst_gap_ms: float = 0.0

@@ -75,6 +75,7 @@ from server.supervision.channel import (
 )
 from server.supervision.state import LEARNED_PATH_MAX_POINTS, Workphase, _vec
 from server.supervision.state import finite_errors as _finite_errors
+from server.supervision.ticktime import LateTicks, ThreadTimes
 
 logger = logging.getLogger("ppsr.controller")
 
@@ -170,6 +171,8 @@ class TickStats:
     consecutive_late: int = 0
     worst_late_ms: float = 0.0
     dropped_frames: int = 0
+    #: Where the late ticks' time went (``server.supervision.ticktime``).
+    late: LateTicks = field(default_factory=LateTicks)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -180,6 +183,7 @@ class TickStats:
             "late_step_fraction": (self.late_steps / self.steps) if self.steps else 0.0,
             "worst_late_ms": self.worst_late_ms,
             "dropped_frames": self.dropped_frames,
+            "late_ticks": self.late.to_dict(),
         }
 
 
@@ -605,6 +609,17 @@ class _Controller:
 
     def paced_loop(self, order: RunOrder, puncture: Any, tracker: _PunctureView) -> None:
         """Step the puncture in monotonic-clock ticks until it ends (module docstring)."""
+        times = ThreadTimes()  # this thread's accounting, for the late ticks' breakdown
+        try:
+            self._paced_ticks(order, puncture, tracker, times)
+        finally:
+            times.close()
+
+    def _paced_ticks(
+        self, order: RunOrder, puncture: Any, tracker: _PunctureView, times: ThreadTimes
+    ) -> None:
+        """The ticks of :meth:`paced_loop`; a late tick's time is broken down with ``times``
+        (``server.supervision.ticktime``)."""
         period = 1.0 / float(self.config.publish_hz)
         dt = float(puncture.dt_s)
         speed = float(order.speed)
@@ -616,7 +631,11 @@ class _Controller:
         clock = time.monotonic
         next_tick = clock() + period
         pace_wall, pace_sim, pace = clock(), puncture.t_s, speed
+        before = times.read()  # before the sleep that precedes a tick
+        woke_late = 0.0  # how long after its asked wake-up the tick began
         while True:
+            tick_start = clock()
+            slept = 0.0  # on purpose, within the tick (an abort's hand-off)
             self.check()
             lost = self.lost()
             if self.closing or lost is not None:
@@ -633,7 +652,9 @@ class _Controller:
                 # The retracting frame is in the pipe; leave this CPU to the server for a
                 # moment so that it reaches the stream now (flat out under SCHED_FIFO, this
                 # process would otherwise hold a core the server's threads need to deliver it).
+                handoff = clock()
                 self.drain(ABORT_HANDOFF_S)
+                slept = clock() - handoff
             sim_target += period * speed
             steps = 0
             while puncture.t_s + 0.5 * dt < sim_target and not puncture.done:
@@ -648,6 +669,7 @@ class _Controller:
             if puncture.done:
                 return
             if (self.abort_actor is not None and not abort_sent) or self.closing:
+                before, woke_late = times.read(), 0.0
                 continue  # act on the command now, not after this tick's sleep
             # Behind schedule: catch up by at most one tick's worth, else fall behind (a slow
             # machine slows the puncture down; it never bursts through it).
@@ -667,6 +689,9 @@ class _Controller:
                 stats.late_steps += steps
                 stats.consecutive_late += 1
                 stats.worst_late_ms = max(stats.worst_late_ms, 1e3 * (now - next_tick))
+                stats.late.add(
+                    now - next_tick, woke_late, now - tick_start, before, times.read(), slept
+                )
             else:
                 stats.consecutive_late = 0
             if limit and stats.consecutive_late >= limit:
@@ -678,11 +703,15 @@ class _Controller:
                     dead_man=False,
                 )
                 return
+            before = times.read()
             if now < next_tick:
                 self.drain(next_tick - now)  # sleeps; a command wakes it at once
+                woke_late = clock() - next_tick
                 next_tick += period
             else:
+                wake = now + MIN_IDLE_FRACTION * period
                 self.drain(MIN_IDLE_FRACTION * period)  # never spin, even when behind
+                woke_late = clock() - wake
                 next_tick = clock() + period
 
     def step_and_report(
@@ -896,6 +925,7 @@ class ControllerInfo:
             "late_step_fraction": float(self.stats.get("late_step_fraction", 0.0)),
             "worst_late_ms": float(self.stats.get("worst_late_ms", 0.0)),
             "dropped_frames": int(self.stats.get("dropped_frames", 0)),
+            "late_ticks": self.stats.get("late_ticks"),
             "heartbeat_worst_gap_ms": float(self.heartbeat_worst_gap_ms),
             "last_fault": self.last_fault,
             "last_abort": None if self.last_abort is None else dict(self.last_abort),

@@ -12,6 +12,7 @@ import asyncio
 import json
 import os
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -344,6 +345,32 @@ def test_deadline_misses_are_counted_and_fault_a_real_time_run(store, short_plan
         assert final.workphase == "fault" and "deadlines" in final.reason, final.reason
         assert info["ticks"] > ticks0 and info["deadline_misses"] > misses0
         assert final.depth_m < ZERO_DEPTH_M
+        if sys.platform == "linux":  # where the late ticks' time went: every one broken down
+            late = info["late_ticks"]
+            assert late["count"] == info["deadline_misses"]
+            assert late["worst"]["late_ms"] == pytest.approx(info["worst_late_ms"])
+    finally:
+        session.close()
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="Linux scheduler accounting")
+def test_a_late_tick_of_a_stopped_controller_is_time_it_did_not_run(store, short_plan) -> None:
+    # no deadline fault: the run goes on after the late tick
+    session = _session(store, short_plan, deadline_fault_ticks=10_000, heartbeat_timeout_s=1.0)
+    try:
+        run_id = _start(session, speed=1.0)
+        state = _wait(session, _inserting(run_id))
+        assert state.workphase == "inserting", state.workphase
+        pid = session.controller_info()["pid"]
+        os.kill(pid, signal.SIGSTOP)  # 150 ms neither on a CPU nor waiting for one
+        time.sleep(0.15)
+        os.kill(pid, signal.SIGCONT)
+        time.sleep(0.2)
+        session.signal_abort("operator")
+        _wait(session, _final(run_id))
+        worst = session.controller_info()["late_ticks"]["worst"]
+        assert worst["late_ms"] > 100.0, worst
+        assert worst["other_ms"] > worst["late_ms"] - 10.0 > worst["ran_ms"] + worst["queued_ms"]
     finally:
         session.close()
 
