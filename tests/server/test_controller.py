@@ -29,6 +29,7 @@ from ppsr_core.control.puncture import PunctureConfig
 from server.store import Store
 from server.supervision import record_interrupted_run
 from server.supervision.audit import RECORD_PREFIX
+from tests.polling import wait_for
 
 _session = make_session
 
@@ -212,7 +213,7 @@ def test_a_lost_controller_faults_the_run_and_a_new_run_works(
     loop = request.getfixturevalue("running_loop") if reader == "event loop" else None
     session = _session(store, short_plan, controller_timeout_s=0.3, loop=loop)
     try:
-        assert _wait_for(lambda: session._link.read_on_loop == (loop is not None))
+        assert wait_for(lambda: session._link.read_on_loop == (loop is not None))
         run_id = _start(session, speed=1.0)
         _wait(session, _inserting(run_id))
         pid = session.controller_info()["pid"]
@@ -233,15 +234,6 @@ def test_a_lost_controller_faults_the_run_and_a_new_run_works(
         session.close()
 
 
-def _wait_for(predicate, timeout: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.01)
-    return True
-
-
 def _on_loop(loop, fn):
     """``fn()`` run on ``loop``'s thread (as the lifespan runs its code); its result."""
 
@@ -259,12 +251,12 @@ def test_on_the_event_loop_events_are_handled_there_and_ended_on_the_drain_threa
     seen: list[tuple[str, int]] = []
     try:
         link = session._link
-        assert _wait_for(lambda: link.read_on_loop)
+        assert wait_for(lambda: link.read_on_loop)
         handle = link._on_event
         link._on_event = lambda m: (seen.append((m[0], threading.get_ident())), handle(m))
         run_id = _start(session, speed=20.0)
         assert _wait(session, _final(run_id)).workphase in ("done", "deferred")
-        assert _wait_for(lambda: any(kind == "ended" for kind, _ in seen))
+        assert wait_for(lambda: any(kind == "ended" for kind, _ in seen))
         kinds = {kind for kind, _ in seen}
         assert {"change", "publish", "iteration", "ended"} <= kinds, kinds
         for kind, thread in seen:
@@ -302,7 +294,7 @@ def test_a_stalled_event_loop_is_not_a_hung_controller(store, short_plan, runnin
     # writing: the unread frames say the silence is the server's, so no fault and no kill.
     session = _session(store, short_plan, loop=running_loop, controller_timeout_s=0.3)
     try:
-        assert _wait_for(lambda: session._link.read_on_loop)
+        assert wait_for(lambda: session._link.read_on_loop)
         run_id = _start(session, speed=1.0)
         _wait(session, _inserting(run_id))
         pid = session.controller_info()["pid"]

@@ -15,6 +15,7 @@ import server.igtl.server as igtl_server
 from bench.igtl_stream import SlicerClient
 from server.igtl.protocol import HEADER_SIZE, StringMessage, decode, parse_header
 from server.igtl.server import Connection, IGTLServer, listen
+from tests.polling import wait_for
 
 
 def _echo(conn: Connection, message: pyigtl.MessageBase) -> None:
@@ -30,31 +31,24 @@ def server() -> Iterator[IGTLServer]:
     srv.close()
 
 
-def _wait(pred, timeout: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < deadline, "timed out"
-        time.sleep(0.01)
-
-
 def test_every_client_gets_the_broadcast_and_its_own_answers(server: IGTLServer) -> None:
     port = server.address[1]
     clients = [SlicerClient(port) for _ in range(3)]
     try:
-        _wait(lambda: len(server.connections) == 3)
+        assert wait_for(lambda: len(server.connections) == 3)
         for i in range(50):
             server.broadcast(StringMessage(f"s{i}", device_name="Stream").pack())
         for i, c in enumerate(clients):
             c.send(pyigtl.StringMessage(f"hello {i}", device_name="Ask"))
         for i, c in enumerate(clients):
             assert c.wait_for("Echo").string == f"hello {i}"
-            _wait(lambda c=c: len(c.named("Stream")) == 50)
+            assert wait_for(lambda c=c: len(c.named("Stream")) == 50)
             assert [m.string for _, m in c.named("Stream")] == [f"s{k}" for k in range(50)]
             assert len(c.named("Echo")) == 1  # the answer went to the asker only
     finally:
         for c in clients:
             c.close()
-    _wait(lambda: not server.connections)
+    assert wait_for(lambda: not server.connections)
 
 
 def test_a_client_that_does_not_read_loses_old_stream_messages_then_is_dropped(
@@ -67,7 +61,7 @@ def test_a_client_that_does_not_read_loses_old_stream_messages_then_is_dropped(
     lazy.connect(("127.0.0.1", port))
     reader = SlicerClient(port)  # a client that reads, beside it
     try:
-        _wait(lambda: len(server.connections) == 2)
+        assert wait_for(lambda: len(server.connections) == 2)
         conn = next(c for c in server.connections if c.peer[1] == lazy.getsockname()[1])
         payload = StringMessage("x" * 20000, device_name="Stream").pack()
         sent = 0
@@ -81,7 +75,7 @@ def test_a_client_that_does_not_read_loses_old_stream_messages_then_is_dropped(
         assert conn.dropped > 0
         # the reading client is still served, and what it got is whole and in order
         assert not reader.closed.is_set()
-        _wait(lambda: len(reader.named("Stream")) > 0)
+        assert wait_for(lambda: len(reader.named("Stream")) > 0)
         assert all(m.string == "x" * 20000 for _, m in reader.named("Stream"))
         assert any(c.peer[1] == reader.local_port for c in server.connections)
         # what the lazy client did receive is whole messages, in order (nothing interleaved)
@@ -111,7 +105,7 @@ def test_client_limit(server: IGTLServer, monkeypatch: pytest.MonkeyPatch) -> No
     port = server.address[1]
     a, b = SlicerClient(port), SlicerClient(port)
     try:
-        _wait(lambda: len(server.connections) == 2)
+        assert wait_for(lambda: len(server.connections) == 2)
         extra = socket.create_connection(("127.0.0.1", port), timeout=5)
         assert extra.recv(10) == b""  # closed at once
         extra.close()

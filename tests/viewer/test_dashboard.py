@@ -42,6 +42,7 @@ from server.viewer.dashboard import SCENARIO_PREFIX, Dashboard
 from server.viewer.scene import link_node_name
 from server.viewer.widgets import ABORTABLE_WORKPHASES, STARTABLE_WORKPHASES
 from server.viewer.wire import decode_server_frame, encode_client_message
+from tests.polling import wait_for
 
 PROTOCOL = f"viser-v{viser.__version__}"
 TOKENS = {"alice": "alice-secret-0123", "bob": "bob-secret-456789"}
@@ -58,16 +59,6 @@ _CAMERA_MESSAGE = encode_client_message(
     up_direction=(0.0, 0.0, 1.0),
 )
 LONG_LEARNING = 200  # iterations: ~0.1 s each, so a run is still learning when we look
-
-
-def _wait_for(predicate: Callable[[], Any], timeout_s: float = 10.0) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.01)
-    return predicate()
 
 
 class Browser:
@@ -87,7 +78,7 @@ class Browser:
         )
         # Viser counts a client as connected after its first camera message (as a browser sends).
         self.ws.send(_CAMERA_MESSAGE)
-        new = _wait_for(lambda: set(stack.runtime.server.get_clients()) - before)
+        new = wait_for(lambda: set(stack.runtime.server.get_clients()) - before)
         assert len(new) == 1, "the proxied client did not reach viser"
         self.client_id = next(iter(new))
         self.client = stack.runtime.server.get_clients()[self.client_id]
@@ -167,7 +158,7 @@ class Stack:
             target=self._server.run, kwargs={"sockets": [self._sock]}, daemon=True
         )
         self._thread.start()
-        assert _wait_for(lambda: self._server.started), "uvicorn did not start"
+        assert wait_for(lambda: self._server.started), "uvicorn did not start"
         self.dashboard = Dashboard(self.runtime, self.session, robot, plans, start=False)
         self.browsers: list[Browser] = []
 
@@ -304,7 +295,7 @@ def test_named_controls_exist_with_gain_ranges_and_rules(stack):
             if str(m.get("type", "")).startswith("Gui")
         }
 
-    assert _wait_for(lambda: {"Start", "Abort", "Plan", "arm_kp J1 [1/s^2]"} <= labels_sent())
+    assert wait_for(lambda: {"Start", "Abort", "Plan", "arm_kp J1 [1/s^2]"} <= labels_sent())
     uplots = browser.of_type("GuiUplotMessage")
     assert {u["props"]["title"] for u in uplots} >= {
         "Convergence (log)",
@@ -330,7 +321,7 @@ def test_idle_dashboard_previews_the_selected_stored_plan(stack):
     before = np.array(planned.points).copy()
     alice.send_gui_update(d.controls.selector, other)
     other_plan, _ = stack.plans.get(stack.plan_id)
-    assert _wait_for(lambda: not np.array_equal(np.array(planned.points), before))
+    assert wait_for(lambda: not np.array_equal(np.array(planned.points), before))
     np.testing.assert_allclose(planned.points[0, 0], other_plan.tip_d[0], atol=1e-6)
     # While a run moves, the selector no longer redraws the scene.
     stack.session.start(stack.plan_id, "rest-client", iterations=LONG_LEARNING)
@@ -359,11 +350,11 @@ def test_start_clicked_in_browser_calls_session_start_as_the_token(stack):
     assert starts[0].actor == "viewer:alice"
     assert starts[0].details["plan_id"] == stack.plan_id
     assert starts[0].details["run_id"] == state.run_id
-    assert _wait_for(lambda: "started run" in d.controls.feedback.content)
+    assert wait_for(lambda: "started run" in d.controls.feedback.content)
     # The dashboard shows the new workphase and enables Abort only.
     assert 'data-workphase="learning"' in d.status.workphase.content
     assert d.controls.start.disabled and not d.controls.abort.disabled
-    assert _wait_for(lambda: True in alice.gui_prop_updates(uuid(d.controls.start), "disabled"))
+    assert wait_for(lambda: True in alice.gui_prop_updates(uuid(d.controls.start), "disabled"))
 
     # A second Start is refused by the session (409 in REST) and shown, not swallowed.
     click(d.controls.start, alice)
@@ -390,7 +381,7 @@ def test_abort_click_cancels_learning_like_the_rest_endpoint(stack):
     # Both browsers get the abort notification; the shared event list has it.
     assert d.events.counts.get("abort") == 1
     for b in (alice, bob):
-        assert _wait_for(
+        assert wait_for(
             lambda b=b: any(
                 m["props"]["title"] == "Aborted" for m in b.of_type("NotificationShowMessage")
             )
@@ -494,7 +485,7 @@ def test_browser_and_rest_client_drive_and_see_the_same_session(stack):
         assert (aborted["action"], aborted["to"]) == ("cancel_learning", "aborted")
         stack.render()
         assert 'data-workphase="aborted"' in d.status.workphase.content
-        assert _wait_for(
+        assert wait_for(
             lambda: any(
                 "ABORTED" in str(m.get("updates", {}).get("content", ""))
                 for m in alice.of_type("GuiUpdateMessage")
@@ -552,15 +543,15 @@ def test_invalid_gain_is_rejected_shown_and_reverted(stack):
     handle = g.inputs["arm_kp"][0]
     # A crafted client ignores the input's max: Viser passes the value on unchecked.
     alice.send_gui_update(handle, 1.0e9)
-    assert _wait_for(lambda: g.pending == ("arm_kp",))
+    assert wait_for(lambda: g.pending == ("arm_kp",))
     alice.send_gui_update(g.apply, True)
-    assert _wait_for(lambda: "refused" in g.status.content)
+    assert wait_for(lambda: "refused" in g.status.content)
     assert "arm_kp" in g.status.content and "outside [0, 10000]" in g.status.content
-    assert _wait_for(lambda: handle.value == 400.0)  # reverted to the session's value
+    assert wait_for(lambda: handle.value == 400.0)  # reverted to the session's value
     assert list(stack.session.state.gains["arm_kp"]) == [400.0] * 6
     assert g.pending == ()
     # ... and the revert reached the browser.
-    assert _wait_for(lambda: 400.0 in alice.gui_value_updates(uuid(handle)))
+    assert wait_for(lambda: 400.0 in alice.gui_value_updates(uuid(handle)))
 
     type_into(g.inputs["q_filter_order"][0], 0, alice)  # below the minimum of 1
     click(g.apply, alice)
@@ -598,7 +589,7 @@ def test_gains_changed_over_rest_show_in_every_browser(stack):
     stack.render()
     assert [h.value for h in g.inputs["arm_kd"]] == [41.0, 42.0, 43.0, 44.0, 45.0, 46.0]
     for b in (alice, bob):
-        assert _wait_for(lambda b=b: 46.0 in b.gui_value_updates(uuid(g.inputs["arm_kd"][5])))
+        assert wait_for(lambda b=b: 46.0 in b.gui_value_updates(uuid(g.inputs["arm_kd"][5])))
     # The server-side assignment did not echo back into the session as a viewer command.
     stack.session.flush_audit()
     assert {e.actor for e in audit(stack, "supervision.gains")} == {"rest-client"}
@@ -666,7 +657,7 @@ def test_plots_get_the_learning_history_and_numbers_show(stack):
         )
     assert d.status.iteration.value == "3 of 3"
     assert d.status.progress.value == 100.0
-    assert _wait_for(
+    assert wait_for(
         lambda: any(
             m.get("uuid") == uuid(d.plots.convergence) and "data" in m.get("updates", {})
             for m in browser.of_type("GuiUpdateMessage")
@@ -700,7 +691,7 @@ def test_a_whole_run_moves_the_scene_and_notifies_trigger_and_done(stack):
     assert len(d.scene.trail_points) > 10
     assert d.events.counts.get("trigger") == 1 and d.events.counts.get("done") == 1
     titles = lambda: {m["props"]["title"] for m in alice.of_type("NotificationShowMessage")}  # noqa: E731
-    assert _wait_for(lambda: {"Insertion triggered", "Puncture done"} <= titles())
+    assert wait_for(lambda: {"Insertion triggered", "Puncture done"} <= titles())
     assert "DONE" in d.status.workphase.content and not d.controls.start.disabled
 
 
@@ -897,7 +888,7 @@ def test_start_with_a_trace_and_the_fixed_synchronizer(stack):
     assert start.details["breathing"] == "trace" and start.details["synchronizer"] == "fixed"
     assert start.details["breathing_trace"]["n_samples"] > 0
     assert "started run" in d.controls.feedback.content
-    assert _wait_for(lambda: "fixed" in d.status.sync.value)
+    assert wait_for(lambda: "fixed" in d.status.sync.value)
     stack.session.abort("tester")
 
 

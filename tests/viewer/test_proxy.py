@@ -21,6 +21,7 @@ from server.viewer import (
     mount_viewer,
 )
 from server.viewer.wire import decode_server_frame, encode_client_message
+from tests.polling import wait_for
 
 PROTOCOL = f"viser-v{viser.__version__}"
 
@@ -34,15 +35,6 @@ def _client(live, cookie: str | None = None) -> httpx.Client:
 
 def _cookie(live) -> str:
     return base64.urlsafe_b64encode(live.token.encode()).decode()
-
-
-def _wait_for(predicate, timeout_s: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return predicate()
 
 
 def _camera_message() -> bytes:
@@ -226,7 +218,7 @@ def test_share_request_is_dropped_but_other_messages_pass(live_viewer):
         ws.send(b"\x93\x01\x02\x03")  # msgpack array, not a viser message: dropped
         ws.send(_camera_message())
         # The camera message reached viser: it registers the client after the first one.
-        assert _wait_for(lambda: len(runtime.server.get_clients()) >= 1)
+        assert wait_for(lambda: len(runtime.server.get_clients()) >= 1)
     assert stats.dropped_share_requests == dropped_before + 1
     assert stats.dropped_invalid_frames >= 1
     assert runtime.refused_share_requests == refused_before  # never reached viser
@@ -255,7 +247,7 @@ def test_share_request_reaching_viser_never_opens_a_tunnel(runtime):
     ) as ws:
         ws.recv(timeout=5)  # accepted: the key is right
         ws.send(encode_client_message("ShareUrlRequest"))
-        assert _wait_for(lambda: runtime.refused_share_requests == before + 1)
+        assert wait_for(lambda: runtime.refused_share_requests == before + 1)
     assert runtime.server._share_tunnel is None
 
 
