@@ -497,11 +497,13 @@ def run(
         seq_nondecreasing, delivery_delay_ms {p50, p99}, puncture_publish_hz,
         puncture_pace}], "stream_errors", "supervised_runs" {final workphase: count},
         "fault_reasons", "abort_to_retracting_ms" [...], "server_errors", "server_cpu_per_s",
-        "client_cpu_per_s", "machine_busy_cores", "machine_cores", "viewer", "hogs",
+        "client_cpu_per_s", "machine_busy_cores", "machine_steal_cores", "machine_cores",
+        "viewer", "hogs",
         "controller" {priority, realtime, ticks, steps, deadline_misses, late_steps,
-        late_step_fraction} (over the load phase), "wall_s"}``. A tick (``1 / publish_hz`` of
-        the paced puncture, N 1 kHz control steps) is late when it finishes after its
-        deadline; ``late_step_fraction`` is the share of control steps done in late ticks.
+        late_step_fraction, late_ticks, cpu_steal_ms} (over the load phase), "wall_s"}``.
+        A tick (``1 / publish_hz`` of the paced puncture, N 1 kHz control steps) is late when
+        it finishes after its deadline; ``late_step_fraction`` is the share of control steps
+        done in late ticks.
     """
     import httpx
     import numpy as np
@@ -534,7 +536,7 @@ def run(
             ]
             try:
                 cpu0 = (_proc_cpu_s(server.proc.pid), time.process_time(), _machine_busy())
-                steal0 = _cpu_steal_s(ctl0.get("cpu"))
+                steal0 = (_cpu_steal_s(ctl0.get("cpu")), _cpu_steal_s(None))
                 t_drive = time.perf_counter()
                 tally, start, end, operator_cpu_s = asyncio.run(
                     _drive(
@@ -550,7 +552,7 @@ def run(
                     )
                 )
                 cpu1 = (_proc_cpu_s(server.proc.pid), time.process_time(), _machine_busy())
-                steal1 = _cpu_steal_s(ctl0.get("cpu"))
+                steal1 = (_cpu_steal_s(ctl0.get("cpu")), _cpu_steal_s(None))
                 t_drive = time.perf_counter() - t_drive
             finally:
                 for hog in hog_procs:
@@ -614,15 +616,15 @@ def run(
         "server_cpu_per_s": (cpu1[0] - cpu0[0]) / t_drive,
         "client_cpu_per_s": (cpu1[1] - cpu0[1] + operator_cpu_s) / t_drive,
         "machine_busy_cores": (cpu1[2] - cpu0[2]) / t_drive,
+        # what the hypervisor took from this machine's CPUs, all of them, over the load phase
+        "machine_steal_cores": _minus(steal1[1], steal0[1], 1.0 / t_drive),
         "machine_cores": os.cpu_count(),
         "viewer": viewer,
         # what a browser on the dashboard got over the load phase (it idles between runs:
         # a frame goes out only for a new snapshot)
         "dashboard": dashboard,
         "hogs": hogs,
-        "controller": _controller_figures(
-            ctl0, ctl1, None if steal0 is None or steal1 is None else steal1 - steal0
-        ),
+        "controller": _controller_figures(ctl0, ctl1, _minus(steal1[0], steal0[0])),
         "wall_s": time.perf_counter() - t_start,
     }
 
@@ -679,18 +681,21 @@ def _late_ticks_over(before: dict[str, Any] | None, after: dict[str, Any] | None
     }
 
 
+def _minus(after: float | None, before: float | None, scale: float = 1.0) -> float | None:
+    return None if after is None or before is None else scale * (after - before)
+
+
 def _cpu_steal_s(cpu: int | None) -> float | None:
-    """Seconds the hypervisor has taken from ``cpu`` so far (the steal column of its
-    /proc/stat line); None for no CPU or where unknown."""
-    if cpu is None:
-        return None
+    """Seconds the hypervisor has taken from ``cpu`` so far (None: from all CPUs together;
+    the steal column of /proc/stat); None where unknown."""
+    name = "cpu" if cpu is None else f"cpu{int(cpu)}"
     try:
         lines = Path("/proc/stat").read_text().splitlines()
     except OSError:
         return None
     for line in lines:
         fields = line.split()
-        if fields and fields[0] == f"cpu{int(cpu)}" and len(fields) > 8:
+        if fields and fields[0] == name and len(fields) > 8:
             return int(fields[8]) / os.sysconf("SC_CLK_TCK")
     return None
 

@@ -121,6 +121,12 @@ def rows(d: dict[str, Any]) -> list[tuple[str, str, str]]:
             ("saturated: 1 kHz control steps in late ticks", _late(sat), ""),
             ("load / saturated: supervised runs, and why any faulted", _runs(ld, sat), ""),
             (
+                "load / saturated: CPU the hypervisor took from this machine (steal, both CPUs)",
+                f"{_f(ld.get('machine_steal_cores'), '{:.3f}')} / "
+                f"{_f(sat.get('machine_steal_cores'), '{:.3f}')} cores",
+                "",
+            ),
+            (
                 "load / saturated: dashboard frames a browser got (none between runs)",
                 _dashboard(ld, sat),
                 "",
