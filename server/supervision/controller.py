@@ -27,8 +27,10 @@ In the controller (:func:`controller_main`):
   59.0 ms under ``SCHED_FIFO``, 12.4 and 14.6 ms without). On its own CPU where there are
   two or more (``ControllerConfig.cpu``, ``server/cpus.py``);
 * deadlines: a tick is LATE when it finishes (steps done, frame published) after its deadline;
-  late ticks and the steps done in them are counted and sent with every frame. At speed <= 1
-  (real time is expected) :data:`DEADLINE_FAULT_TICKS` late ticks in a row fault the run;
+  late ticks and the steps done in them are counted and sent with every frame, with where a
+  late tick's time went (``server.supervision.ticktime``: running, waiting for a CPU, or
+  neither). At speed <= 1 (real time is expected) :data:`DEADLINE_FAULT_TICKS` late ticks in a
+  row fault the run;
 * dead-man: no server heartbeat for ``heartbeat_timeout_s``, or the command pipe closed (the
   server died): the needle retracts at once (``PunctureRun.abort``, stepped without pacing), the
   run ends in ``fault`` and a JSON record goes to ``record_dir`` (the next server start audits
