@@ -284,7 +284,7 @@ def _late_where(d: dict[str, Any]) -> str:
             f"{b['late_ms']:.1f} ms late: woke {b['woke_late_ms']:.1f} + compute "
             f"{b['compute_ms']:.1f} (slept {b.get('slept_ms', 0.0):.1f}) = ran "
             f"{b['ran_ms']:.1f} / queued {b['queued_ms']:.1f} / other {b['other_ms']:.1f}, "
-            f"{b.get('voluntary_switches', 0):.0f} voluntary switches, "
+            f"{b.get('voluntary_switches', 0):.0f} voluntary switches (a tick's own sleep is one), "
             f"{b.get('major_faults', 0):.0f} major faults"
         )
 
