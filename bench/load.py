@@ -536,7 +536,7 @@ def run(
             ]
             try:
                 cpu0 = (_proc_cpu_s(server.proc.pid), time.process_time(), _machine_busy())
-                steal0 = (_cpu_steal_s(ctl0.get("cpu")), _cpu_steal_s(None))
+                steal0 = (_controller_cpu_steal_s(ctl0), _cpu_steal_s(None))
                 t_drive = time.perf_counter()
                 tally, start, end, operator_cpu_s = asyncio.run(
                     _drive(
@@ -552,7 +552,7 @@ def run(
                     )
                 )
                 cpu1 = (_proc_cpu_s(server.proc.pid), time.process_time(), _machine_busy())
-                steal1 = (_cpu_steal_s(ctl0.get("cpu")), _cpu_steal_s(None))
+                steal1 = (_controller_cpu_steal_s(ctl0), _cpu_steal_s(None))
                 t_drive = time.perf_counter() - t_drive
             finally:
                 for hog in hog_procs:
@@ -683,6 +683,13 @@ def _late_ticks_over(before: dict[str, Any] | None, after: dict[str, Any] | None
 
 def _minus(after: float | None, before: float | None, scale: float = 1.0) -> float | None:
     return None if after is None or before is None else scale * (after - before)
+
+
+def _controller_cpu_steal_s(controller: dict[str, Any]) -> float | None:
+    """:func:`_cpu_steal_s` of the controller's own CPU (``GET /supervision``'s
+    ``controller.cpu``); None when it has none (no CPU partition)."""
+    cpu = controller.get("cpu")
+    return None if cpu is None else _cpu_steal_s(int(cpu))
 
 
 def _cpu_steal_s(cpu: int | None) -> float | None:
