@@ -4,7 +4,9 @@ A tick of the paced puncture (``server.supervision.controller``) is late when it
 after its deadline. The tick began when the thread woke from its sleep (asked for the previous
 deadline), so its busy window runs from that asked wake-up to the tick's end:
 
-    window = woke_late + compute,      late = window - period
+    window = woke_late + compute - slept,      late = woke_late + compute - period
+
+(``slept``: what the tick slept on purpose, an abort's hand-off to the server)
 
 and Linux says how the thread spent it (``/proc/thread-self/schedstat``: time on a CPU and
 time runnable on a run queue; ``getrusage(RUSAGE_THREAD)``: page faults and context
