@@ -21,6 +21,7 @@ import viser
 from fastapi import FastAPI
 
 from server.viewer import ViewerRuntime, fixed_token_check, mount_viewer
+from tests.polling import wait_for
 
 from .conftest import (
     VIEWPORT,
@@ -101,11 +102,8 @@ def probe() -> Iterator[Probe]:
     server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="off"))
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()
-    deadline = time.monotonic() + 10.0
-    while not server.started:
-        if time.monotonic() > deadline:
-            raise RuntimeError("uvicorn did not start")
-        time.sleep(0.01)
+    if not wait_for(lambda: server.started, 10.0):
+        raise RuntimeError("uvicorn did not start")
     try:
         yield Probe(f"http://127.0.0.1:{port}", runtime.server, handles, clicks)
     finally:

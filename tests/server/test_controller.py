@@ -167,10 +167,7 @@ def test_heartbeat_loss_retracts_faults_and_is_audited(store, short_plan) -> Non
         assert session.flush_audit()
         assert any(e.details["run_id"] == run_id for e in _faults(store))
         # the record the controller left was removed once its end reached the log
-        deadline = time.monotonic() + 5.0
-        while list(store.path.parent.glob("controller/*.json")) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert not list(store.path.parent.glob("controller/*.json"))
+        assert wait_for(lambda: not list(store.path.parent.glob("controller/*.json")), 5.0, 0.05)
         session._link.heartbeat_paused.clear()
         # the controller stays up: a new run works
         run2 = _start(session)

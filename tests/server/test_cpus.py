@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 import threading
-import time
 from collections.abc import Callable
 from typing import Any
 
@@ -20,6 +19,7 @@ from server.plans import PlanBuildPool
 from server.store import Store
 from server.studies import StudyRunner
 from server.worker import SimulationRunner
+from tests.polling import wait_for
 
 TWO = frozenset({0, 1})
 FOUR = frozenset({0, 1, 2, 3})
@@ -107,10 +107,8 @@ def _affinity(pid: int) -> set[int]:
 def _settled(tid: int, expected: frozenset[int], timeout: float = 10.0) -> set[int]:
     """The affinity of thread ``tid`` once it is ``expected`` or ``timeout`` has passed (the
     thread sets it first thing, but may not have run yet)."""
-    deadline = time.monotonic() + timeout
-    while (got := _affinity(tid)) != expected and time.monotonic() < deadline:
-        time.sleep(0.01)
-    return got
+    wait_for(lambda: _affinity(tid) == expected, timeout)
+    return _affinity(tid)
 
 
 @needs_two_cpus

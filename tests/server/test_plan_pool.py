@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import signal
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -23,6 +22,7 @@ from server.config import Settings
 from server.main import create_app
 from server.plans import PlanBuildPool, PlanProvider, build_from_source, scenario_source
 from server.store import Store
+from tests.polling import wait_for
 
 TOKEN = "plan-pool-operator-token-0123456"
 FIELDS = ("t", "q_d", "qd_d", "qdd_d", "tip_d", "skin_marker", "focus", "depth_d")
@@ -62,9 +62,7 @@ def test_a_killed_worker_is_replaced_and_the_build_goes_through(pool: PlanBuildP
     pool.build(scenario_source("paper"))  # the worker is up
     (pid,) = pool.pids()
     os.kill(pid, signal.SIGKILL)
-    deadline = time.monotonic() + 10.0
-    while pid in pool.pids() and time.monotonic() < deadline:
-        time.sleep(0.05)
+    wait_for(lambda: pid not in pool.pids(), 10.0, 0.05)
     restarts = pool.restarts
     plan, _ = pool.build(scenario_source("paper"))
     assert plan.feasible

@@ -20,6 +20,7 @@ from ppsr_core.control.gains import Gains
 from ppsr_core.control.ilc import learn
 from server.config import Settings
 from server.main import create_app
+from tests import polling
 
 TOKEN = "sims-operator-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -395,10 +396,9 @@ def test_serve_killed_mid_run_marks_it_failed_at_restart_and_the_worker_exits(
         assert len(workers) >= 1, "the worker process is a child of the server"
     finally:
         first.kill()  # SIGKILL: no shutdown code runs in the server
-    deadline = time.monotonic() + 10
-    while time.monotonic() < deadline and any(_alive(w) for w in workers):
-        time.sleep(0.05)
-    assert not any(_alive(w) for w in workers), "the worker outlived its server"
+    assert polling.wait_for(lambda: not any(_alive(w) for w in workers), 10.0, 0.05), (
+        "the worker outlived its server"
+    )
 
     second = ServeProcess(data_dir, first.token)
     try:
