@@ -692,19 +692,27 @@ def _controller_cpu_steal_s(controller: dict[str, Any]) -> float | None:
     return None if cpu is None else _cpu_steal_s(int(cpu))
 
 
-def _cpu_steal_s(cpu: int | None) -> float | None:
-    """Seconds the hypervisor has taken from ``cpu`` so far (None: from all CPUs together;
-    the steal column of /proc/stat); None where unknown."""
-    name = "cpu" if cpu is None else f"cpu{int(cpu)}"
+def _proc_stat_ticks(name: str = "cpu") -> list[int] | None:
+    """The tick counters of /proc/stat's line ``name`` (``cpu``: all CPUs, ``cpu<N>``: one),
+    in ``SC_CLK_TCK`` units; None where there is no such line (or no /proc)."""
     try:
         lines = Path("/proc/stat").read_text().splitlines()
     except OSError:
         return None
     for line in lines:
         fields = line.split()
-        if fields and fields[0] == name and len(fields) > 8:
-            return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+        if fields and fields[0] == name:
+            return [int(x) for x in fields[1:]]
     return None
+
+
+def _cpu_steal_s(cpu: int | None) -> float | None:
+    """Seconds the hypervisor has taken from ``cpu`` so far (None: from all CPUs together;
+    the steal column of /proc/stat); None where unknown."""
+    ticks = _proc_stat_ticks("cpu" if cpu is None else f"cpu{int(cpu)}")
+    if ticks is None or len(ticks) < 8:
+        return None
+    return ticks[7] / os.sysconf("SC_CLK_TCK")
 
 
 def _proc_cpu_s(pid: int) -> float:
@@ -719,11 +727,9 @@ def _proc_cpu_s(pid: int) -> float:
 
 def _machine_busy() -> float:
     """Busy CPU seconds of the whole machine so far, all cores (Linux /proc/stat; 0 elsewhere)."""
-    try:
-        first = Path("/proc/stat").read_text().splitlines()[0].split()
-    except OSError:
+    ticks = _proc_stat_ticks()
+    if ticks is None:
         return 0.0
-    ticks = [int(x) for x in first[1:]]
     idle = ticks[3] + (ticks[4] if len(ticks) > 4 else 0)  # idle + iowait
     return (sum(ticks[:8]) - idle) / os.sysconf("SC_CLK_TCK")
 
