@@ -216,8 +216,17 @@ class BreathingStateEstimator:
         self._keep_s = max(self.fit_window_s, self.cardiac_period_s or 0.0)
         self._buf: deque[tuple[float, float]] = deque()
         self._last_valid_t: float | None = None
-        # (t_ref, breathing coefficients (c0, c1, c2), cardiac coefficients (2 K,) or None)
-        self._fit: tuple[float, np.ndarray, np.ndarray | None] | None = None
+        # the harmonics' angular rates k w [rad/s], k = 1 .. harmonics (none without a heart)
+        self._rates = (
+            ()
+            if self.cardiac_period_s is None
+            else tuple(k * 2.0 * math.pi / self.cardiac_period_s for k in range(1, harmonics + 1))
+        )
+        # (t_ref, breathing coefficients (c0, c1, c2), cardiac (sine, cosine) coefficients
+        # per harmonic or None), as floats: estimate() runs at every control step
+        self._fit: (
+            tuple[float, tuple[float, float, float], tuple[tuple[float, float], ...] | None] | None
+        ) = None
 
     def update(self, t: float, value: float, valid: bool) -> None:
         """Take one laser sample (reading time ``t`` [s], ``value`` [m], ``valid``)."""
@@ -244,14 +253,17 @@ class BreathingStateEstimator:
                 np.cos(np.outer(ts, k) * w).T,
             ]
             basis = np.vstack([c if c.ndim == 2 else c[None, :] for c in cols]).T
-            coef = np.linalg.lstsq(basis, vs, rcond=None)[0]
-            self._fit = (t - self.latency_s, coef[:3], coef[3:])
+            coef = np.linalg.lstsq(basis, vs, rcond=None)[0].tolist()
+            h = self.harmonics
+            self._fit = (
+                t - self.latency_s,
+                (coef[0], coef[1], coef[2]),
+                tuple(zip(coef[3 : 3 + h], coef[3 + h :], strict=True)),
+            )
             return
         recent = ts >= -self.fit_window_s - 1e-9
         line = _line_at_zero(ts[recent], vs[recent])
-        self._fit = (
-            None if line is None else (t - self.latency_s, np.array([line[0], line[1], 0.0]), None)
-        )
+        self._fit = None if line is None else (t - self.latency_s, (line[0], line[1], 0.0), None)
 
     def reliable(self, t: float) -> bool:
         """True when a fit exists and the newest valid sample is recent enough."""
@@ -268,19 +280,18 @@ class BreathingStateEstimator:
         cardiac part ``cardiac`` [m] (its rate to ``fast rate``)."""
         if self._fit is None:
             return None
-        t_ref, c, h = self._fit
+        t_ref, (c0, c1, c2), h = self._fit
         # the fit's time axis is 0 at the newest reading, i.e. the skin at t_ref
         x = min(max(t - t_ref, 0.0), self.max_horizon_s)
-        slow = float(c[0] + x * (c[1] + x * c[2]))
-        slow_rate = float(c[1] + 2.0 * x * c[2])
+        slow = c0 + x * (c1 + x * c2)
+        slow_rate = c1 + 2.0 * x * c2
         cardiac = cardiac_rate = 0.0
-        if h is not None and self.cardiac_period_s is not None:
-            w = 2.0 * math.pi / self.cardiac_period_s
-            kk = np.arange(1, self.harmonics + 1)
-            ph = kk * w * x
-            a, b = h[: self.harmonics], h[self.harmonics :]
-            cardiac = float(a @ np.sin(ph) + b @ np.cos(ph))
-            cardiac_rate = float((a * kk * w) @ np.cos(ph) - (b * kk * w) @ np.sin(ph))
+        if h is not None:
+            # scalar sums over a few harmonics: numpy's per-call cost would be most of it
+            for kw, (a, b) in zip(self._rates, h, strict=True):
+                sin, cos = math.sin(kw * x), math.cos(kw * x)
+                cardiac += a * sin + b * cos
+                cardiac_rate += kw * (a * cos - b * sin)
         return slow + cardiac, slow, slow_rate + cardiac_rate, slow_rate, cardiac
 
 
@@ -350,6 +361,8 @@ class StateIndexedPaths:
         self.focus_exp = np.asarray(pts.focus_expiration, dtype=float)
         self.focus_travel = np.asarray(pts.focus_displacement, dtype=float)
         self.travel_m = float(np.linalg.norm(self.m2_travel))
+        self._axis_exp = self.focus_exp - self.m2_exp  # focus(s) - m2(s) = exp + s travel
+        self._axis_travel = self.focus_travel - self.m2_travel
         self.skin_dir = self.m2_travel / self.travel_m
         standoff = float(plan.spec.standoff_m)
         # IK outward from s = 0 (the expiration pose) in both directions, warm-started, so
@@ -401,11 +414,17 @@ class StateIndexedPaths:
             s: Breathing state.
             cardiac_m: The cardiac part of the laser's height [m].
         """
-        if self._cardiac_gain is None or cardiac_m == 0.0:
+        return cardiac_m * self.cardiac_depth_gain(s) if cardiac_m != 0.0 else 0.0
+
+    def cardiac_depth_gain(self, s: float) -> float:
+        """Skin-to-focus depth change per metre of the laser's cardiac ripple at breathing
+        state s (0 when the plan has no heartbeat the laser sees): the heartbeat model's
+        focus motion along the needle axis ``focus(s) - M2(s)``."""
+        if self._cardiac_gain is None:
             return 0.0
-        axis = self.focus(s) - self.m2(s)
-        axis /= float(np.linalg.norm(axis))
-        return float(cardiac_m * (self._cardiac_gain @ axis))
+        # the axis is linear in s (both points move on their CT scans' lines)
+        axis = self._axis_exp + s * self._axis_travel
+        return float(self._cardiac_gain @ axis) / math.sqrt(float(axis @ axis))
 
     def m2(self, s: Any) -> np.ndarray:
         """M2 at breathing state s (the CT scans' line): shape s.shape + (3,) [m]."""
@@ -818,10 +837,9 @@ class AdaptiveSynchronizer:
         # depth: sigma (standoff + D(s)), the focus side from the cardiac-free state
         sig, sig_d, sig_dd = self._sigma()
         pd, pd_d, _ = self.paths.at(s_slow)
-        reach = self.standoff_m + float(pd[6]) + self.paths.cardiac_depth_m(s_slow, cardiac)
-        reach_dot = float(pd_d[6]) * s_slow_dot + self.paths.cardiac_depth_m(
-            s_slow, rate - slow_rate
-        )
+        gain = self.paths.cardiac_depth_gain(s_slow)  # depth per metre of cardiac ripple
+        reach = self.standoff_m + float(pd[6]) + cardiac * gain
+        reach_dot = float(pd_d[6]) * s_slow_dot + (rate - slow_rate) * gain
         q[6] = sig * reach
         v[6] = sig_d * reach + sig * reach_dot
         a[6] = sig_dd * reach + 2.0 * sig_d * reach_dot

@@ -93,6 +93,31 @@ def test_estimator_separates_the_cardiac_ripple() -> None:
     assert np.sqrt(np.mean(card_err**2)) < 0.05e-3
 
 
+def test_estimator_rates_are_the_derivatives_of_its_estimates() -> None:
+    """Between two samples the estimate extrapolates one fit: its slow rate is the slow
+    estimate's time derivative and fast minus slow rate the cardiac part's (every harmonic's
+    sine and cosine terms), checked by central differences inside the prediction horizon."""
+    t = np.arange(0.0, 6.0, 1.0 / RATE_HZ)
+    w_c = 2 * np.pi * 70 / 60
+    signal = (
+        3e-3 * (1 - np.cos(2 * np.pi * t / 5.0))
+        + 2e-4 * np.sin(w_c * t)
+        + 0.5e-4 * np.cos(2 * w_c * t + 0.3)
+    )
+    est = BreathingStateEstimator(sensor_latency_s=0.02, cardiac_period_s=60 / 70)
+    for ti, hi in zip(t, signal, strict=True):
+        est.update(float(ti), float(hi), True)
+    h = 1e-5
+    for ahead in (0.0 + 2 * h, 0.05, 0.12, 0.2):
+        tq = float(t[-1]) - 0.02 + ahead  # the fit's axis starts at the newest reading's skin
+        e, lo, hi = est.estimate(tq), est.estimate(tq - h), est.estimate(tq + h)
+        assert e is not None and lo is not None and hi is not None
+        assert e[4] != 0.0  # the cardiac part is in the fit
+        assert e[3] == pytest.approx((hi[1] - lo[1]) / (2 * h), rel=1e-6, abs=1e-9)
+        assert e[2] - e[3] == pytest.approx((hi[4] - lo[4]) / (2 * h), rel=1e-5, abs=1e-9)
+        assert e[0] == pytest.approx(e[1] + e[4], abs=1e-15)
+
+
 def test_estimator_is_unreliable_during_a_dropout_and_recovers() -> None:
     est = BreathingStateEstimator(sensor_latency_s=0.0, max_gap_s=0.3)
     for k in range(50):
@@ -130,6 +155,20 @@ def breathe(sync: AdaptiveSynchronizer, peaks, troughs, depth_m: float = 6e-3) -
         sync._seg_min, sync._seg_max = trough, trough + depth_m
         states.append(sync.on_peak(peak, peak + 0.8))
     return states
+
+
+def test_cardiac_depth_gain_is_the_heartbeat_along_the_needle_axis(clinical, robot) -> None:
+    """The depth change per metre of cardiac ripple: the heartbeat model's focus motion
+    projected on the unit axis focus(s) - M2(s), at states inside and beyond the CT scans."""
+    paths = AdaptiveSynchronizer(clinical, robot, None).paths
+    gain = paths._cardiac_gain
+    assert gain is not None  # the clinical plan has a heartbeat the laser sees
+    for s in (-0.3, 0.0, 0.37, 1.0, 1.4):
+        axis = paths.focus(s) - paths.m2(s)
+        expected = float(gain @ (axis / np.linalg.norm(axis)))
+        assert paths.cardiac_depth_gain(s) == pytest.approx(expected, rel=1e-12)
+        assert paths.cardiac_depth_m(s, 2e-4) == pytest.approx(2e-4 * expected, rel=1e-12)
+    assert paths.cardiac_depth_m(0.5, 0.0) == 0.0
 
 
 def test_calibration_then_a_step_in_period_is_followed(clinical, robot) -> None:
