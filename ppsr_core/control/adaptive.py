@@ -42,7 +42,6 @@ the sensor and control latency, and inserts where breathing is most reproducible
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -214,7 +213,10 @@ class BreathingStateEstimator:
         self.reliable_gap_s = validation.real("reliable_gap_s", reliable_gap_s, gt=0.0)
         self.max_horizon_s = validation.real("max_horizon_s", max_horizon_s, ge=0.0)
         self._keep_s = max(self.fit_window_s, self.cardiac_period_s or 0.0)
-        self._buf: deque[tuple[float, float]] = deque()
+        # the kept samples, rows (t, value) of _samples[_lo:_hi] in arrival order: a window
+        # slid along one array (no conversion per sample), compacted when it reaches the end
+        self._samples = np.empty((256, 2))
+        self._lo = self._hi = 0
         self._last_valid_t: float | None = None
         # the harmonics' angular rates k w [rad/s], k = 1 .. harmonics (none without a heart)
         self._rates = (
@@ -232,29 +234,26 @@ class BreathingStateEstimator:
         """Take one laser sample (reading time ``t`` [s], ``value`` [m], ``valid``)."""
         if not valid:
             return
-        buf = self._buf
         if self._last_valid_t is not None and t - self._last_valid_t > self.max_gap_s:
-            buf.clear()  # a long dropout: what came before no longer describes now
-        buf.append((t, value))
+            self._lo = self._hi = 0  # a long dropout: what came before no longer describes now
+        self._append(t, value)
         self._last_valid_t = t
-        while buf and buf[0][0] < t - self._keep_s - 1e-9:
-            buf.popleft()
-        arr = np.asarray(buf)
+        samples, cut = self._samples, t - self._keep_s - 1e-9
+        while self._lo < self._hi and samples[self._lo, 0] < cut:
+            self._lo += 1
+        arr = samples[self._lo : self._hi]
         ts, vs = arr[:, 0] - t, arr[:, 1]
         period = self.cardiac_period_s
-        if period is not None and ts[0] <= -0.95 * period and ts.size >= 4 * self.harmonics + 6:
-            w = 2.0 * math.pi / period
-            k = np.arange(1, self.harmonics + 1)
-            cols = [
-                np.ones_like(ts),
-                ts,
-                ts * ts,
-                np.sin(np.outer(ts, k) * w).T,
-                np.cos(np.outer(ts, k) * w).T,
-            ]
-            basis = np.vstack([c if c.ndim == 2 else c[None, :] for c in cols]).T
+        h = self.harmonics
+        if period is not None and ts[0] <= -0.95 * period and ts.size >= 4 * h + 6:
+            basis = np.empty((ts.size, 3 + 2 * h))  # 1, t, t^2, sin k w t, cos k w t
+            basis[:, 0] = 1.0
+            basis[:, 1] = ts
+            np.multiply(ts, ts, out=basis[:, 2])
+            phase = np.multiply.outer(ts, self._rates)
+            np.sin(phase, out=basis[:, 3 : 3 + h])
+            np.cos(phase, out=basis[:, 3 + h :])
             coef = np.linalg.lstsq(basis, vs, rcond=None)[0].tolist()
-            h = self.harmonics
             self._fit = (
                 t - self.latency_s,
                 (coef[0], coef[1], coef[2]),
@@ -264,6 +263,17 @@ class BreathingStateEstimator:
         recent = ts >= -self.fit_window_s - 1e-9
         line = _line_at_zero(ts[recent], vs[recent])
         self._fit = None if line is None else (t - self.latency_s, (line[0], line[1], 0.0), None)
+
+    def _append(self, t: float, value: float) -> None:
+        if self._hi == self._samples.shape[0]:  # at the end: slide the window to the front
+            n = self._hi - self._lo
+            bigger = np.empty((2 * self._samples.shape[0], 2)) if 2 * n > self._hi else None
+            target = self._samples if bigger is None else bigger
+            target[:n] = self._samples[self._lo : self._hi]
+            self._samples, self._lo, self._hi = target, 0, n
+        self._samples[self._hi, 0] = t
+        self._samples[self._hi, 1] = value
+        self._hi += 1
 
     def reliable(self, t: float) -> bool:
         """True when a fit exists and the newest valid sample is recent enough."""

@@ -118,6 +118,24 @@ def test_estimator_rates_are_the_derivatives_of_its_estimates() -> None:
         assert e[0] == pytest.approx(e[1] + e[4], abs=1e-15)
 
 
+@pytest.mark.parametrize("rate_hz", [100.0, 1000.0])
+def test_estimator_fits_exactly_the_samples_of_its_window(rate_hz: float) -> None:
+    """However long it ran (its sample store slid and, at 1 kHz, grew), the estimator's fit is
+    the one of an estimator that saw only the samples of the last window."""
+    period = 60 / 70
+    t = np.arange(0.0, 12.0, 1.0 / rate_hz)
+    v = 3e-3 * (1 - np.cos(2 * np.pi * t / 4.0)) + 2e-4 * np.sin(2 * np.pi * t / period)
+    long_run = BreathingStateEstimator(sensor_latency_s=0.01, cardiac_period_s=period)
+    for ti, vi in zip(t, v, strict=True):
+        long_run.update(float(ti), float(vi), True)
+    recent = t >= t[-1] - period - 1e-9  # the window kept: one cardiac period
+    fresh = BreathingStateEstimator(sensor_latency_s=0.01, cardiac_period_s=period)
+    for ti, vi in zip(t[recent], v[recent], strict=True):
+        fresh.update(float(ti), float(vi), True)
+    for ahead in (0.0, 0.1):
+        assert long_run.estimate(t[-1] + ahead) == fresh.estimate(t[-1] + ahead)
+
+
 def test_estimator_is_unreliable_during_a_dropout_and_recovers() -> None:
     est = BreathingStateEstimator(sensor_latency_s=0.0, max_gap_s=0.3)
     for k in range(50):
