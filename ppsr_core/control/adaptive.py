@@ -222,7 +222,9 @@ class BreathingStateEstimator:
         self._rates = (
             ()
             if self.cardiac_period_s is None
-            else tuple(k * 2.0 * math.pi / self.cardiac_period_s for k in range(1, harmonics + 1))
+            else tuple(
+                k * 2.0 * math.pi / self.cardiac_period_s for k in range(1, self.harmonics + 1)
+            )
         )
         # (t_ref, breathing coefficients (c0, c1, c2), cardiac (sine, cosine) coefficients
         # per harmonic or None), as floats: estimate() runs at every control step
