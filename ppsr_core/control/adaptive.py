@@ -419,15 +419,6 @@ class StateIndexedPaths:
                 rel = 1.0 - float(phys.skin_heartbeat_fraction)  # focus minus skin motion
                 self._cardiac_gain = rel * hb_dir / seen
 
-    def cardiac_depth_m(self, s: float, cardiac_m: float) -> float:
-        """Change of the skin-to-focus depth by the heartbeat the laser sees now [m].
-
-        Args:
-            s: Breathing state.
-            cardiac_m: The cardiac part of the laser's height [m].
-        """
-        return cardiac_m * self.cardiac_depth_gain(s) if cardiac_m != 0.0 else 0.0
-
     def cardiac_depth_gain(self, s: float) -> float:
         """Skin-to-focus depth change per metre of the laser's cardiac ripple at breathing
         state s (0 when the plan has no heartbeat the laser sees): the heartbeat model's

@@ -185,8 +185,6 @@ def test_cardiac_depth_gain_is_the_heartbeat_along_the_needle_axis(clinical, rob
         axis = paths.focus(s) - paths.m2(s)
         expected = float(gain @ (axis / np.linalg.norm(axis)))
         assert paths.cardiac_depth_gain(s) == pytest.approx(expected, rel=1e-12)
-        assert paths.cardiac_depth_m(s, 2e-4) == pytest.approx(2e-4 * expected, rel=1e-12)
-    assert paths.cardiac_depth_m(0.5, 0.0) == 0.0
 
 
 def test_calibration_then_a_step_in_period_is_followed(clinical, robot) -> None:
