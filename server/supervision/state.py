@@ -45,6 +45,55 @@ ITERATIONS_RANGE: tuple[int, int] = (1, 200)
 MAX_SEED = 2**31 - 1
 
 
+# --- the answer to an abort ------------------------------------------------------------------
+
+#: Why an abort changes nothing, by the workphase it found.
+_NOTHING_TO_ABORT = {
+    Workphase.RETRACTING: "already retracting to zero depth",
+    Workphase.ABORTED: "already aborted; the needle is at zero depth",
+    Workphase.IDLE: "nothing is running",
+    Workphase.DONE: "the run is done; nothing moves",
+    Workphase.DEFERRED: "the run was deferred; the needle never moved",
+    Workphase.FAULT: "the run ended in fault; nothing moves",
+}
+
+
+def abort_ignored(current: str, run_id: str | None) -> dict[str, Any]:
+    """The answer to an abort that finds nothing to abort (a harmless no-op)."""
+    why = _NOTHING_TO_ABORT.get(Workphase(current), "nothing to abort")
+    return {
+        "action": "none",
+        "from": current,
+        "to": current,
+        "run_id": run_id,
+        "message": f"abort ignored: {why}",
+    }
+
+
+def abort_action(current: str) -> str:
+    """What an abort does from the abortable workphase ``current``."""
+    return "cancel_learning" if Workphase(current) == Workphase.LEARNING else "retract"
+
+
+def abort_acted(action: str, reached: str) -> bool:
+    """True once a run told to abort with ``action`` has acted on it (its workphase is
+    ``reached``)."""
+    if action == "cancel_learning":
+        return Workphase(reached) != Workphase.LEARNING
+    return Workphase(reached) not in PUNCTURE_ABORTABLE
+
+
+def abort_answer(action: str, current: str, reached: str, run_id: str) -> dict[str, Any]:
+    """The answer to an abort the run acted on (or did not, within the wait: ``reached``)."""
+    if action == "retract" and reached == Workphase.RETRACTING.value:
+        message = "retracting the needle to zero depth; the arm tracks the skin marker"
+    elif reached == Workphase.ABORTED.value:
+        message = "aborted; the needle is at zero depth"
+    else:
+        message = f"abort requested; workphase is now {reached}"
+    return {"action": action, "from": current, "to": reached, "run_id": run_id, "message": message}
+
+
 # --- immutable snapshot ---------------------------------------------------------------------
 
 

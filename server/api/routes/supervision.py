@@ -28,20 +28,15 @@ the stream goes on.
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
-import json
 import logging
-import time
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Query, Request, WebSocket, status
 from fastapi.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Receive, Scope, Send
-from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from server.api.deps import ActorDep, get_actor
-from server.auth import ACTOR_STATE_KEY, bearer_token, route_path
+from server.auth import ACTOR_STATE_KEY, route_path
 from server.schemas import (
     AUTH_RESPONSES,
     CONFLICT_RESPONSES,
@@ -56,24 +51,12 @@ from server.schemas import (
     SupervisionStartPublic,
     SupervisionStatePublic,
 )
-from server.supervision import SessionState, SupervisionSession, Workphase
+from server.supervision import SupervisionSession
+from server.supervision.stream import serve_stream
 
 logger = logging.getLogger("ppsr.server")
 
 router = APIRouter(prefix="/supervision", tags=["supervision"])
-
-#: Websocket close code for a policy violation (RFC 6455): missing or wrong token.
-CLOSE_POLICY = 1008
-#: Close code when the server shuts down.
-CLOSE_GOING_AWAY = 1001
-#: Largest client message read [characters]; longer ones get an error frame.
-MAX_CLIENT_MESSAGE = 4096
-#: Snapshots a stream client may lag behind before the oldest are dropped.
-STREAM_BACKLOG = 64
-#: A backlog longer than this is coalesced (the client is slow), a shorter one sent whole.
-COALESCE_ABOVE = 8
-#: The workphase whose first frame closes an abort's timeline (``SupervisionSession.note_sent``).
-RETRACTING = Workphase.RETRACTING.value
 
 
 #: Key in ``scope["state"]`` of the :class:`~server.supervision.AbortSignal` that
@@ -139,7 +122,11 @@ def get_supervision(
 ) -> dict[str, Any]:
     """The session now: workphase, plan and run ids, learning iteration, live errors, gains,
     and the controller process (pid, priority, deadline misses)."""
-    return {**session.state.to_dict(history=history), "controller": session.controller_info()}
+    return {
+        **session.state.to_dict(history=history),
+        "controller": session.controller_info(),
+        "operator": session.operator_info(),
+    }
 
 
 @router.post(
@@ -216,109 +203,10 @@ def patch_gains(body: GainsPatch, session: SessionDep, actor: ActorDep) -> dict[
 # --- the stream -----------------------------------------------------------------------------
 
 
-def _frames_to_send(first: SessionState, backlog: list[SessionState]) -> list[SessionState]:
-    """All of a short backlog (the event loop woke late); a long one (the client reads too
-    slowly) is coalesced to the newest snapshot plus the last one before each workphase change,
-    so every workphase a client missed still shows up, in order."""
-    states = [first, *backlog]
-    if len(states) <= COALESCE_ABOVE:
-        return states
-    return [
-        s
-        for i, s in enumerate(states)
-        if i == len(states) - 1 or s.workphase != states[i + 1].workphase
-    ]
-
-
-def _error_frame(code: str, message: str) -> str:
-    return json.dumps({"type": "error", "code": code, "message": message})
-
-
 @router.websocket("/stream")
 async def supervision_stream(websocket: WebSocket) -> None:
     """Live snapshots of the session (module docstring: authentication and frames)."""
-    app = websocket.app
-    token = bearer_token(websocket.headers.get("authorization")) or websocket.query_params.get(
-        "token"
+    state = websocket.app.state
+    await serve_stream(
+        websocket, getattr(state, "session", None), state.tokens, state.settings.stream_hz
     )
-    actor = app.state.tokens.resolve(token)
-    if actor is None:
-        await websocket.close(code=CLOSE_POLICY, reason="missing or invalid token")
-        return
-    session: SupervisionSession | None = getattr(app.state, "session", None)
-    if session is None:
-        await websocket.close(code=1011, reason="supervision session not running")
-        return
-    # Resend a little early so wake-up latency never pulls the idle rate under stream_hz.
-    interval = 0.9 / float(app.state.settings.stream_hz)
-    await websocket.accept()
-    send_lock = asyncio.Lock()
-
-    async def send(text: str) -> None:
-        async with send_lock:
-            await websocket.send_text(text)
-
-    async def producer(sub: Any) -> None:
-        while True:
-            state = await sub.aget(timeout=interval)
-            if state is None:
-                if sub.closed:
-                    return
-                await send(session.state.frame_json)  # keep the frame rate while idle
-                continue
-            woken = time.monotonic()
-            for s in _frames_to_send(state, sub.drain()):
-                await send(s.frame_json)
-                if s.workphase == RETRACTING:
-                    session.note_sent(s, woken)
-
-    async def consumer() -> None:
-        while True:
-            message = await websocket.receive()
-            if message["type"] == "websocket.disconnect":
-                return
-            text = message.get("text")
-            if text is None:
-                await send(_error_frame("bad_message", "send JSON text frames, not binary"))
-                continue
-            await send(_answer(text, session))
-
-    with session.subscribe(maxsize=STREAM_BACKLOG) as sub:
-        await send(session.state.frame_json)
-        tasks = [
-            asyncio.create_task(producer(sub), name="stream-producer"),
-            asyncio.create_task(consumer(), name="stream-consumer"),
-        ]
-        try:
-            await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
-        finally:
-            for task in tasks:
-                task.cancel()
-            for task in tasks:
-                with contextlib.suppress(
-                    asyncio.CancelledError, WebSocketDisconnect, RuntimeError, OSError
-                ):
-                    await task
-    if websocket.client_state == WebSocketState.CONNECTED:
-        with contextlib.suppress(RuntimeError, OSError, WebSocketDisconnect):
-            await websocket.close(code=CLOSE_GOING_AWAY)
-
-
-def _answer(text: str, session: SupervisionSession) -> str:
-    """The reply to one client text message (never raises)."""
-    if len(text) > MAX_CLIENT_MESSAGE:
-        return _error_frame("bad_message", f"message longer than {MAX_CLIENT_MESSAGE} characters")
-    try:
-        message = json.loads(text)
-    except (ValueError, RecursionError):  # RecursionError: JSON nested too deeply
-        return _error_frame("bad_message", "not JSON")
-    if not isinstance(message, dict) or not isinstance(message.get("type"), str):
-        return _error_frame("bad_message", 'expected a JSON object with a string "type"')
-    kind = message["type"]
-    if kind == "ping":
-        return json.dumps({"type": "pong"})
-    if kind == "state":
-        return json.dumps(
-            {"type": "snapshot", "state": session.state.to_dict(history=False)}, allow_nan=False
-        )
-    return _error_frame("unknown_type", f"unknown message type {kind[:64]!r}; use ping or state")
