@@ -62,6 +62,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(default auto, or PPSR_CONTROLLER_CPU)",
     )
     parser.add_argument(
+        "--operator-port",
+        type=int,
+        default=None,
+        metavar="PORT",
+        help="port of the operator process, which serves the abort and the stream apart from "
+        "the REST API (default: any free port, announced at start, or PPSR_OPERATOR_PORT)",
+    )
+    parser.add_argument(
+        "--no-operator",
+        action="store_true",
+        help="no operator process: the abort and the stream only on the REST API's port",
+    )
+    parser.add_argument(
         "--igtl-port",
         type=int,
         default=None,
@@ -201,6 +214,7 @@ def run(args: argparse.Namespace) -> int:
             ("controller_cpu", getattr(args, "controller_cpu", None)),
             ("hold_s", getattr(args, "hold_s", None)),
             ("igtl_port", getattr(args, "igtl_port", None)),
+            ("operator_port", getattr(args, "operator_port", None)),
             ("igtl_host", getattr(args, "igtl_host", None)),
             ("igtl_allow_remote", getattr(args, "igtl_allow_remote", False) or None),
         )
@@ -210,6 +224,13 @@ def run(args: argparse.Namespace) -> int:
         overrides["realtime"] = False
     if "plan_workers" not in overrides and "PPSR_PLAN_WORKERS" not in os.environ:
         overrides["plan_workers"] = PLAN_WORKERS
+    no_operator = getattr(args, "no_operator", False)
+    if no_operator:
+        if "operator_port" in overrides:
+            raise CLIError("--operator-port and --no-operator exclude each other")
+        overrides["operator_port"] = None
+    elif "operator_port" not in overrides and "PPSR_OPERATOR_PORT" not in os.environ:
+        overrides["operator_port"] = 0
     try:
         settings = Settings(**overrides)
     except ValidationError as exc:
@@ -219,20 +240,22 @@ def run(args: argparse.Namespace) -> int:
     except InvalidInputError as exc:
         raise CLIError(str(exc)) from None
     sock = bind_socket(settings.host, settings.port)
-    igtl_sock = None
-    if settings.igtl_port is not None:
-        try:
-            igtl_sock = bind_socket(settings.igtl_host, settings.igtl_port)
-        except CLIError:
-            sock.close()
-            raise
+    extra: list[socket.socket] = []  # closed with the server's socket on the way out
+    igtl_sock = operator_sock = None
     try:
+        if settings.igtl_port is not None:
+            igtl_sock = bind_socket(settings.igtl_host, settings.igtl_port)
+            extra.append(igtl_sock)
+        if settings.operator_port is not None:
+            operator_sock = bind_socket(settings.host, settings.operator_port)
+            extra.append(operator_sock)
         store = Store.open(settings.data_dir)
-    except StoreError as exc:
-        sock.close()
-        if igtl_sock is not None:
-            igtl_sock.close()
-        raise CLIError(str(exc)) from None
+    except (CLIError, StoreError) as exc:
+        for s in (sock, *extra):
+            s.close()
+        if isinstance(exc, StoreError):
+            raise CLIError(str(exc)) from None
+        raise
     port = sock.getsockname()[1]
     app = create_app(
         settings,
@@ -241,6 +264,7 @@ def run(args: argparse.Namespace) -> int:
         freeze_heap=True,
         igtl_socket=igtl_sock,
         cpus=cpus,
+        operator_socket=operator_sock,
     )
 
     url = f"http://{_url_host(settings.host)}:{port}"
@@ -253,6 +277,14 @@ def run(args: argparse.Namespace) -> int:
     else:
         names = ", ".join(settings.named_tokens())
         print(f"ppsr serve: access tokens from PPSR_TOKEN/PPSR_TOKENS ({names})", file=out)
+    if operator_sock is not None:
+        operator_port = operator_sock.getsockname()[1]
+        print(
+            f"ppsr serve: operator process (abort + stream) at "
+            f"{url.rsplit(':', 1)[0]}:{operator_port}/api/v1/supervision/abort and "
+            "/stream (the same tokens)",
+            file=out,
+        )
     if igtl_sock is not None:
         igtl_port = igtl_sock.getsockname()[1]
         print(f"ppsr serve: OpenIGTLink (3D Slicer) on {settings.igtl_host}:{igtl_port}", file=out)
@@ -310,7 +342,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         server.run(sockets=[sock])
     finally:
-        sock.close()
+        for s in (sock, *extra):
+            s.close()
         store.close()
     if not server.started:
         raise CLIError("the server did not start (see the log above)")

@@ -135,6 +135,10 @@ class Settings(BaseSettings):
     plan_workers: int = Field(default=0, ge=0, le=16)
     """Background processes that build plans (:class:`~server.plans.PlanBuildPool`); 0: in the
     API process's request threads. ``ppsr serve`` uses 2 (``--plan-workers``)."""
+    operator_port: int | None = Field(default=None, ge=0, le=65535)
+    """Port of the operator process, which serves the abort and the stream apart from the
+    REST API (``server/supervision/operator.py``; ``ppsr serve`` starts one on any free port
+    unless ``--no-operator``); None: no operator process, 0: any free port."""
     igtl_port: int | None = Field(default=None, ge=0, le=65535)
     """OpenIGTLink port of the 3D Slicer bridge (``server/igtl/``); None: no bridge, 0: any."""
     igtl_host: str = "127.0.0.1"

@@ -82,6 +82,7 @@ def create_app(
     freeze_heap: bool = False,
     igtl_socket: socket.socket | None = None,
     cpus: CpuPartition | None = None,
+    operator_socket: socket.socket | None = None,
 ) -> FastAPI:
     """Build the application.
 
@@ -98,6 +99,10 @@ def create_app(
             frozen, a full collection only walks what was allocated since.
         igtl_socket: The listening socket of the OpenIGTLink bridge (the CLI binds it); None:
             with ``settings.igtl_port`` set the lifespan binds one itself, else no bridge.
+        operator_socket: The listening socket of the operator process (the abort and the
+            stream in a process of their own, ``server/supervision/operator.py``; the CLI
+            binds it); None: with ``settings.operator_port`` set the lifespan binds one, else
+            no operator process.
         cpus: The CPU partition (``server/cpus.py``) the caller keeps its own threads to, as
             ``ppsr serve`` does: the controller process goes to ``cpus.controller``; plan
             builds, simulations and studies back to ``cpus.everywhere``. None: no partition.
@@ -138,7 +143,7 @@ def create_app(
                 "demo_plan_id": demo_plan_id,
             },
         )
-        _open_supervision(app, opened)
+        _open_supervision(app, opened, operator_socket)
         _open_igtl(app, igtl_socket)
         if freeze_heap:
             gc.collect()
@@ -249,21 +254,38 @@ def _demo_ct_plan(provider: PlanProvider, settings: Settings) -> None:
         logger.info("CT demo plan %s created from the phantom", record.id)
 
 
-def _open_supervision(app: FastAPI, store: Store) -> None:
-    """Create the supervision session and, when enabled, start the viewer and its dashboard.
+def _open_supervision(
+    app: FastAPI, store: Store, operator_socket: socket.socket | None = None
+) -> None:
+    """Create the supervision session (with its operator process on ``operator_socket``, or on
+    ``settings.operator_port``) and, when enabled, start the viewer and its dashboard.
 
     The viewer is an extra face: if it cannot start, the API and the session still run (the
     error is logged and ``/viewer/`` answers 502).
     """
     from ppsr_core.control.puncture import PunctureConfig
     from ppsr_core.robot import default_robot
+    from server.igtl.server import listen
     from server.supervision import SupervisionSession
+    from server.supervision.operator import OperatorEndpoint
 
     plans = app.state.plans
     if plans is None:
         plans = app.state.plans = PlanProvider(store)
     robot = default_robot()
     settings: Settings = app.state.settings
+    operator = None
+    if operator_socket is None and settings.operator_port is not None:
+        operator_socket = listen(settings.host, settings.operator_port)
+    if operator_socket is not None:
+        host, port = operator_socket.getsockname()[:2]
+        host = "127.0.0.1" if host in ("0.0.0.0", "::", "") else host
+        operator = OperatorEndpoint(
+            listener=operator_socket,
+            url=f"http://{f'[{host}]' if ':' in host else host}:{port}",
+            tokens={k: v.get_secret_value() for k, v in settings.named_tokens().items()},
+            stream_hz=settings.stream_hz,
+        )
     app.state.session = SupervisionSession(
         store=store,
         plans=plans,
@@ -272,6 +294,7 @@ def _open_supervision(app: FastAPI, store: Store) -> None:
         realtime=settings.realtime,
         controller_cpu=None if app.state.cpus is None else app.state.cpus.controller,
         loop=asyncio.get_running_loop(),  # the lifespan runs on the API's event loop
+        operator=operator,
     )
     runtime = app.state.viewer
     if runtime is None:

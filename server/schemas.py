@@ -839,6 +839,26 @@ class LateTicksPublic(ResponseModel):
     """Summed over those ticks."""
 
 
+class OperatorPublic(ResponseModel):
+    """The operator process: the abort and the stream served apart from the REST API
+    (``server/supervision/operator.py``)."""
+
+    url: str
+    """Where it serves ``POST /api/v1/supervision/abort`` and ``WS /api/v1/supervision/stream``
+    (the same tokens)."""
+    pid: int | None = None
+    ready: bool = False
+    """It runs and has said so."""
+    priority: str | None = None
+    """What the OS gave it: its niceness (-10 where allowed) and its CPUs."""
+    restarts: int = 0
+    """Times the server started it again after it died."""
+    aborts: int = 0
+    """Aborts it took (each one also audited by the server, ``via: operator``)."""
+    last_exit: str | None = None
+    """How it last ended, if it did."""
+
+
 class ControllerPublic(ResponseModel):
     """The controller process that runs learning and the paced puncture
     (``server.supervision.controller``)."""
@@ -936,3 +956,5 @@ class SupervisionStatePublic(ResponseModel):
     history: list[dict[str, Any]] | None = None
     controller: ControllerPublic | None = None
     """The controller process (pid, priority, deadline misses)."""
+    operator: OperatorPublic | None = None
+    """The operator process, or None when the server runs none."""

@@ -45,6 +45,10 @@ Processes, threads and timing:
   controller that dies, or sends nothing for ``controller_timeout_s`` during a run (it is then
   killed), ends the run in fault on the server's side; deadline misses at real-time speed end it
   too (``controller.DEADLINE_FAULT_TICKS``);
+* the operator process (``operator.py``, when ``ppsr serve`` runs one): the abort and the
+  stream served again, apart from the API process, on a port of their own; the controller
+  feeds it directly, the session only with what it changes itself, and the session audits
+  the aborts it took (``docs/processes.md``);
 * caller threads (route workers, GUI callbacks) run :meth:`SupervisionSession.start`,
   :meth:`~SupervisionSession.abort`, :meth:`~SupervisionSession.update_gains`, serialised by
   one command lock held for bookkeeping only;

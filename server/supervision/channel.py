@@ -18,17 +18,26 @@ Three parts, each chosen so that neither side can make the other wait:
   iteration records, the end of a run) are always kept. The server drains the pipe in its own
   thread (:class:`EventReader`, ``select`` with a timeout, so it also notices a silent
   controller).
+* **The operator process** (``server.supervision.operator``), when the server runs one: the
+  controller connects to its ``SOCK_SEQPACKET`` socket (:class:`OperatorSocket`) and sends it
+  the same state frames and workphase changes it sends the server (the same pickled bytes, one
+  record each, never waiting: a frame the socket does not take is dropped, a workphase change
+  is kept and sent first next time); the operator process sends aborts back on it (JSON),
+  read at every control step and woken on while the controller sleeps.
 """
 
 from __future__ import annotations
 
 import contextlib
 import fcntl
+import json
 import os
 import pickle
 import select
+import socket
 import struct
 import time
+from collections import deque
 from collections.abc import Iterator
 from typing import Any
 
@@ -126,7 +135,13 @@ class EventWriter:
         if droppable and len(self._out) > MAX_PENDING_BYTES:
             self.dropped += 1
             return
-        data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
+        self.send_pickled(pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL))
+
+    def send_pickled(self, data: bytes, *, droppable: bool = False) -> None:
+        """:meth:`send` of a message pickled already (``pickle.dumps``)."""
+        if droppable and len(self._out) > MAX_PENDING_BYTES:
+            self.dropped += 1
+            return
         self._out += _HEADER.pack(len(data))
         self._out += data
         self.flush()
@@ -181,3 +196,141 @@ class EventReader:
             data = bytes(self._buf[_HEADER.size : _HEADER.size + size])
             del self._buf[: _HEADER.size + size]
             yield pickle.loads(data)
+
+
+#: Largest record on the operator socket [bytes] (a state frame is a few KiB).
+OPERATOR_MAX_RECORD = 1 << 18
+#: Workphase changes kept for the operator process while its socket is full.
+OPERATOR_MAX_PENDING = 256
+
+
+def operator_address(tag: str) -> str:
+    """The operator process's socket: Linux's abstract namespace (no file to clean up; the
+    name is random per server, and both ends check that the peer runs as the same user)."""
+    return f"\0ppsr-operator-{os.getpid()}-{tag}"
+
+
+def same_user(sock: socket.socket) -> bool:
+    """True when the peer of the Unix socket ``sock`` runs as this process's user."""
+    creds = sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i"))
+    _pid, uid, _gid = struct.unpack("3i", creds)
+    return uid == os.getuid()
+
+
+class OperatorSocket:
+    """Controller side of the operator process's socket (``server.supervision.operator``).
+
+    Connected when the operator process listens (tried again at most every
+    :attr:`RETRY_S`); sending never waits: a state frame the socket does not take is dropped
+    (counted), a message that must not be lost is kept (up to :data:`OPERATOR_MAX_PENDING`)
+    and sent, in order, before the next one. Without an address (no operator process) every
+    method is a cheap no-op.
+
+    Args:
+        address: :func:`operator_address` of the server's operator process, or None.
+    """
+
+    RETRY_S = 0.5
+
+    def __init__(self, address: str | None) -> None:
+        self.address = address
+        self.sock: socket.socket | None = None
+        self._poll = select.poll()
+        self._next_try = 0.0
+        self._pending: deque[bytes] = deque(maxlen=OPERATOR_MAX_PENDING)
+        #: State frames the operator socket did not take.
+        self.dropped = 0
+
+    def fileno(self) -> int | None:
+        """The connected socket's descriptor, or None."""
+        return None if self.sock is None else self.sock.fileno()
+
+    def connect(self) -> bool:
+        """Connected (now or already); False when the operator process is not there."""
+        if self.sock is not None:
+            return True
+        if self.address is None:
+            return False
+        now = time.monotonic()
+        if now < self._next_try:
+            return False
+        self._next_try = now + self.RETRY_S
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        try:
+            sock.connect(self.address)
+            if not same_user(sock):
+                raise PermissionError("the operator socket belongs to another user")
+        except OSError:
+            sock.close()
+            return False
+        sock.setblocking(False)
+        self.sock = sock
+        self._poll.register(sock, select.POLLIN)
+        self._pending.clear()  # a new operator process starts from the server's snapshot
+        return True
+
+    def close(self) -> None:
+        if self.sock is not None:
+            with contextlib.suppress(KeyError, ValueError):
+                self._poll.unregister(self.sock)
+            self.sock.close()
+            self.sock = None
+
+    def send(self, data: bytes, *, droppable: bool) -> None:
+        """One record (pickled bytes), never waiting."""
+        if self.sock is None and not self.connect():
+            return
+        if not droppable:
+            self._pending.append(data)
+            self.flush()
+        elif not self.flush() or not self._send_one(data):
+            self.dropped += 1
+
+    def flush(self) -> bool:
+        """Send the kept messages; True when none is left."""
+        while self._pending:
+            if not self._send_one(self._pending[0]):
+                return False
+            self._pending.popleft()
+        return True
+
+    def _send_one(self, data: bytes) -> bool:
+        sock = self.sock
+        if sock is None:
+            return False
+        try:
+            sock.send(data)
+        except BlockingIOError:
+            if len(data) > OPERATOR_MAX_RECORD:
+                return True  # never fits: skip it rather than block the ones behind it
+            return False
+        except OSError:  # the operator process is gone; connect again later
+            self.close()
+            return False
+        return True
+
+    def readable(self) -> bool:
+        """A command (or the peer's close) is waiting: one ``poll`` with no timeout."""
+        return self.sock is not None and bool(self._poll.poll(0))
+
+    def commands(self) -> list[dict[str, Any]]:
+        """Every command waiting (JSON objects; anything else is skipped)."""
+        out: list[dict[str, Any]] = []
+        while self.sock is not None:
+            try:
+                data = self.sock.recv(4096)
+            except BlockingIOError:
+                break
+            except OSError:
+                self.close()
+                break
+            if not data:  # the operator process closed its end
+                self.close()
+                break
+            try:
+                message = json.loads(data)
+            except ValueError:
+                continue
+            if isinstance(message, dict):
+                out.append(message)
+        return out

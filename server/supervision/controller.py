@@ -49,6 +49,7 @@ import json
 import logging
 import math
 import os
+import pickle
 import queue
 import select
 import threading
@@ -72,6 +73,7 @@ from server.supervision.channel import (
     LEARNING_HEARTBEAT_TIMEOUT_S,
     EventReader,
     EventWriter,
+    OperatorSocket,
     SharedFlags,
     enlarge_pipe,
 )
@@ -97,6 +99,8 @@ MIN_IDLE_FRACTION = 0.2
 ABORT_HANDOFF_S = 0.002
 #: Late ticks in a row that fault a run paced at speed <= 1.
 DEADLINE_FAULT_TICKS = 50
+#: The messages the operator process gets too: what its snapshot of the session is made of.
+OPERATOR_KINDS = frozenset({"publish", "change", "iteration", "abort_timeline"})
 #: Window over which ``realtime_factor`` is measured [s of wall time].
 PACE_WINDOW_S = 0.5
 #: Modules the fork server imports once for every controller it starts.
@@ -130,6 +134,8 @@ class ControllerConfig:
         deadline_fault_ticks: Late ticks in a row that fault a run at speed <= 1 (0: never).
         realtime: Ask for ``SCHED_FIFO`` during a puncture paced at speed <= 1.
         cpu: The CPU the process keeps to (``server/cpus.py``), or None (any).
+        operator_address: The operator process's socket (``channel.operator_address``), or
+            None (no operator process).
     """
 
     robot: Any
@@ -144,6 +150,7 @@ class ControllerConfig:
     deadline_fault_ticks: int = DEADLINE_FAULT_TICKS
     realtime: bool = True
     cpu: int | None = None
+    operator_address: str | None = None
 
 
 @dataclass(frozen=True)
@@ -273,6 +280,8 @@ class _Controller:
         self._events_conn = events  # keeps the descriptor open
         self.out = EventWriter(events.fileno())
         self.flags = SharedFlags(block)
+        self.op = OperatorSocket(config.operator_address)
+        self.op.connect()
         self.seen = self.flags.commands()
         self.gains = Gains()
         self.stats = TickStats()
@@ -296,16 +305,33 @@ class _Controller:
         self.seen = self.flags.commands()
         self.draining_asleep = timeout > 0.0
         try:
+            op = self.op.fileno()
+            if timeout > 0.0 and op is not None:  # asleep: woken by either channel
+                select.select([self.cmd.fileno(), op], [], [], timeout)
+                timeout = 0.0
             while self.cmd.poll(timeout):
                 timeout = 0.0
                 self.on_command(self.cmd.recv())
         except (EOFError, OSError):
             self.server_gone = True
+        for command in self.op.commands():
+            self.on_operator(command)
+
+    def commands_waiting(self) -> bool:
+        """At every control step: one shared-memory read, and one ``poll`` of the operator
+        socket when there is one."""
+        return self.flags.commands() != self.seen or self.op.readable()
 
     def check(self) -> None:
-        """At every control step: one shared-memory read; the pipe only when it changed."""
-        if self.flags.commands() != self.seen:
+        """At every control step: the channels read only when a command waits."""
+        if self.commands_waiting():
             self.drain()
+
+    def on_operator(self, command: Mapping[str, Any]) -> None:
+        """A command from the operator process: an abort (the only one it sends)."""
+        run_id, actor = command.get("run_id"), command.get("actor")
+        if command.get("kind") == "abort" and isinstance(run_id, str) and isinstance(actor, str):
+            self.on_command(("abort", run_id, actor))
 
     def on_command(self, message: tuple[Any, ...]) -> None:
         kind = message[0]
@@ -340,7 +366,10 @@ class _Controller:
         return None
 
     def send(self, *message: Any, droppable: bool = False) -> None:
-        self.out.send(message, droppable=droppable)
+        data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
+        self.out.send_pickled(data, droppable=droppable)
+        if message[0] in OPERATOR_KINDS:
+            self.op.send(data, droppable=droppable)
         self.stats.dropped_frames = self.out.dropped
 
     def alive(self) -> None:
@@ -348,6 +377,8 @@ class _Controller:
         if now - self.last_alive >= ALIVE_PERIOD_S:
             self.last_alive = now
             self.send("alive", self.stats.to_dict(), droppable=True)
+            if self.op.connect():
+                self.op.flush()
         else:
             self.out.flush()
 
@@ -662,7 +693,7 @@ class _Controller:
             while puncture.t_s + 0.5 * dt < sim_target and not puncture.done:
                 phase = self.step_and_report(puncture, tracker, phase, abort_sent)
                 steps += 1
-                if self.flags.commands() != self.seen:
+                if self.commands_waiting():
                     self.drain()
                     if (self.abort_actor is not None and not abort_sent) or self.closing:
                         break

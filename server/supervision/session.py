@@ -34,7 +34,7 @@ from ppsr_core.errors import InvalidInputError, PPSRError, WorkphaseConflictErro
 from ppsr_core.protocols import RobotLike
 from server.store import NotFoundError, Store
 from server.supervision.audit import AuditWriter, record_interrupted_run, remove_record
-from server.supervision.channel import CONTROLLER_TIMEOUT_S, HEARTBEAT_TIMEOUT_S
+from server.supervision.channel import CONTROLLER_TIMEOUT_S, HEARTBEAT_TIMEOUT_S, operator_address
 from server.supervision.controller import (
     DEADLINE_FAULT_TICKS,
     ControllerConfig,
@@ -42,6 +42,7 @@ from server.supervision.controller import (
     ControllerLink,
     RunOrder,
 )
+from server.supervision.operator import OperatorConfig, OperatorEndpoint, OperatorLink
 from server.supervision.pubsub import Subscription
 from server.supervision.state import (
     ABORTABLE,
@@ -50,7 +51,6 @@ from server.supervision.state import (
     ITERATIONS_RANGE,
     MAX_SEED,
     MOVING,
-    PUNCTURE_ABORTABLE,
     SPEED_RANGE,
     STARTABLE,
     SYNCHRONIZERS,
@@ -59,6 +59,10 @@ from server.supervision.state import (
     Workphase,
     _freeze,
     _vec,
+    abort_acted,
+    abort_action,
+    abort_answer,
+    abort_ignored,
 )
 from server.traces import summary_of
 
@@ -150,6 +154,8 @@ class SupervisionSession:
         record_dir: Where the controller leaves its dead-man records (None: ``controller/``
             beside the store's database file; no records for an in-memory store).
         start_timeout_s: How long a start waits for a controller that is still starting [s].
+        operator: Serve the abort and the stream from an operator process of their own
+            (``server.supervision.operator``) on this endpoint, or None (no such process).
         loop: The API's event loop, which then reads the controller's events itself (a frame
             reaches the streams without a thread hand-over; ``ControllerLink``), or None (a
             drain thread reads them). The "ended" handler, which waits for the audit writer,
@@ -183,6 +189,7 @@ class SupervisionSession:
         record_dir: str | Path | None = None,
         start_timeout_s: float = 60.0,
         loop: asyncio.AbstractEventLoop | None = None,
+        operator: OperatorEndpoint | None = None,
     ) -> None:
         if not (isinstance(publish_hz, int | float) and 60.0 <= publish_hz <= 1000.0):
             raise InvalidInputError(f"publish_hz must lie in [60, 1000], got {publish_hz!r}")
@@ -229,6 +236,7 @@ class SupervisionSession:
             deadline_fault_ticks=int(deadline_fault_ticks),
             realtime=bool(realtime),
             cpu=None if controller_cpu is None else int(controller_cpu),
+            operator_address=None if operator is None else operator_address(uuid.uuid4().hex),
         )
         try:
             pickle.dumps(self._controller_config)
@@ -252,6 +260,22 @@ class SupervisionSession:
                 self._state,
                 message=f"idle: the previous run {d.get('run_id')} was interrupted in "
                 f"{d.get('last_workphase')} (the server stopped); see the audit log",
+            )
+        self._operator: OperatorLink | None = None
+        address = self._controller_config.operator_address
+        if operator is not None and address is not None:
+            self._operator = OperatorLink(
+                OperatorConfig(
+                    address=address,
+                    tokens=dict(operator.tokens),
+                    stream_hz=float(operator.stream_hz),
+                    ack_timeout_s=self._ack_timeout_s,
+                    controller_cpu=self._controller_config.cpu,
+                ),
+                operator.listener,
+                operator.url,
+                snapshot=lambda: self._state,
+                on_message=self._on_operator,
             )
         self._spawn()
 
@@ -327,11 +351,17 @@ class SupervisionSession:
 
     # --- publishing ---------------------------------------------------------------------------
 
-    def _publish(self, **changes: Any) -> SessionState:
+    def _publish(self, _forward: bool = True, **changes: Any) -> SessionState:
+        """Publish ``changes``; those the session makes itself (``_forward``: not a relay of
+        the controller's, which the operator process gets from the controller) go to the
+        operator process too, in publish order."""
         with self._pub_lock:
             old = self._state
             state = dataclasses.replace(old, seq=old.seq + 1, wall_time_s=time.time(), **changes)
             self._state = state
+            operator = self._operator
+            if _forward and operator is not None:
+                operator.forward(changes)
         for sub in self._subs:
             sub._push(state)
         if state.workphase != old.workphase:
@@ -348,6 +378,7 @@ class SupervisionSession:
         cause: str,
         reason: str | None = None,
         message: str | None = None,
+        _forward: bool = True,
         **changes: Any,
     ) -> SessionState:
         """Publish a workphase change at once, then queue its audit entry."""
@@ -355,7 +386,9 @@ class SupervisionSession:
         if message is None:
             message = f"{before} -> {workphase.value}" + (f": {reason}" if reason else "")
         run.workphase = workphase.value  # before the publish: waiters check it on notify
-        state = self._publish(workphase=workphase.value, reason=reason, message=message, **changes)
+        state = self._publish(
+            _forward, workphase=workphase.value, reason=reason, message=message, **changes
+        )
         self._audit.put(
             actor=actor or self._system,
             action="supervision.workphase",
@@ -648,47 +681,13 @@ class SupervisionSession:
         run = signal.run
         with self._cmd_lock:
             if run is None:
-                why = {
-                    Workphase.RETRACTING: "already retracting to zero depth",
-                    Workphase.ABORTED: "already aborted; the needle is at zero depth",
-                    Workphase.IDLE: "nothing is running",
-                    Workphase.DONE: "the run is done; nothing moves",
-                    Workphase.DEFERRED: "the run was deferred; the needle never moved",
-                    Workphase.FAULT: "the run ended in fault; nothing moves",
-                }.get(current, "nothing to abort")
-                result: dict[str, Any] = {
-                    "action": "none",
-                    "from": current.value,
-                    "to": current.value,
-                    "run_id": self._state.run_id,
-                    "message": f"abort ignored: {why}",
-                }
+                result = abort_ignored(current.value, self._state.run_id)
             else:
-                if current == Workphase.LEARNING:
-                    action = "cancel_learning"
-                    reached = self._wait_run(
-                        run, lambda wp: wp != Workphase.LEARNING.value, self._ack_timeout_s
-                    )
-                else:
-                    action = "retract"
-                    reached = self._wait_run(
-                        run,
-                        lambda wp: Workphase(wp) not in PUNCTURE_ABORTABLE,
-                        self._ack_timeout_s,
-                    )
-                if action == "retract" and reached == Workphase.RETRACTING.value:
-                    message = "retracting the needle to zero depth; the arm tracks the skin marker"
-                elif reached == Workphase.ABORTED.value:
-                    message = "aborted; the needle is at zero depth"
-                else:
-                    message = f"abort requested; workphase is now {reached}"
-                result = {
-                    "action": action,
-                    "from": current.value,
-                    "to": reached,
-                    "run_id": run.run_id,
-                    "message": message,
-                }
+                action = abort_action(current.value)
+                reached = self._wait_run(
+                    run, lambda wp: abort_acted(action, wp), self._ack_timeout_s
+                )
+                result = abort_answer(action, current.value, reached, run.run_id)
             result["ack_ms"] = 1e3 * (time.perf_counter() - signal.requested_at)
             self._audit.put(
                 actor=actor,
@@ -792,6 +791,8 @@ class SupervisionSession:
                 return
             self._closed = True
             run, link = self._run, self._link
+        if self._operator is not None:
+            self._operator.close()
         if link is not None:
             link.close(self._join_timeout_s)
         if run is not None and not run.finished.is_set():
@@ -871,7 +872,56 @@ class SupervisionSession:
             return
         timeline["stream_woken"] = woken
         timeline["ws_sent"] = time.monotonic()
-        self._info.last_abort = _relative_ms(timeline)
+        self._note_abort(timeline)
+
+    def _note_abort(self, timeline: Mapping[str, float]) -> None:
+        """``controller.last_abort``: the last abort's way, whichever process took it (an
+        abort the operator process took has no ``handler`` stamp here: its timeline comes
+        from there)."""
+        relative = _relative_ms(timeline)
+        if relative:
+            self._info.last_abort = relative
+
+    # --- the operator process -----------------------------------------------------------------
+
+    def operator_info(self) -> dict[str, Any] | None:
+        """The operator process (``server.supervision.operator``) now, or None without one."""
+        operator = self._operator
+        return None if operator is None else operator.info.to_dict()
+
+    def _on_operator(self, message: tuple[Any, ...]) -> None:
+        """A message of the operator process (on its link's thread)."""
+        kind = message[0]
+        operator = self._operator
+        if kind == "abort":
+            _, actor, result = message
+            run = self._current(result.get("run_id"))
+            if run is not None and result.get("action") != "none":
+                with self._signal_lock:
+                    if run.abort_actor is None:
+                        run.abort_actor = str(actor)
+            if operator is not None:
+                operator.info.aborts += 1
+            self._audit.put(
+                actor=str(actor),
+                action="supervision.abort",
+                before=result["from"],
+                after=result["to"],
+                details={
+                    **{k: v for k, v in result.items() if k not in ("from", "to")},
+                    "via": "operator",
+                },
+            )
+        elif kind == "abort_timeline":
+            self._note_abort(message[2])
+        elif kind == "abort_request" and operator is not None:
+            # no controller on the operator's socket: abort as the REST route does, answer back
+            _, request, actor = message
+
+            def abort() -> None:
+                operator.answer(request, self.abort(str(actor)))
+
+            threading.Thread(target=abort, name="ppsr-operator-abort", daemon=True).start()
 
     def _on_event(self, message: tuple[Any, ...]) -> None:
         """A controller event (on the event loop when the session has one, else on the link's
@@ -897,7 +947,7 @@ class SupervisionSession:
             _, run_id, changes, stats = message
             self._info.stats = stats
             if self._current(run_id) is not None:
-                self._publish(**_frozen(changes))
+                self._publish(False, **_frozen(changes))
         elif kind == "change":
             _, run_id, ev = message
             self._info.stats = ev["stats"]
@@ -914,11 +964,12 @@ class SupervisionSession:
                 cause=ev["cause"],
                 reason=ev["reason"],
                 message=ev["message"],
+                _forward=False,
                 **_frozen(ev["changes"]),
             )
             if timeline is not None:
                 run.abort_timeline["published"] = time.monotonic()
-                self._info.last_abort = _relative_ms(run.abort_timeline)
+                self._note_abort(run.abort_timeline)
             if ev["workphase"] == Workphase.FAULT.value:
                 self._info.last_fault = ev["reason"]
         elif kind == "iteration":
@@ -927,7 +978,7 @@ class SupervisionSession:
             if run is None:
                 return
             run.history.append(_freeze(record))
-            self._publish(history=tuple(run.history), **_frozen(changes))
+            self._publish(False, history=tuple(run.history), **_frozen(changes))
         elif kind == "abort_timeline":
             run = self._current(message[1])
             if run is not None:

@@ -56,6 +56,25 @@ def test_unsafe_or_invalid_settings_are_one_line_errors(
     assert "shorter than 8" in line and "tiny" not in line  # secrets are not echoed
 
 
+def test_an_operator_port_without_an_operator_is_a_one_line_error(capsys, tmp_path: Path) -> None:
+    line = _one_line_error(
+        capsys,
+        ["serve", "--operator-port", "0", "--no-operator", "--data-dir", str(tmp_path / "d")],
+    )
+    assert "--operator-port and --no-operator exclude each other" in line
+
+
+def _gone(pid: int, timeout_s: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return True
+        time.sleep(0.05)
+    return False
+
+
 def test_an_unusable_controller_cpu_is_a_one_line_error(capsys, tmp_path: Path) -> None:
     line = _one_line_error(
         capsys, ["serve", "--controller-cpu", "4096", "--data-dir", str(tmp_path / "d")]
@@ -91,11 +110,22 @@ def test_serve_register_kill_restart_keeps_the_registration(tmp_path: Path) -> N
         )
         assert status == 201, reg
         assert reg["fre_mm"] < 1e-6
+        # the abort and the stream are served from a process of their own, on their own port
+        deadline = time.monotonic() + 60
+        while True:
+            status, sup = first.request("GET", "/api/v1/supervision")
+            operator = sup["operator"]
+            if operator["ready"] or time.monotonic() > deadline:
+                break
+            time.sleep(0.1)
+        assert operator["ready"] and operator["url"] != first.url, operator
     finally:
         first.kill()  # no graceful shutdown: SIGKILL
     assert first.proc.returncode == -signal.SIGKILL
+    assert _gone(operator["pid"]), "the operator process outlived its server"
 
-    second = ServeProcess(data_dir, None, "--demo")  # this time the token is generated and printed
+    # this time the token is generated and printed, and no operator process runs
+    second = ServeProcess(data_dir, None, "--demo", "--no-operator")
     try:
         assert second.token and second.token != "e2e-operator-token-123456"
         status, again = second.request("GET", f"/api/v1/registrations/{reg['id']}")
@@ -107,6 +137,8 @@ def test_serve_register_kill_restart_keeps_the_registration(tmp_path: Path) -> N
         assert audit["items"][0]["details"]["demo_scenario"] == "paper"
         assert audit["items"][2]["details"]["demo_scenario"] is None
         np.testing.assert_allclose(again["T_robot_ct"], reg["T_robot_ct"], atol=0)
+        status, sup = second.request("GET", "/api/v1/supervision")
+        assert status == 200 and sup["operator"] is None
     finally:
         second.kill()
 
