@@ -12,6 +12,11 @@ from just before the abort request is sent to the arrival of the first frame of 
 ``retracting``. Then wait for ``aborted`` and repeat. Target (issue 10): p99 <= 10 ms over
 >= 50 aborts.
 
+Routes (``--via``): the abort and its stream on the operator process's port (``ppsr serve``'s
+default, ``server/supervision/operator.py``), on the REST API's port, or ``both``, cycle by
+cycle on one server, so that the two are measured side by side on a shared machine; one
+stream is open at a time, the cycle's route's.
+
 Run: ``python -m bench.abort_latency [--aborts N]`` (prints JSON) or
 ``bench.abort_latency.run(n=50)``.
 """
@@ -86,52 +91,86 @@ class _Stream(threading.Thread):
 
 
 def run(
-    n: int = MIN_ABORTS, speed: float = 20.0, viewer: bool = True, realtime: bool = True
+    n: int = MIN_ABORTS,
+    speed: float = 20.0,
+    viewer: bool = True,
+    realtime: bool = True,
+    via: str = "both",
 ) -> dict[str, Any]:
-    """Measure the abort latency over ``n`` start/abort cycles.
+    """Measure the abort latency over ``n`` start/abort cycles (per route).
 
     Args:
-        n: Aborts measured (>= 50 for a meaningful p99).
+        n: Aborts measured per route (>= 50 for a meaningful p99).
         speed: Puncture speed factor (20: flat out, the worst case).
         viewer: Run the server with the viewer and its dashboard (as ``ppsr serve`` does).
         realtime: ``ppsr serve``'s default; False runs it with ``--no-realtime``.
+        via: ``operator``: the abort and its stream on the operator process (``ppsr serve``'s
+            default, ``server/supervision/operator.py``); ``api``: on the REST API's port,
+            the server run with ``--no-operator``; ``both``: the two alternate, cycle by cycle,
+            on one server (side by side, as the machine is shared).
 
     Returns:
         ``{"name", "aborts", "p50_ms", "p99_ms", "max_ms", "mean_ms", "ack_p50_ms",
         "ack_p99_ms", "http_p50_ms", "target_p99_ms", "meets_target", "speed", "viewer",
-        "wall_s"}``: latency from the abort request to the first ``retracting`` frame; ``ack``
+        "via", "stages_ms", ..., "wall_s"}`` of the first route (the operator's unless
+        ``via="api"``), and with ``both`` the same figures of the REST API's route under
+        ``"api"``: latency from the abort request to the first ``retracting`` frame; ``ack``
         is the server's own figure (request handled -> the run acted on it), ``http`` the
         abort request's round trip.
     """
     import httpx
-    import numpy as np
 
     if n < 1:
         raise ValueError("n must be >= 1")
+    if via not in ("operator", "api", "both"):
+        raise ValueError("via must be operator, api or both")
+    routes = (
+        ("api",) if via == "api" else ("operator",) if via == "operator" else ("operator", "api")
+    )
     client_nice = raise_client_priority()
     t_start = time.perf_counter()
+    figures: dict[str, dict[str, list]] = {
+        r: {"latencies": [], "acks": [], "https": [], "stages": []} for r in routes
+    }
     with tempfile.TemporaryDirectory(prefix="ppsr-bench-abort-") as tmp:
         extra = () if realtime else ("--no-realtime",)
+        if via == "api":
+            extra = (*extra, "--no-operator")
         server = ServeProcess(Path(tmp) / "data", _TOKEN, *extra, viewer=viewer)
-        stream = None
+        streams: dict[str, _Stream] = {}
         kept = contextlib.ExitStack()  # this thread's CPUs, given back at the end
         try:
             headers = {"Authorization": f"Bearer {_TOKEN}"}
-            with httpx.Client(base_url=server.url, headers=headers, timeout=60.0) as client:
+            with contextlib.ExitStack() as clients:
+                client = clients.enter_context(
+                    httpx.Client(base_url=server.url, headers=headers, timeout=60.0)
+                )
                 _wait_healthy(client)
                 r = client.post("/api/v1/plans", json=SHORT_PLAN)
                 r.raise_for_status()
                 plan_id = r.json()["id"]
-                controller = client.get("/api/v1/supervision").json()["controller"]
-                # off the controller's CPU, as a console on another machine (before the stream
-                # thread starts: it inherits them)
-                client_cpus = kept.enter_context(kept_off(controller.get("cpu")))
-                stream = _Stream(
-                    server.url.replace("http://", "ws://") + "/api/v1/supervision/stream"
+                body = _wait_operator(client) if "operator" in routes else {}
+                controller = (
+                    body.get("controller") or client.get("/api/v1/supervision").json()["controller"]
                 )
-                latencies, acks, https = [], [], []
-                stages: list[dict[str, float]] = []
-                for _ in range(n):
+                base = {"api": server.url, "operator": (body.get("operator") or {}).get("url")}
+                aborters = {
+                    route: clients.enter_context(
+                        httpx.Client(base_url=base[route], headers=headers, timeout=60.0)
+                    )
+                    for route in routes
+                }
+                # off the controller's CPU, as a console on another machine (before the stream
+                # threads start: they inherit them)
+                client_cpus = kept.enter_context(kept_off(controller.get("cpu")))
+                for k in range(n * len(routes)):
+                    route = routes[k % len(routes)]
+                    got = figures[route]
+                    # one stream at a time, the cycle's route's: a second one read beside it
+                    # would take this client's GIL and CPU from the one being timed
+                    stream = streams[route] = _Stream(
+                        str(base[route]).replace("http://", "ws://") + "/api/v1/supervision/stream"
+                    )
                     r = client.post(
                         "/api/v1/supervision/start",
                         json={"plan_id": plan_id, "iterations": 1, "speed": speed},
@@ -148,20 +187,20 @@ def run(
                         timeout=120,
                     )
                     t0 = time.monotonic()
-                    r = client.post("/api/v1/supervision/abort")
+                    r = aborters[route].post("/api/v1/supervision/abort")
                     http_s = time.monotonic() - t0
                     r.raise_for_status()
-                    body = r.json()
-                    if body["action"] != "retract":
-                        raise RuntimeError(f"abort did not retract: {body}")
+                    answer = r.json()
+                    if answer["action"] != "retract":
+                        raise RuntimeError(f"abort did not retract: {answer}")
                     _, t_frame, _ = stream.first(
                         lambda f, rid=run_id: f["run_id"] == rid and f["workphase"] == "retracting",
                         since=i,
                         timeout=30,
                     )
-                    latencies.append(t_frame - t0)
-                    acks.append(body["ack_ms"] / 1e3)
-                    https.append(http_s)
+                    got["latencies"].append(t_frame - t0)
+                    got["acks"].append(answer["ack_ms"] / 1e3)
+                    got["https"].append(http_s)
                     stream.first(
                         lambda f, rid=run_id: (
                             f["run_id"] == rid and f["workphase"] in ("aborted", "fault")
@@ -169,35 +208,62 @@ def run(
                         since=i,
                         timeout=60,
                     )
-                    stages.append(_stages(client, t0, t_frame))
+                    got["stages"].append(_stages(client, t0, t_frame))
+                    streams.pop(route).close()
         finally:
-            if stream is not None:
+            for stream in streams.values():
                 stream.close()
             kept.close()
             server.stop()
-    ms = 1e3 * np.asarray(latencies)
+    out = {
+        "name": "abort_latency",
+        **_figures(figures[routes[0]], n),
+        "via": routes[0],
+        "speed": speed,
+        "viewer": viewer,
+        "realtime": realtime,
+        "client_nice": client_nice,
+        "controller_cpu": controller.get("cpu"),
+        "client_cpus": client_cpus,
+    }
+    if len(routes) > 1:
+        out["api"] = _figures(figures["api"], n)
+    out["wall_s"] = time.perf_counter() - t_start
+    return out
+
+
+def _figures(got: dict[str, list], n: int) -> dict[str, Any]:
+    import numpy as np
+
+    ms = 1e3 * np.asarray(got["latencies"])
     p99 = float(np.percentile(ms, 99))
     return {
-        "name": "abort_latency",
         "aborts": n,
         "p50_ms": float(np.percentile(ms, 50)),
         "p99_ms": p99,
         "max_ms": float(ms.max()),
         "mean_ms": float(ms.mean()),
-        "ack_p50_ms": float(np.percentile(1e3 * np.asarray(acks), 50)),
-        "ack_p99_ms": float(np.percentile(1e3 * np.asarray(acks), 99)),
-        "http_p50_ms": float(np.percentile(1e3 * np.asarray(https), 50)),
+        "ack_p50_ms": float(np.percentile(1e3 * np.asarray(got["acks"]), 50)),
+        "ack_p99_ms": float(np.percentile(1e3 * np.asarray(got["acks"]), 99)),
+        "http_p50_ms": float(np.percentile(1e3 * np.asarray(got["https"]), 50)),
         "target_p99_ms": TARGET_P99_MS,
         "meets_target": p99 <= TARGET_P99_MS,
-        "speed": speed,
-        "viewer": viewer,
-        "realtime": realtime,
-        "stages_ms": stage_summary(stages),
-        "client_nice": client_nice,
-        "controller_cpu": controller.get("cpu"),
-        "client_cpus": client_cpus,
-        "wall_s": time.perf_counter() - t_start,
+        "stages_ms": stage_summary(got["stages"]),
     }
+
+
+def _wait_operator(client: Any) -> dict[str, Any]:
+    """``GET /supervision`` once the operator process is ready (it starts with the server)."""
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        body = client.get("/api/v1/supervision").json()
+        operator = body.get("operator")
+        if operator is None:
+            raise RuntimeError("the server runs no operator process (ppsr serve --no-operator?)")
+        if operator.get("ready"):
+            return body
+        time.sleep(0.1)
+    raise RuntimeError("the operator process never became ready")
 
 
 #: The abort's way, stage by stage (``GET /supervision``'s ``controller.last_abort``).
@@ -282,8 +348,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--speed", type=float, default=20.0)
     parser.add_argument("--no-viewer", action="store_true")
     parser.add_argument("--no-realtime", action="store_true", help="ppsr serve --no-realtime")
+    parser.add_argument(
+        "--via",
+        choices=["operator", "api", "both"],
+        default="both",
+        help="the route of the aborts and their stream (both: alternating, side by side)",
+    )
     args = parser.parse_args(argv)
-    report = run(args.aborts, args.speed, not args.no_viewer, realtime=not args.no_realtime)
+    report = run(
+        args.aborts, args.speed, not args.no_viewer, realtime=not args.no_realtime, via=args.via
+    )
     print(json.dumps(report, indent=2))
     return 0
 

@@ -212,11 +212,18 @@ async def _stream_client(
 
 
 async def _operator(
-    base: str, plan_id: str, window: _Window, tally: _Tally, frames: list[tuple]
+    base: str,
+    plan_id: str,
+    window: _Window,
+    tally: _Tally,
+    frames: list[tuple],
+    abort_base: str | None = None,
 ) -> None:
     """Keeps a supervised run going at speed 1 (fixed synchronizer) until the window ends:
     start, wait (on the first stream client's frames) until the needle is out, abort, time the
-    abort to the first ``retracting`` frame, wait for ``aborted``, start again."""
+    abort to the first ``retracting`` frame, wait for ``aborted``, start again. The aborts go
+    to ``abort_base`` (the server's operator process, ``server/supervision/operator.py``;
+    None: the REST API at ``base``)."""
     import httpx
 
     async def first(pred, since: int, until: float) -> int | None:
@@ -251,7 +258,7 @@ async def _operator(
         if i is None:  # the window closed first: stop the run, and let it end before the
             # next cycle (the window may be extended for more aborts; a start while this run
             # still retracts is refused with 409)
-            await client.post("/api/v1/supervision/abort")
+            await aborter.post("/api/v1/supervision/abort")
             await first(lambda f: f[4] == rid and f[3] in _FINAL, since, time.perf_counter() + 30)
             return
         if frames[i][3] in _FINAL:  # ended before the needle was out (a fault?)
@@ -259,7 +266,7 @@ async def _operator(
             await fault_reason(client, frames[i][3])
             return
         t0 = time.perf_counter()
-        r = await client.post("/api/v1/supervision/abort")
+        r = await aborter.post("/api/v1/supervision/abort")
         if r.status_code != 200 or r.json()["action"] != "retract":
             tally.errors.append(f"supervision abort: HTTP {r.status_code}: {r.text[:200]}")
         until = min(t0 + 30.0, window.end + 15.0)
@@ -290,7 +297,10 @@ async def _operator(
         tally.fault_reasons.append(str(reason)[:200])
 
     headers = {"Authorization": f"Bearer {_TOKEN}"}
-    async with httpx.AsyncClient(base_url=base, headers=headers, timeout=30.0) as client:
+    async with (
+        httpx.AsyncClient(base_url=base, headers=headers, timeout=30.0) as client,
+        httpx.AsyncClient(base_url=abort_base or base, headers=headers, timeout=30.0) as aborter,
+    ):
         while time.perf_counter() < window.end:
             try:
                 await cycle(client)
@@ -307,6 +317,7 @@ _OPERATOR_FIELDS = ("errors", "stream_errors", "runs", "fault_reasons", "abort_m
 
 def _operator_main(
     base: str,
+    abort_base: str,
     ws_url: str,
     plan_id: str,
     end: Any,
@@ -331,7 +342,7 @@ def _operator_main(
         stop = asyncio.Event()
         stream = asyncio.create_task(_stream_client(ws_url, window, stop, frames, tally))
         try:
-            await _operator(base, plan_id, window, tally, frames)
+            await _operator(base, plan_id, window, tally, frames, abort_base)
         finally:
             stop.set()
             await stream
@@ -356,10 +367,13 @@ async def _drive(
     rest_clients: int = REST_CLIENTS,
     min_aborts: int = 0,
     controller_cpu: int | None = None,
+    operator_url: str | None = None,
 ) -> Any:
-    """The load phase: the REST clients and the second stream client on this loop, the
-    operator and the first stream client in their own process (:func:`_operator_main`, off
-    ``controller_cpu``).
+    """The load phase: the REST clients and the other stream clients on this loop, the
+    operator and the stream client it watches in their own process (:func:`_operator_main`,
+    off ``controller_cpu``). With ``operator_url`` (the server's operator process) the
+    operator's aborts and its stream go there, and :data:`STREAM_CLIENTS` streams still load
+    the REST API's port.
 
     Returns:
         ``(tally, start, end, operator_cpu_s)``.
@@ -367,19 +381,30 @@ async def _drive(
     ctx = multiprocessing.get_context("spawn")
     tally = _Tally(plan_ids=[plan_id])
     ws_url = base.replace("http://", "ws://") + "/api/v1/supervision/stream"
+    watch_url = (operator_url or base).replace("http://", "ws://") + "/api/v1/supervision/stream"
     start = time.perf_counter()
     end = ctx.RawValue("d", start + duration_s)  # shared with the operator's process
     window = _Window(end, start + 4.0 * duration_s, min_aborts)
     receive, send = ctx.Pipe(duplex=False)
     operator = ctx.Process(
         target=_operator_main,
-        args=(base, ws_url, plan_id, end, window.latest, min_aborts, send, controller_cpu),
+        args=(
+            base,
+            operator_url or base,
+            watch_url,
+            plan_id,
+            end,
+            window.latest,
+            min_aborts,
+            send,
+            controller_cpu,
+        ),
         name="bench-load-operator",
         daemon=True,
     )
     operator.start()
     send.close()
-    tally.streams = [[] for _ in range(STREAM_CLIENTS)]
+    tally.streams = [[] for _ in range(STREAM_CLIENTS + (operator_url is not None))]
     stop = asyncio.Event()
     streams = [
         asyncio.create_task(_stream_client(ws_url, window, stop, frames, tally))
@@ -472,6 +497,7 @@ def run(
     hogs: int = 0,
     min_aborts: int = 0,
     plan_workers: int | None = None,
+    operator: bool = True,
 ) -> dict[str, Any]:
     """Load the real server for ``duration_s`` seconds and report what held.
 
@@ -488,6 +514,8 @@ def run(
             this many aborts (>= 20 for a meaningful p99).
         plan_workers: ``ppsr serve --plan-workers`` (None: its default, builds off the API
             process; 0: builds in the API process, as before issue 10).
+        operator: ``ppsr serve``'s default, the operator process (the timed aborts and their
+            stream go to it); False runs it with ``--no-operator`` (both on the REST API).
 
     Returns:
         ``{"name": "load", "duration_s", "rest_clients", "stream_clients", "think_s",
@@ -515,7 +543,11 @@ def run(
     client_nice = raise_client_priority()
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="ppsr-bench-load-") as tmp:
-        extra = () if plan_workers is None else ("--plan-workers", str(plan_workers))
+        extra: tuple[str, ...] = (
+            () if plan_workers is None else ("--plan-workers", str(plan_workers))
+        )
+        if not operator:
+            extra = (*extra, "--no-operator")
         server = ServeProcess(Path(tmp) / "data", _TOKEN, *extra, viewer=viewer)
         try:
             headers = {"Authorization": f"Bearer {_TOKEN}"}
@@ -524,7 +556,9 @@ def run(
                 r = client.post("/api/v1/plans", json=SHORT_PLAN)
                 r.raise_for_status()
                 plan_id = r.json()["id"]
-                ctl0 = client.get("/api/v1/supervision").json().get("controller") or {}
+                sup0 = client.get("/api/v1/supervision").json()
+                ctl0 = sup0.get("controller") or {}
+                operator_url = (sup0.get("operator") or {}).get("url")
             # the issue's load run has the dashboard open: a connected browser makes it send
             host = server.url.removeprefix("http://")
             browser = start_browser(host, _TOKEN, 3600.0) if viewer else None
@@ -549,6 +583,7 @@ def run(
                         rest_clients,
                         min_aborts,
                         ctl0.get("cpu"),
+                        operator_url,
                     )
                 )
                 cpu1 = (_proc_cpu_s(server.proc.pid), time.process_time(), _machine_busy())
@@ -583,6 +618,7 @@ def run(
         "duration_s": float(end - start),
         "rest_clients": rest_clients,
         "stream_clients": STREAM_CLIENTS,
+        "aborts_via": "api" if operator_url is None else "operator",
         "think_s": think_s,
         "plan_fraction": plan_fraction,
         "plan_workers": plan_workers,

@@ -62,6 +62,8 @@ def rows(d: dict[str, Any]) -> list[tuple[str, str, str]]:
             "",
         ),
     ]
+    from bench.run import _api_route
+
     srv = d.get("server") or {}
     api, ab = _part(srv, "api_latency"), _part(srv, "abort_latency")
     vc, ld = _part(srv, "viewer_cpu"), _part(srv, "load")
@@ -73,9 +75,15 @@ def rows(d: dict[str, Any]) -> list[tuple[str, str, str]]:
                 "",
             ),
             (
-                f"abort -> first retracting frame, p50 / p99 over {ab.get('aborts', 'n/a')}",
+                f"abort -> first retracting frame, p50 / p99 over {ab.get('aborts', 'n/a')}"
+                + (" (operator process)" if ab.get("via") == "operator" else ""),
                 f"{_f(ab.get('p50_ms'), '{:.1f}')} / {_f(ab.get('p99_ms'), '{:.1f}')} ms",
                 "p99 <= 10 ms",
+            ),
+            (
+                "the same on the REST API's port, alternating with it in that run",
+                _api_route(ab),
+                "",
             ),
             (
                 "viewer CPU at 30 Hz, one browser",
@@ -90,7 +98,13 @@ def rows(d: dict[str, Any]) -> list[tuple[str, str, str]]:
             out.append(
                 (
                     f"load: {ld.get('rest_clients')} REST clients + {ld.get('stream_clients')} "
-                    f"streams, {_f(ld.get('duration_s'), '{:.0f}')} s",
+                    "streams"
+                    + (
+                        " (+ the timed one, on the operator's port)"
+                        if ld.get("aborts_via") == "operator"
+                        else ""
+                    )
+                    + f", {_f(ld.get('duration_s'), '{:.0f}')} s",
                     f"{ld.get('requests')} requests ({_f(ld.get('requests_per_s'), '{:.0f}')}/s), "
                     f"{ld.get('errors')} errors; latency p50 {_f(lat.get('p50'), '{:.0f}')} / "
                     f"p99 {_f(lat.get('p99'), '{:.0f}')} ms; streams "
@@ -100,11 +114,24 @@ def rows(d: dict[str, Any]) -> list[tuple[str, str, str]]:
                     "0 errors, streams >= 30 /s",
                 )
             )
-        from bench.run import _abort_split, _aborts, _late, _late_where, _pace, _priority
+        from bench.run import (
+            _abort_parts,
+            _abort_split,
+            _aborts,
+            _late,
+            _late_where,
+            _pace,
+            _priority,
+        )
 
         sat = _part(srv, "saturated")
         out += [
             ("load: abort -> first retracting frame, p99", _aborts(ld, "p99"), "<= 20 ms"),
+            (
+                "load: the aborts' parts, p50 / p99: client -> handler ; server ; -> client",
+                _abort_parts(ld),
+                "",
+            ),
             (
                 "load: the slowest abort, client -> handler / server / -> client",
                 _abort_split(ld),

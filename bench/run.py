@@ -201,6 +201,11 @@ def _server_rows(srv: dict[str, Any]) -> list[tuple[str, str, str]]:
             fig("abort_latency", "{:.1f} / {:.1f} ms", "p50_ms", "p99_ms"),
             "p99 <= 10 ms",
         ),
+        (
+            "the same on the REST API's port (alternating)",
+            _api_route(srv.get("abort_latency", {})),
+            "",
+        ),
         ("aborts measured", fig("abort_latency", "{}", "aborts"), ">= 50"),
         (
             "viewer CPU at 30 Hz, 1 browser",
@@ -216,6 +221,11 @@ def _server_rows(srv: dict[str, Any]) -> list[tuple[str, str, str]]:
         ("load: REST latency p50 / p99", _load_latency(srv.get("load", {})), ""),
         ("load: stream rate per client (min)", _load_stream(srv.get("load", {})), ">= 30 /s"),
         ("load: abort -> retracting p99", _aborts(srv.get("load", {}), "p99"), "<= 20 ms"),
+        (
+            "load: abort's parts p50 / p99 (client -> handler ; server ; -> client)",
+            _abort_parts(srv.get("load", {})),
+            "",
+        ),
         (
             "load: slowest abort's way (client -> handler / server / -> client)",
             _abort_split(srv.get("load", {})),
@@ -237,6 +247,14 @@ def _server_rows(srv: dict[str, Any]) -> list[tuple[str, str, str]]:
     ]
 
 
+def _api_route(d: dict[str, Any]) -> str:
+    """The abort bench's REST-API figures, measured alternating with the operator's."""
+    api = d.get("api") or {}
+    if "p99_ms" not in api:
+        return "n/a"
+    return f"{api['p50_ms']:.1f} / {api['p99_ms']:.1f} ms ({api['aborts']} aborts)"
+
+
 def _abort_split(d: dict[str, Any]) -> str:
     """Where the slowest timed abort of a load run spent its time (``abort_split_ms``)."""
     xs, splits = d.get("abort_to_retracting_ms") or [], d.get("abort_split_ms") or []
@@ -249,6 +267,24 @@ def _abort_split(d: dict[str, Any]) -> str:
     return (
         f"{xs[i]:.1f} ms = {sp['to_handler']:.1f} / {sp['server']:.1f} / {sp['to_client']:.1f} ms"
     )
+
+
+def _abort_parts(d: dict[str, Any]) -> str:
+    """p50 / p99 of each part of a load run's timed aborts, client -> handler / in the server
+    (handler -> frame sent) / -> client (``abort_split_ms``), and which process took them."""
+    import numpy as np
+
+    splits = [sp for sp in d.get("abort_split_ms") or [] if sp]
+    if not splits:
+        return "n/a"
+    parts = []
+    for key in ("to_handler", "server", "to_client"):
+        xs = [sp[key] for sp in splits]
+        parts.append(f"{np.percentile(xs, 50):.1f} / {np.percentile(xs, 99):.1f}")
+    via = {"operator": "the operator process", "api": "the REST API"}.get(
+        str(d.get("aborts_via")), "n/a"
+    )
+    return " ; ".join(parts) + f" ms (via {via})"
 
 
 def _aborts(d: dict[str, Any], *stats: str) -> str:
