@@ -216,6 +216,8 @@ class Mirror:
     # --- from the controller ------------------------------------------------------------------
 
     def on_controller(self, message: tuple[Any, ...]) -> None:
+        if message[1] is None:  # outside a run: the session ignores it too
+            return
         if message[1] != self._state.run_id:
             if len(self._early) < MAX_EARLY:
                 self._early.append(message)

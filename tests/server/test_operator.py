@@ -103,6 +103,7 @@ def test_controller_messages_wait_for_the_server_to_announce_their_run() -> None
     mirror.on_controller(("iteration", "r1", {"iteration": 1}, {"iteration": 1}))
     assert mirror.state.iteration == 1 and mirror.state.history[0]["iteration"] == 1
     mirror.on_controller(("publish", "old", {"depth_m": 0.5}, {}))  # another run's: dropped
+    mirror.on_controller(("publish", None, {"depth_m": 0.7}, {}))  # outside a run: dropped
     assert mirror.state.depth_m == 0.01
 
 
@@ -288,7 +289,9 @@ def test_the_operator_process_aborts_a_puncture_and_the_server_audits_it(operate
     assert mine[0].before == "inserting" and mine[0].after == "retracting"
     # its way, stage by stage, in the controller's figures
     last = wait_for(lambda: session.controller_info()["last_abort"] or {}, 5.0)
-    assert 0.0 < last["command_written"] < last["controller_seen"] < last["ws_sent"], last
+    # (the controller, on another CPU, may see the command before its writer stamps it)
+    assert last["handler"] == 0.0 < last["command_written"] < last["ws_sent"], last
+    assert 0.0 < last["controller_seen"] < last["acted"] < last["ws_sent"], last
     # a REST abort afterwards is the harmless no-op
     assert session.abort("operator")["action"] == "none"
     assert session.operator_info()["aborts"] == 2
