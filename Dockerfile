@@ -28,7 +28,8 @@ ENV PATH=/opt/venv/bin:$PATH \
     PYTHONDONTWRITEBYTECODE=1 \
     PPSR_ASSETS_DIR=/opt/ppsr/ui_assets \
     PPSR_DATA_DIR=/data \
-    PPSR_PORT=8000
+    PPSR_PORT=8000 \
+    PPSR_OPERATOR_PORT=8001
 RUN groupadd --system --gid 10001 ppsr \
     && useradd --system --uid 10001 --gid ppsr --home-dir /home/ppsr --create-home ppsr \
     && mkdir -p /data \
@@ -38,7 +39,7 @@ COPY ui_assets /opt/ppsr/ui_assets
 USER ppsr
 WORKDIR /home/ppsr
 VOLUME ["/data"]
-EXPOSE 8000
+EXPOSE 8000 8001
 HEALTHCHECK --interval=30s --timeout=5s --start-period=20s --retries=3 \
     CMD ["python", "-c", "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/api/v1/health' % os.environ.get('PPSR_PORT', '8000'), timeout=4)"]
 CMD ["ppsr", "serve", "--host", "0.0.0.0"]

@@ -224,7 +224,9 @@ def test_dockerfile_installs_like_the_makefile_and_runs_safely() -> None:
     assert "COPY ui_assets /opt/ppsr/ui_assets" in dockerfile
     users = re.findall(r"^USER (\S+)", dockerfile, re.M)
     assert users and users[-1] not in ("root", "0")
-    assert re.findall(r"^EXPOSE (.+)$", dockerfile, re.M) == ["8000"]
+    # the API and the operator process (the abort and the stream, server/supervision/operator.py)
+    assert re.findall(r"^EXPOSE (.+)$", dockerfile, re.M) == ["8000 8001"]
+    assert "PPSR_OPERATOR_PORT=8001" in dockerfile
     assert re.search(r'^VOLUME \["/data"\]', dockerfile, re.M)
     assert "/api/v1/health" in dockerfile and "urllib.request" in dockerfile
     assert dockerfile.rstrip().endswith('CMD ["ppsr", "serve", "--host", "0.0.0.0"]')
