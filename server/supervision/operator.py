@@ -375,11 +375,12 @@ async def _serve(
 ) -> None:
     import uvicorn
     from starlette.applications import Starlette
+    from starlette.exceptions import HTTPException
     from starlette.requests import Request
     from starlette.responses import JSONResponse
     from starlette.routing import Route, WebSocketRoute
 
-    from server.auth import TokenRegistry, bearer_token
+    from server.auth import TokenRegistry, authenticate
     from server.supervision.stream import serve_stream
 
     loop = asyncio.get_running_loop()
@@ -451,16 +452,12 @@ async def _serve(
     loop.add_reader(inbox.fileno(), on_inbox)
     loop.add_reader(ctl.fileno(), on_controller_socket)
 
-    def authorized(request: Request) -> str | None:
-        return tokens.resolve(bearer_token(request.headers.get("authorization")))
-
     async def abort(request: Request) -> JSONResponse:
-        actor = authorized(request)
-        if actor is None:
+        try:  # the API's 401s: the same body, the same WWW-Authenticate
+            actor = authenticate(tokens, request.headers.get("authorization"))
+        except HTTPException as exc:
             return JSONResponse(
-                {"detail": "missing or invalid bearer token", "code": "unauthorized"},
-                status_code=401,
-                headers={"WWW-Authenticate": "Bearer"},
+                {"detail": exc.detail}, status_code=exc.status_code, headers=exc.headers
             )
         return JSONResponse(await mirror.abort(actor))
 

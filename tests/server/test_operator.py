@@ -264,7 +264,11 @@ def _needle_out(run_id: str):
 
 def test_the_operator_process_aborts_a_puncture_and_the_server_audits_it(operated, store) -> None:
     session, url = operated
-    assert httpx.post(f"{url}/api/v1/supervision/abort").status_code == 401
+    refused = httpx.post(f"{url}/api/v1/supervision/abort")  # as the API refuses it
+    assert refused.status_code == 401 and refused.headers["www-authenticate"] == "Bearer"
+    assert refused.json()["detail"]["code"] == "unauthorized"
+    wrong = {"Authorization": "Bearer not-a-token-of-this-server"}
+    assert httpx.post(f"{url}/api/v1/supervision/abort", headers=wrong).status_code == 401
     idle = httpx.post(f"{url}/api/v1/supervision/abort", headers=AUTH).json()
     assert idle["action"] == "none" and idle["from"] == "idle"
     run_id = session.start(PLAN_ID, "operator", iterations=1, speed=1.0, synchronizer="fixed")[
