@@ -65,6 +65,8 @@ from server.supervision.state import (
     abort_action,
     abort_answer,
     abort_ignored,
+    change_message,
+    controller_changes,
 )
 
 logger = logging.getLogger(__name__)
@@ -130,7 +132,8 @@ def snapshot_from(fields: Mapping[str, Any]) -> SessionState:
     return SessionState(**{k: _freeze(v) for k, v in fields.items()})
 
 
-def _frozen(changes: Mapping[str, Any]) -> dict[str, Any]:
+def _refrozen(changes: Mapping[str, Any]) -> dict[str, Any]:
+    """Snapshot fields the server sent thawed (``OperatorLink.forward``), read-only again."""
     return {k: _freeze(v) for k, v in changes.items()}
 
 
@@ -202,7 +205,7 @@ class Mirror:
         kind = message[0]
         if kind == "changes":
             before = self._state.run_id
-            self._publish(**_frozen(message[1]))
+            self._publish(**_refrozen(message[1]))
             if self._state.run_id != before:
                 early, self._early = self._early, []
                 for m in early:
@@ -228,7 +231,7 @@ class Mirror:
         t_read = time.monotonic()
         kind, run_id = message[0], message[1]
         if kind == "publish":
-            self._publish(**_frozen(message[2]))
+            self._publish(**controller_changes(message[2]))
         elif kind == "change":
             ev = message[2]
             timeline = ev.get("abort_timeline")
@@ -238,8 +241,8 @@ class Mirror:
             workphase, reason = ev["workphase"], ev["reason"]
             text = ev["message"]
             if text is None:
-                text = f"{self._state.workphase} -> {workphase}" + (f": {reason}" if reason else "")
-            changes = _frozen(ev["changes"])
+                text = change_message(self._state.workphase, workphase, reason)
+            changes = controller_changes(ev["changes"])
             self._publish(workphase=workphase, reason=reason, message=text, **changes)
             if mine:
                 self.abort_timeline["published"] = time.monotonic()
@@ -248,7 +251,8 @@ class Mirror:
                 self.abort_timeline.update(message[2])
         elif kind == "iteration":
             _, _, record, changes = message
-            self._publish(history=(*self._state.history, _freeze(record)), **_frozen(changes))
+            history = (*self._state.history, _freeze(record))
+            self._publish(history=history, **controller_changes(changes))
 
     def note_sent(self, state: SessionState, woken: float) -> None:
         """A stream sent ``state``: the first ``retracting`` frame of this process's abort

@@ -63,6 +63,8 @@ from server.supervision.state import (
     abort_action,
     abort_answer,
     abort_ignored,
+    change_message,
+    controller_changes,
 )
 from server.traces import summary_of
 
@@ -384,7 +386,7 @@ class SupervisionSession:
         """Publish a workphase change at once, then queue its audit entry."""
         before = self._state.workphase
         if message is None:
-            message = f"{before} -> {workphase.value}" + (f": {reason}" if reason else "")
+            message = change_message(before, workphase.value, reason)
         run.workphase = workphase.value  # before the publish: waiters check it on notify
         state = self._publish(
             _forward, workphase=workphase.value, reason=reason, message=message, **changes
@@ -947,7 +949,7 @@ class SupervisionSession:
             _, run_id, changes, stats = message
             self._info.stats = stats
             if self._current(run_id) is not None:
-                self._publish(False, **_frozen(changes))
+                self._publish(False, **controller_changes(changes))
         elif kind == "change":
             _, run_id, ev = message
             self._info.stats = ev["stats"]
@@ -965,7 +967,7 @@ class SupervisionSession:
                 reason=ev["reason"],
                 message=ev["message"],
                 _forward=False,
-                **_frozen(ev["changes"]),
+                **controller_changes(ev["changes"]),
             )
             if timeline is not None:
                 run.abort_timeline["published"] = time.monotonic()
@@ -978,7 +980,7 @@ class SupervisionSession:
             if run is None:
                 return
             run.history.append(_freeze(record))
-            self._publish(False, history=tuple(run.history), **_frozen(changes))
+            self._publish(False, history=tuple(run.history), **controller_changes(changes))
         elif kind == "abort_timeline":
             run = self._current(message[1])
             if run is not None:
@@ -1049,14 +1051,6 @@ def _relative_ms(timeline: Mapping[str, float]) -> dict[str, float]:
         ((k, 1e3 * (v - t0)) for k, v in timeline.items() if k not in plain), key=lambda kv: kv[1]
     )
     return {**dict(stamps), **plain}
-
-
-def _frozen(changes: Mapping[str, Any]) -> dict[str, Any]:
-    """Snapshot fields from the controller, made read-only as ``SessionState`` keeps them."""
-    out = dict(changes)
-    if "errors" in out:
-        out["errors"] = MappingProxyType(dict(out["errors"]))
-    return out
 
 
 # --- helpers --------------------------------------------------------------------------------

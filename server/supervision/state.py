@@ -114,6 +114,20 @@ def _freeze(obj: Any) -> Any:
     return obj
 
 
+def controller_changes(changes: Mapping[str, Any]) -> dict[str, Any]:
+    """Snapshot fields as the controller sends them, made read-only as ``SessionState`` keeps
+    them (its ``errors`` is a plain dict; every other field is immutable already)."""
+    out = dict(changes)
+    if "errors" in out:
+        out["errors"] = MappingProxyType(dict(out["errors"]))
+    return out
+
+
+def change_message(before: str, after: str, reason: str | None) -> str:
+    """The human-readable event of a workphase change that came without one."""
+    return f"{before} -> {after}" + (f": {reason}" if reason else "")
+
+
 def _thaw(obj: Any) -> Any:
     """JSON-ready copy of a frozen value (non-finite floats become None)."""
     if isinstance(obj, Mapping):
