@@ -193,6 +193,7 @@ def create_app(
     api.include_router(ct_series.router)
     app.include_router(api)
     app.state.session = None
+    app.state.owned_operator_socket = None
     app.state.dashboard = None
     app.state.viewer = None
     if settings.viewer:
@@ -277,6 +278,7 @@ def _open_supervision(
     operator = None
     if operator_socket is None and settings.operator_port is not None:
         operator_socket = listen(settings.host, settings.operator_port)
+        app.state.owned_operator_socket = operator_socket  # closed by _close_supervision
     if operator_socket is not None:
         host, port = operator_socket.getsockname()[:2]
         host = "127.0.0.1" if host in ("0.0.0.0", "::", "") else host
@@ -351,3 +353,6 @@ def _close_supervision(app: FastAPI) -> None:
     session, app.state.session = app.state.session, None
     if session is not None:
         session.close()
+    owned, app.state.owned_operator_socket = app.state.owned_operator_socket, None
+    if owned is not None:  # bound by _open_supervision; ``ppsr serve`` closes its own
+        owned.close()

@@ -892,6 +892,9 @@ class ControllerPublic(ResponseModel):
     """Where the late ticks' time went (None before the first puncture)."""
     dropped_frames: int
     """State frames the controller dropped because the server did not drain its pipe."""
+    operator_dropped_frames: int = 0
+    """State frames the controller dropped because the operator process's socket was full (the
+    operator process not reading); workphase changes are kept, never dropped."""
     heartbeat_worst_gap_ms: float = 0.0
     """Longest interval between two of the server's heartbeats to this controller (written
     every 50 ms; the controller's dead-man trips past 200 ms in the puncture) [ms]."""

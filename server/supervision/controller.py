@@ -180,6 +180,8 @@ class TickStats:
     consecutive_late: int = 0
     worst_late_ms: float = 0.0
     dropped_frames: int = 0
+    #: State frames the operator process's socket did not take (``channel.OperatorSocket``).
+    operator_dropped_frames: int = 0
     #: Where the late ticks' time went (``server.supervision.ticktime``).
     late: LateTicks = field(default_factory=LateTicks)
 
@@ -192,6 +194,7 @@ class TickStats:
             "late_step_fraction": (self.late_steps / self.steps) if self.steps else 0.0,
             "worst_late_ms": self.worst_late_ms,
             "dropped_frames": self.dropped_frames,
+            "operator_dropped_frames": self.operator_dropped_frames,
             "late_ticks": self.late.to_dict(),
         }
 
@@ -371,6 +374,7 @@ class _Controller:
         if message[0] in OPERATOR_KINDS:
             self.op.send(data, droppable=droppable)
         self.stats.dropped_frames = self.out.dropped
+        self.stats.operator_dropped_frames = self.op.dropped
 
     def alive(self) -> None:
         now = time.monotonic()
@@ -958,6 +962,7 @@ class ControllerInfo:
             "late_step_fraction": float(self.stats.get("late_step_fraction", 0.0)),
             "worst_late_ms": float(self.stats.get("worst_late_ms", 0.0)),
             "dropped_frames": int(self.stats.get("dropped_frames", 0)),
+            "operator_dropped_frames": int(self.stats.get("operator_dropped_frames", 0)),
             "late_ticks": self.stats.get("late_ticks"),
             "heartbeat_worst_gap_ms": float(self.heartbeat_worst_gap_ms),
             "last_fault": self.last_fault,

@@ -342,3 +342,47 @@ def test_closing_the_session_ends_its_operator_process(store, short_plan) -> Non
         return False
 
     assert wait_for(gone, 10.0)
+
+
+def test_an_operator_port_the_app_bound_is_closed_at_shutdown(tmp_path) -> None:
+    """``PPSR_OPERATOR_PORT`` without ``ppsr serve``: the lifespan binds the port and, at
+    shutdown, closes it (the port can be bound again at once)."""
+    from fastapi.testclient import TestClient
+
+    from server.config import Settings
+    from server.main import create_app
+
+    settings = Settings(data_dir=tmp_path, token=TOKEN, viewer=False, operator_port=0)
+    app = create_app(settings)
+    with TestClient(app) as client:
+        operator = client.get("/api/v1/supervision", headers=AUTH).json()["operator"]
+        port = int(operator["url"].rsplit(":", 1)[1])
+        sock = app.state.owned_operator_socket
+        assert sock is not None and sock.getsockname()[1] == port
+    assert sock.fileno() == -1
+    assert app.state.owned_operator_socket is None
+    again = socket.create_server(("127.0.0.1", port))
+    again.close()
+
+
+def test_frames_an_operator_process_does_not_read_are_dropped_and_reported(operated) -> None:
+    """A stopped operator process (SIGSTOP) fills its socket: the controller drops its frames,
+    never waits on it, and ``controller.operator_dropped_frames`` says how many; the run goes
+    on and, once the process reads again, so does its stream."""
+    session, url = operated
+    pid = session.operator_info()["pid"]
+    run_id = session.start(PLAN_ID, "operator", iterations=1, speed=1.0, synchronizer="fixed")[
+        "run_id"
+    ]
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        dropped = wait_for(lambda: session.controller_info()["operator_dropped_frames"], 60.0)
+        assert dropped, session.controller_info()
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    final = session.wait_for(lambda s: s.run_id == run_id and s.workphase in FINAL, 60.0)
+    assert final is not None and final.workphase == "done", final.workphase
+    with _stream(url) as ws:
+        frames = _until(ws, lambda f: f["run_id"] == run_id and f["workphase"] == "done", 20.0)
+    assert frames[-1]["workphase"] == "done"
+    assert session.operator_info()["restarts"] == 0
