@@ -22,8 +22,10 @@ any); batch threads and processes call :func:`widen` with :attr:`CpuPartition.ev
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import logging
 import os
+import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -191,4 +193,55 @@ def widen(cpus: frozenset[int] | set[int] | None) -> str | None:
     except OSError as exc:
         logger.warning("CPU affinity %s refused: %s", sorted(cpus), exc)
         return str(exc)
+    return None
+
+
+class _SchedAttr(ctypes.Structure):
+    """Linux's ``struct sched_attr`` (``sched_setattr(2)``)."""
+
+    _fields_ = [
+        ("size", ctypes.c_uint32),
+        ("sched_policy", ctypes.c_uint32),
+        ("sched_flags", ctypes.c_uint64),
+        ("sched_nice", ctypes.c_int32),
+        ("sched_priority", ctypes.c_uint32),
+        ("sched_runtime", ctypes.c_uint64),
+        ("sched_deadline", ctypes.c_uint64),
+        ("sched_period", ctypes.c_uint64),
+        ("sched_util_min", ctypes.c_uint32),
+        ("sched_util_max", ctypes.c_uint32),
+    ]
+
+
+#: ``sched_setattr`` / ``sched_getattr`` system call numbers by machine (Linux).
+_SETATTR = {"x86_64": (314, 315), "aarch64": (274, 275)}
+
+
+def short_slice(slice_s: float) -> str | None:
+    """Ask Linux's EEVDF scheduler (6.6 and later) for a time slice of ``slice_s`` for the
+    calling thread (and the threads it starts from now on), at its policy and niceness: a
+    thread with a shorter slice than the running one's takes the CPU from it when it wakes
+    (6.12 and later), and gives the CPU back sooner when another wakes. For a thread that
+    wakes often and works briefly. Returns None, or why the OS refused (the thread keeps its
+    slice)."""
+    import platform
+
+    numbers = _SETATTR.get(platform.machine())
+    if numbers is None or not sys.platform.startswith("linux"):
+        return f"no sched_setattr on {sys.platform} {platform.machine()}"
+    libc = ctypes.CDLL(None, use_errno=True)
+    attr = _SchedAttr()
+    if libc.syscall(numbers[1], 0, ctypes.byref(attr), ctypes.sizeof(attr), 0) != 0:
+        return os.strerror(ctypes.get_errno())
+    if attr.sched_policy not in (os.SCHED_OTHER, getattr(os, "SCHED_BATCH", -1)):
+        return f"policy {attr.sched_policy} has no EEVDF slice"
+    attr.size = ctypes.sizeof(attr)
+    attr.sched_flags = 0
+    attr.sched_runtime = max(1, round(slice_s * 1e9))
+    if libc.syscall(numbers[0], 0, ctypes.byref(attr), 0) != 0:
+        return os.strerror(ctypes.get_errno())
+    got = _SchedAttr()
+    libc.syscall(numbers[1], 0, ctypes.byref(got), ctypes.sizeof(got), 0)
+    if got.sched_runtime != attr.sched_runtime:  # before 6.6 (CFS) the field is ignored
+        return f"this kernel ({platform.release()}) keeps its own slice"
     return None

@@ -23,9 +23,9 @@ How it stays out of the API process's way, and the API process out of its way:
   this process tells it (``supervision.abort``, ``via: operator``): the store keeps one writer.
   Without a controller on the socket (it is being restarted), the abort is handed to the
   server, which aborts as the REST route does and answers back.
-* **Priority**: nice :data:`NICE` where the OS allows it (above the API process's -5), off the
-  controller's CPU. Its work is bounded: at most :data:`MAX_STREAMS` streams, each frame
-  encoded once.
+* **Priority**: nice :data:`NICE` where the OS allows it (above the API process's -5) and a
+  short time slice (:data:`SLICE_S`), off the controller's CPU. Its work is bounded: at most
+  :data:`MAX_STREAMS` streams, each frame encoded once.
 * **Life**: started by the server with the controller's fork server, the listening socket
   bound by the server (so a replacement takes over the same port); it exits when the server's
   pipe closes (the server died), and the server starts a new one when it dies.
@@ -48,6 +48,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from server.cpus import short_slice
 from server.supervision.channel import (
     OPERATOR_MAX_RECORD,
     EventReader,
@@ -76,6 +77,13 @@ logger = logging.getLogger(__name__)
 #: each frame, and a console on the same machine got the frame later, not sooner (load run,
 #: abort p99 32.1 / 30.4 / 28.5 ms against 23.9 / 18.9 ms at nice -10, 20 aborts each).
 NICE = -10
+#: Its time slice under Linux's EEVDF scheduler (``server.cpus.short_slice``; the default is
+#: 0.7 ms per log2 of the CPUs, 1.4 ms here): woken, it takes the CPU from a thread with a
+#: longer slice at once instead of after that thread's slice, and it gives the CPU back soon
+#: after its frame is sent. Idle abort bench, 60 aborts a run, side by side (p99 in ms, the
+#: default slice second): client -> handler 2.4 / 4.9 against 6.4 / 5.8; stream woken ->
+#: frame sent 3.4 / 3.6 against 6.4 / 5.6; the whole way p50 4.9 / 4.6 against 5.4 / 5.0.
+SLICE_S = 1e-4
 #: Streams served at once (more are refused: its CPU is for the consoles that abort).
 MAX_STREAMS = 8
 #: Controller messages kept while the server has not yet said which run they belong to.
@@ -338,10 +346,13 @@ class Mirror:
 
 
 def _raise_priority(config: OperatorConfig) -> str:
-    """Nice :data:`NICE` where allowed, off the controller's CPU; what it got."""
+    """Nice :data:`NICE` and a :data:`SLICE_S` time slice where allowed, off the controller's
+    CPU; what it got."""
     with contextlib.suppress(OSError):
         os.nice(NICE - os.nice(0))
     got = [f"nice {os.nice(0)}"]
+    refused = short_slice(SLICE_S)
+    got.append(f"slice {1e3 * SLICE_S:g} ms" if refused is None else f"default slice ({refused})")
     if config.controller_cpu is not None and hasattr(os, "sched_setaffinity"):
         cpus = os.sched_getaffinity(0) - {config.controller_cpu}
         if cpus:

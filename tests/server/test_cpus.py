@@ -14,7 +14,15 @@ from typing import Any
 import pytest
 
 from ppsr_core.errors import InvalidInputError
-from server.cpus import CpuPartition, allowed_cpus, as_batch, batch_threads, partition, widen
+from server.cpus import (
+    CpuPartition,
+    allowed_cpus,
+    as_batch,
+    batch_threads,
+    partition,
+    short_slice,
+    widen,
+)
 from server.plans import PlanBuildPool
 from server.store import Store
 from server.studies import StudyRunner
@@ -188,3 +196,51 @@ def test_threads_started_inside_batch_threads_are_batch_work_and_the_caller_is_n
     assert refused is None
     assert seen == {"inside": os.SCHED_BATCH, "after": os.SCHED_OTHER}
     assert os.sched_getscheduler(0) == os.SCHED_OTHER
+
+
+def _thread_slice_ns() -> int | None:
+    """The calling thread's EEVDF slice from ``/proc`` (None where the kernel does not say)."""
+    try:
+        text = open(f"/proc/self/task/{threading.get_native_id()}/sched").read()
+    except OSError:
+        return None
+    for line in text.splitlines():
+        if line.startswith("se.slice"):
+            return int(line.split(":")[1])
+    return None
+
+
+def test_a_short_slice_is_the_threads_and_its_new_threads_or_the_refusal_says_why() -> None:
+    """``short_slice`` in a thread of its own (the slice stays with the thread): the kernel's
+    own figure for it and for a thread it starts; on a kernel without EEVDF slices, a reason
+    instead, and the slice unchanged."""
+    got: dict[str, Any] = {}
+
+    def child() -> None:
+        got["child"] = _thread_slice_ns()
+
+    def work() -> None:
+        got["before"] = _thread_slice_ns()
+        got["refused"] = short_slice(2e-4)
+        got["after"] = _thread_slice_ns()
+        t = threading.Thread(target=child)
+        t.start()
+        t.join()
+
+    t = threading.Thread(target=work)
+    t.start()
+    t.join()
+    if got["refused"] is not None:
+        assert isinstance(got["refused"], str) and got["refused"]
+        assert got["after"] == got["before"]
+        pytest.skip(f"no EEVDF slice here: {got['refused']}")
+    if got["after"] is None:
+        pytest.skip("this kernel does not show the slice in /proc")
+    assert got["after"] == got["child"] == 200_000, got
+
+
+def test_a_short_slice_where_there_is_no_sched_setattr_is_a_reason(monkeypatch) -> None:
+    import platform
+
+    monkeypatch.setattr(platform, "machine", lambda: "vax")
+    assert "no sched_setattr" in str(short_slice(1e-4))

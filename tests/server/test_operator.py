@@ -264,6 +264,8 @@ def _needle_out(run_id: str):
 
 def test_the_operator_process_aborts_a_puncture_and_the_server_audits_it(operated, store) -> None:
     session, url = operated
+    priority = session.operator_info()["priority"]  # what the OS granted, said either way
+    assert "nice" in priority and ("slice 0.1 ms" in priority or "default slice (" in priority)
     refused = httpx.post(f"{url}/api/v1/supervision/abort")  # as the API refuses it
     assert refused.status_code == 401 and refused.headers["www-authenticate"] == "Bearer"
     assert refused.json()["detail"]["code"] == "unauthorized"
