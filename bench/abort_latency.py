@@ -8,9 +8,10 @@ with a 2 s breathing period over 2 cycles, no heartbeat; 1 learning iteration; s
 the puncture runs as fast as the machine allows, the worst case for the server's
 responsiveness), wait for a frame in
 ``inserting`` with the needle out (depth > 1 mm), then ``POST /supervision/abort``. Latency =
-from just before the abort request is sent to the arrival of the first frame of that run in
-``retracting``. Then wait for ``aborted`` and repeat. Target (issue 10): p99 <= 10 ms over
->= 50 aborts.
+from just before the abort request's bytes are written (``bench/_abort.py``: prepared bytes on
+a kept-alive connection, not an HTTP library's machinery) to the arrival of the first frame of
+that run in ``retracting``. Then wait for ``aborted`` and repeat. Target (issue 10): p99 <= 10
+ms over >= 50 aborts.
 
 Routes (``--via``): the abort and its stream on the operator process's port (``ppsr serve``'s
 default, ``server/supervision/operator.py``), on the REST API's port, or ``both``, cycle by
@@ -32,6 +33,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bench._abort import AbortClient
 from bench._serve import SHORT_PLAN, ServeProcess, kept_off, raise_client_priority
 
 _TOKEN = "bench-abort-latency-token-0123"
@@ -154,12 +156,9 @@ def run(
                     body.get("controller") or client.get("/api/v1/supervision").json()["controller"]
                 )
                 base = {"api": server.url, "operator": (body.get("operator") or {}).get("url")}
-                aborters = {
-                    route: clients.enter_context(
-                        httpx.Client(base_url=base[route], headers=headers, timeout=60.0)
-                    )
-                    for route in routes
-                }
+                aborters = {route: AbortClient(str(base[route]), _TOKEN) for route in routes}
+                for aborter in aborters.values():
+                    clients.callback(aborter.close)
                 # off the controller's CPU, as a console on another machine (before the stream
                 # threads start: they inherit them)
                 client_cpus = kept.enter_context(kept_off(controller.get("cpu")))
@@ -186,12 +185,11 @@ def run(
                         since=len(stream.frames) - 1 if stream.frames else 0,
                         timeout=120,
                     )
-                    t0 = time.monotonic()
-                    r = aborters[route].post("/api/v1/supervision/abort")
+                    t0, status, answer = aborters[route].post()  # t0: just before the send
                     http_s = time.monotonic() - t0
-                    r.raise_for_status()
-                    answer = r.json()
-                    if answer["action"] != "retract":
+                    if status != 200 or not isinstance(answer, dict):
+                        raise RuntimeError(f"abort: HTTP {status}: {answer}")
+                    if answer.get("action") != "retract":
                         raise RuntimeError(f"abort did not retract: {answer}")
                     _, t_frame, _ = stream.first(
                         lambda f, rid=run_id: f["run_id"] == rid and f["workphase"] == "retracting",

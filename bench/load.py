@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from bench._abort import AsyncAbortClient
 from bench._serve import SHORT_PLAN, ServeProcess, kept_off, raise_client_priority
 from bench.abort_latency import stage_summary, stages_from
 from bench.viewer_cpu import browser_rates, start_browser
@@ -223,7 +224,11 @@ async def _operator(
     start, wait (on the first stream client's frames) until the needle is out, abort, time the
     abort to the first ``retracting`` frame, wait for ``aborted``, start again. The aborts go
     to ``abort_base`` (the server's operator process, ``server/supervision/operator.py``;
-    None: the REST API at ``base``)."""
+    None: the REST API at ``base``), as prepared bytes on a kept-alive connection, stamped
+    just before they are written (``bench/_abort.py``: with ``httpx`` here, abort p50 10.2 /
+    12.7 ms and max 46.7 / 26.1 over 20, against 5.0 / 4.2 and 11.7 / 12.7 with it, the runs
+    alternating: its request and response handling ran on this loop beside the frame's
+    stamp)."""
     import httpx
 
     async def first(pred, since: int, until: float) -> int | None:
@@ -258,17 +263,16 @@ async def _operator(
         if i is None:  # the window closed first: stop the run, and let it end before the
             # next cycle (the window may be extended for more aborts; a start while this run
             # still retracts is refused with 409)
-            await aborter.post("/api/v1/supervision/abort")
+            await aborter.post()
             await first(lambda f: f[4] == rid and f[3] in _FINAL, since, time.perf_counter() + 30)
             return
         if frames[i][3] in _FINAL:  # ended before the needle was out (a fault?)
             tally.runs.append(frames[i][3])
             await fault_reason(client, frames[i][3])
             return
-        t0 = time.perf_counter()
-        r = await aborter.post("/api/v1/supervision/abort")
-        if r.status_code != 200 or r.json()["action"] != "retract":
-            tally.errors.append(f"supervision abort: HTTP {r.status_code}: {r.text[:200]}")
+        t0, status, answer = await aborter.post()  # t0: just before the request's bytes
+        if status != 200 or not isinstance(answer, dict) or answer.get("action") != "retract":
+            tally.errors.append(f"supervision abort: HTTP {status}: {str(answer)[:200]}")
         until = min(t0 + 30.0, window.end + 15.0)
         j = await first(lambda f: f[4] == rid and f[3] != "inserting", i, until)
         if j is None or frames[j][3] != "retracting":
@@ -297,18 +301,19 @@ async def _operator(
         tally.fault_reasons.append(str(reason)[:200])
 
     headers = {"Authorization": f"Bearer {_TOKEN}"}
-    async with (
-        httpx.AsyncClient(base_url=base, headers=headers, timeout=30.0) as client,
-        httpx.AsyncClient(base_url=abort_base or base, headers=headers, timeout=30.0) as aborter,
-    ):
-        while time.perf_counter() < window.end:
-            try:
-                await cycle(client)
-                if len(tally.abort_ms) < window.min_aborts:  # a longer phase for a real p99
-                    window.end = max(window.end, min(window.latest, time.perf_counter() + 5.0))
-            except (httpx.HTTPError, ValueError, KeyError) as exc:
-                tally.errors.append(f"operator: {type(exc).__name__}: {exc}")
-                await asyncio.sleep(0.5)
+    aborter = AsyncAbortClient(abort_base or base, _TOKEN)
+    try:
+        async with httpx.AsyncClient(base_url=base, headers=headers, timeout=30.0) as client:
+            while time.perf_counter() < window.end:
+                try:
+                    await cycle(client)
+                    if len(tally.abort_ms) < window.min_aborts:  # a longer phase: a real p99
+                        window.end = max(window.end, min(window.latest, time.perf_counter() + 5))
+                except (httpx.HTTPError, OSError, ValueError, KeyError) as exc:
+                    tally.errors.append(f"operator: {type(exc).__name__}: {exc}")
+                    await asyncio.sleep(0.5)
+    finally:
+        await aborter.close()
 
 
 #: What the operator's process sends back (``_Tally`` fields).

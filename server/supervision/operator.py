@@ -84,6 +84,8 @@ NICE = -10
 #: default slice second): client -> handler 2.4 / 4.9 against 6.4 / 5.8; stream woken ->
 #: frame sent 3.4 / 3.6 against 6.4 / 5.6; the whole way p50 4.9 / 4.6 against 5.4 / 5.0.
 SLICE_S = 1e-4
+#: How long an idle client connection is kept open [s].
+KEEP_ALIVE_S = 75
 #: Streams served at once (more are refused: its CPU is for the consoles that abort).
 MAX_STREAMS = 8
 #: Controller messages kept while the server has not yet said which run they belong to.
@@ -497,6 +499,9 @@ async def _serve(
             log_level="warning",
             proxy_headers=False,
             server_header=False,
+            # a console's connection stays open between aborts (uvicorn's default closes it
+            # after 5 s idle), so the abort is not also a new connection
+            timeout_keep_alive=KEEP_ALIVE_S,
         )
     )
     to_server.send(("ready", {"pid": os.getpid(), "priority": priority}))

@@ -23,6 +23,7 @@ import httpx
 import pytest
 from supervision_support import FINAL, PLAN_ID, make_session
 
+from bench._abort import AbortClient
 from server.supervision.channel import (
     EventReader,
     EventWriter,
@@ -271,8 +272,11 @@ def test_the_operator_process_aborts_a_puncture_and_the_server_audits_it(operate
     assert refused.json()["detail"]["code"] == "unauthorized"
     wrong = {"Authorization": "Bearer not-a-token-of-this-server"}
     assert httpx.post(f"{url}/api/v1/supervision/abort", headers=wrong).status_code == 401
-    idle = httpx.post(f"{url}/api/v1/supervision/abort", headers=AUTH).json()
-    assert idle["action"] == "none" and idle["from"] == "idle"
+    console = AbortClient(url, TOKEN)  # one kept-alive connection, as a console keeps it
+    opened = time.monotonic()
+    status, idle = console.post()[1:]
+    assert status == 200 and idle["action"] == "none" and idle["from"] == "idle"
+    kept = console._sock
     run_id = session.start(PLAN_ID, "operator", iterations=1, speed=1.0, synchronizer="fixed")[
         "run_id"
     ]
@@ -301,6 +305,13 @@ def test_the_operator_process_aborts_a_puncture_and_the_server_audits_it(operate
     # a REST abort afterwards is the harmless no-op
     assert session.abort("operator")["action"] == "none"
     assert session.operator_info()["aborts"] == 2
+    # the console's connection outlived uvicorn's default 5 s keep-alive
+    time.sleep(max(0.0, 6.0 - (time.monotonic() - opened)))
+    try:
+        status, again = console.post()[1:]
+        assert status == 200 and again["action"] == "none" and console._sock is kept
+    finally:
+        console.close()
 
 
 def test_a_killed_operator_process_is_replaced_and_the_run_goes_on(operated) -> None:
