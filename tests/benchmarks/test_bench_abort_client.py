@@ -6,14 +6,14 @@ from __future__ import annotations
 
 import asyncio
 import json
-import threading
 import time
 from collections.abc import Iterator
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import BaseHTTPRequestHandler
 
 import pytest
 
 from bench._abort import AbortClient, AsyncAbortClient, _parse_head
+from tests.loopback_http import served
 
 TOKEN = "abort-client-test-token"
 
@@ -49,14 +49,8 @@ def server() -> Iterator[str]:
     _Handler.seen = []
     _Handler.body = b'{"action": "retract"}'
     _Handler.close_after = False
-    httpd = ThreadingHTTPServer(("127.0.0.1", 0), _Handler)
-    thread = threading.Thread(target=httpd.serve_forever, daemon=True)
-    thread.start()
-    try:
-        yield f"http://127.0.0.1:{httpd.server_address[1]}"
-    finally:
-        httpd.shutdown()
-        httpd.server_close()
+    with served(_Handler) as url:
+        yield url
 
 
 def test_the_blocking_client_posts_the_abort_with_the_token_and_keeps_its_connection(

@@ -51,17 +51,18 @@ import shutil
 import signal
 import subprocess
 import sys
-import threading
 import time
 import urllib.error
 import urllib.request
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import BaseHTTPRequestHandler
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import pytest
+
+from tests.loopback_http import served
 
 if TYPE_CHECKING:
     from playwright.sync_api import Browser, BrowserContext, Locator, Page, WebSocket
@@ -330,16 +331,8 @@ class _ForeignHandler(BaseHTTPRequestHandler):
 @pytest.fixture(scope="package")
 def foreign_origin() -> Iterator[str]:
     """``http://127.0.0.1:<other port>``: serves a tiny HTML page at every path."""
-    httpd = ThreadingHTTPServer(("127.0.0.1", 0), _ForeignHandler)
-    thread = threading.Thread(target=httpd.serve_forever, kwargs={"poll_interval": 0.1})
-    thread.daemon = True
-    thread.start()
-    try:
-        yield f"http://127.0.0.1:{httpd.server_address[1]}"
-    finally:
-        httpd.shutdown()
-        httpd.server_close()
-        thread.join(timeout=5)
+    with served(_ForeignHandler) as url:
+        yield url
 
 
 #: ``page.evaluate(OPEN_WEBSOCKET_JS, [url, subprotocol])`` opens a websocket from the page's
