@@ -130,7 +130,9 @@ def _server(quick: bool) -> dict[str, Any]:
             "saturated",
             "bench.load",
             {
-                "duration_s": 8.0 if quick else 20.0,
+                # 40 s (the window stretches to 4x that for the aborts asked): with 20 s only
+                # 7 of the 20 aborts asked fitted in one run; a 40 s run timed 18
+                "duration_s": 8.0 if quick else 40.0,
                 "hogs": 2,
                 "rest_clients": 4,
                 "plan_fraction": 1.0,
