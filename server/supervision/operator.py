@@ -78,7 +78,7 @@ logger = logging.getLogger(__name__)
 #: abort p99 32.1 / 30.4 / 28.5 ms against 23.9 / 18.9 ms at nice -10, 20 aborts each).
 NICE = -10
 #: Its time slice under Linux's EEVDF scheduler (``server.cpus.short_slice``; the default is
-#: 0.7 ms per log2 of the CPUs, 1.4 ms here): woken, it takes the CPU from a thread with a
+#: 0.7 ms x (1 + log2 of the CPUs), 1.4 ms here): woken, it takes the CPU from a thread with a
 #: longer slice at once instead of after that thread's slice, and it gives the CPU back soon
 #: after its frame is sent. Idle abort bench, 60 aborts a run, side by side (p99 in ms, the
 #: default slice second): client -> handler 2.4 / 4.9 against 6.4 / 5.8; stream woken ->
