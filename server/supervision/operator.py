@@ -137,14 +137,15 @@ def state_fields(state: SessionState) -> dict[str, Any]:
     return {f.name: _thaw(getattr(state, f.name)) for f in dataclasses.fields(state)}
 
 
+def _refrozen(changes: Mapping[str, Any]) -> dict[str, Any]:
+    """Snapshot fields the server sent thawed (:func:`state_fields`,
+    ``OperatorLink.forward``), read-only again."""
+    return {k: _freeze(v) for k, v in changes.items()}
+
+
 def snapshot_from(fields: Mapping[str, Any]) -> SessionState:
     """The snapshot :func:`state_fields` gave."""
-    return SessionState(**{k: _freeze(v) for k, v in fields.items()})
-
-
-def _refrozen(changes: Mapping[str, Any]) -> dict[str, Any]:
-    """Snapshot fields the server sent thawed (``OperatorLink.forward``), read-only again."""
-    return {k: _freeze(v) for k, v in changes.items()}
+    return SessionState(**_refrozen(fields))
 
 
 # --- in the operator process ------------------------------------------------------------------
